@@ -39,6 +39,12 @@ at the scale the paper used them, and costs a quarter of augmenting the 2048-wid
 Pixels an augmentation uncovers at the window's edges become *ignore*, not data from beyond
 the window.
 
+**Inserted objects** (optional, :mod:`dynmap.model.insert`): given an
+:class:`~dynmap.model.insert.Insertion`, the scan's points first get synthetic and real
+objects ray-cast into them along the scan's own beams (with their labels, and rings where the
+scan has them), and all 20 images are made from the augmented scan. Its random generator is
+drawn from the one passed in, so a scan's insertion is as reproducible as its images.
+
 **Seeding.** Everything random comes from the ``numpy.random.Generator`` passed in; the
 training loop seeds one per (seed, epoch, scan), so a scan's 20 images do not depend on the
 order scans are visited in, the number of data-loader workers, or the number of GPUs.
@@ -48,8 +54,10 @@ from __future__ import annotations
 
 import dataclasses
 import struct
+from collections.abc import Hashable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -70,6 +78,9 @@ from dynmap.projection import (
     rings_from_scan_order,
 )
 from dynmap.sensors import SensorModel
+
+if TYPE_CHECKING:
+    from dynmap.model.insert import Insertion
 
 VIEWS = ("camera", "random", "full")
 #: Label sources: KITTI object boxes (camera field of view only) or per-point classes (360°).
@@ -287,7 +298,8 @@ def _crop_sample(ri: RangeImage, channels: tuple[str, ...], labels_full: np.ndar
 
 def scan_samples(points: np.ndarray, intensity: np.ndarray | None, labels: np.ndarray,
                  sensor: SensorModel, view: str, config: SampleConfig,
-                 rng: np.random.Generator, ring: np.ndarray | None = None) -> list[Sample]:
+                 rng: np.random.Generator, ring: np.ndarray | None = None,
+                 insertion: Insertion | None = None, scan_key: Hashable = None) -> list[Sample]:
     """The ``config.images_per_scan`` training images of one scan (module docstring).
 
     Args:
@@ -296,12 +308,18 @@ def scan_samples(points: np.ndarray, intensity: np.ndarray | None, labels: np.nd
         labels: (N,) uint8 per-point labels 0/1/2 (:func:`point_labels`).
         sensor: image geometry.
         view: ``camera``, ``random`` or ``full``.
-        rng: the only source of randomness (origins, windows, augmentations).
+        rng: the only source of randomness (origins, windows, augmentations, insertions).
         ring: (N,) beam indices for the ordered path of the original image, or None.
+        insertion: objects to insert into the scan before projecting it, or None.
+        scan_key: the scan's key in the insertion's bank (its own objects are not used).
     """
     labels = np.asarray(labels)
     if labels.shape != (len(points),):
         raise ValueError(f"labels must be ({len(points)},), got {labels.shape}")
+    if insertion is not None:
+        ins = insertion.apply(points, intensity, ring, labels, sensor,
+                              np.random.default_rng(int(rng.integers(1 << 63))), scan_key)
+        points, intensity, ring, labels = ins.points, ins.intensity, ins.ring, ins.labels
     width = config.width(sensor)
     origins = np.concatenate([np.zeros((1, 3)), shifted_origins(
         rng, config.origin_shifts, config.shift_radius)])

@@ -21,7 +21,9 @@ No file I/O: the pipeline (:mod:`dynmap.pipeline.train`) reads scans through a
   and applied by :class:`~dynmap.model.predict.TorchPredictor` / ``OnnxPredictor``.
 * **Data:** :class:`ScanImages`, an ``IterableDataset`` that yields each scan's 20 images
   (:func:`dynmap.model.samples.scan_samples`), generated on the fly and seeded by (seed,
-  epoch, scan), mixed across scans by a small shuffle buffer. Scans are split between
+  epoch, scan), mixed across scans by a small shuffle buffer. With ``insert.enabled``
+  objects are inserted into the scans first (:mod:`dynmap.model.insert`; real ones from a
+  bank cut out of the training scans, :func:`scan_set_bank`). Scans are split between
   processes exactly as ``DistributedSampler`` splits them (it is used to draw the order) and
   then between data-loader workers.
 * **Validation:** per-class IoU on *points* after back-projection (every point gets its
@@ -59,7 +61,9 @@ from dynmap.io.frame import Frame
 from dynmap.model import build_model
 from dynmap.model.augment import AugmentConfig
 from dynmap.model.checkpoint import FORMAT, VERSION, to_plain
+from dynmap.model.insert import InsertConfig, Insertion
 from dynmap.model.labels import pixel_labels
+from dynmap.model.object_bank import ObjectBank, build_object_bank, labelled_scan_from_frame
 from dynmap.model.predict import TorchPredictor, normalize_channels
 from dynmap.model.samples import (
     SampleConfig,
@@ -104,6 +108,9 @@ class TrainConfig(Strict):
                                    "default a quarter of the sensor's columns (512 of 2048).")
     shuffle_buffer: int = Field(40, ge=0, description="Images mixed across scans.")
     val_every: int = Field(1, ge=1, description="Validate every n epochs (and after the last).")
+    insert: InsertConfig = Field(default_factory=InsertConfig,
+                                 description="Objects inserted into the training scans "
+                                             "(off unless insert.enabled).")
 
     @field_validator("channels")
     @classmethod
@@ -194,6 +201,17 @@ class ScanSet:
         return frame.points, frame.intensity, ring, labels
 
 
+def scan_set_bank(scans: ScanSet, config: InsertConfig) -> ObjectBank:
+    """The bank of real objects of a (training) scan set, keyed by frame index (the key
+    :class:`ScanImages` passes, so a scan never receives its own objects)."""
+    items = []
+    for k in range(len(scans)):
+        points, intensity, ring, labels = scans.load(k, True)
+        frame = scans.frames[scans.indices[k]]
+        items.append(labelled_scan_from_frame(frame, labels, ring, key=scans.indices[k]))
+    return build_object_bank(items, scans.sensor, **config.bank_options())
+
+
 class ScanImages(IterableDataset):
     """Yields ``(channels, labels)``: (C, H, W) float32 normalised, (H, W) int64 tensors.
 
@@ -205,9 +223,11 @@ class ScanImages(IterableDataset):
 
     def __init__(self, scans: ScanSet, config: SampleConfig, seed: int,
                  means: np.ndarray | None, stds: np.ndarray | None, rank: int = 0,
-                 world: int = 1, shuffle_buffer: int = 40) -> None:
+                 world: int = 1, shuffle_buffer: int = 40,
+                 insertion: Insertion | None = None) -> None:
         super().__init__()
         self.scans, self.config, self.seed = scans, config, int(seed)
+        self.insertion = insertion
         self.means, self.stds = means, stds
         self.rank, self.world = rank, world
         self.shuffle_buffer = shuffle_buffer
@@ -246,7 +266,8 @@ class ScanImages(IterableDataset):
             points, intensity, ring, labels = self.scans.load(k, self.config.use_rings)
             rng = np.random.default_rng([self.seed, self.epoch, self.scans.indices[k]])
             for s in scan_samples(points, intensity, labels, self.scans.sensor, self.view,
-                                  self.config, rng, ring):
+                                  self.config, rng, ring, self.insertion,
+                                  self.scans.indices[k]):
                 x = normalize_channels(s.channels, self.means, self.stds)
                 buf.append((torch.from_numpy(np.ascontiguousarray(x)),
                             torch.from_numpy(s.labels.astype(np.int64))))
@@ -413,10 +434,13 @@ class Trainer:
         ctx: distributed context (default: a single process).
         state: a checkpoint from :meth:`checkpoint` to resume from (its statistics are reused;
             the configuration must be the one it was trained with).
+        bank: real objects for ``config.insert`` (default: built from ``train`` when
+            insertion is on and takes bank objects).
     """
 
     def __init__(self, config: TrainConfig, train: ScanSet, val: ScanSet | None = None,
-                 ctx: DistContext | None = None, state: dict | None = None) -> None:
+                 ctx: DistContext | None = None, state: dict | None = None,
+                 bank: ObjectBank | None = None) -> None:
         self.config = config
         self.ctx = ctx or DistContext()
         self.device = resolve_device(config.device, self.ctx)
@@ -449,8 +473,14 @@ class Trainer:
             self._compute_statistics()
         w = parse_class_weights(config.class_weights, self.class_counts)
         self.class_weights = None if w is None else torch.as_tensor(w, device=self.device)
+        self.insertion = None
+        if config.insert.enabled:
+            if bank is None and config.insert.synthetic_share < 1:
+                bank = scan_set_bank(train, config.insert)
+            self.insertion = Insertion(config.insert, bank)
         self.data = ScanImages(train, self.sample_config, config.seed, self.means, self.stds,
-                               self.ctx.rank, self.ctx.world, config.shuffle_buffer)
+                               self.ctx.rank, self.ctx.world, config.shuffle_buffer,
+                               self.insertion)
         self.batches_per_epoch = self.data.batches(config.batch_size, config.workers)
         self.total_iters = max(1, config.epochs * self.batches_per_epoch)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr,
