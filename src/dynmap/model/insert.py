@@ -23,7 +23,8 @@ direction for most vehicles) and accepted when the scan itself says it is free g
 ground under at least half of the footprint is known, flat within ``max_ground_spread_m``
 and within ``max_ground_offset_m`` of the mount height; at most ``max_occupied`` returns lie
 inside the object's volume grown by ``clearance_m`` (walls, bushes, parked cars, earlier
-inserted objects); at least ``min_seen_beams`` beams show the place (labelled ground returns
+inserted objects) and as few under the footprint below the ground estimate (the object
+would float); at least ``min_seen_beams`` beams show the place (labelled ground returns
 inside the footprint, or beams through the volume that return from behind it: not in the
 shadow of something closer); at most ``max_blocked_share`` of the beams through the volume
 end in front of it; and the footprint overlaps neither the ego vehicle nor an object
@@ -256,6 +257,8 @@ class InsertResult:
         object_class: (M,) uint8 class code of the inserted object a point belongs to
             (:data:`~dynmap.model.object_bank.INSERT_CLASSES`; 0 none).
         insert_source: (M,) uint8 :data:`INSERT_SOURCES` code (0: the scan's own point).
+        scan_index: (M,) int64 index of the scan's own points in the input, −1 for new ones
+            (to carry other per-point data through the augmentation).
         objects: the insertions made.
         skipped: objects that found no free place.
     """
@@ -266,6 +269,7 @@ class InsertResult:
     labels: np.ndarray
     object_class: np.ndarray
     insert_source: np.ndarray
+    scan_index: np.ndarray
     objects: tuple[PlacedObject, ...] = ()
     skipped: int = 0
 
@@ -467,7 +471,9 @@ class ScanBeams:
             points=self.xyz[take], intensity=self.intensity[take] if intensity_out else None,
             ring=self.rows[take].astype(np.int16) if ring_out else None,
             labels=self.labels[take], object_class=self.object_class[take],
-            insert_source=self.source[take], objects=tuple(objects), skipped=skipped)
+            insert_source=self.source[take],
+            scan_index=np.concatenate([own, np.full(len(new), -1)]).astype(np.int64),
+            objects=tuple(objects), skipped=skipped)
 
 
 # ----------------------------------------------------------------------------- sensor model
@@ -634,7 +640,7 @@ class ScanInserter:
         b = self.beams
         z0 = box.base_z + c.ground_tolerance_m
         z1 = box.base_z + box.size[2] + c.clearance_m
-        idx = b.window(box, c.clearance_m, box.base_z - c.ground_tolerance_m, z1)
+        idx = b.window(box, c.clearance_m, box.base_z - 1.0, z1)
         t_in, t_out = ray_box(np.zeros(3), b.dirs[idx], box.center, z0, z1,
                               box.size[0] / 2 + c.clearance_m, box.size[1] / 2 + c.clearance_m,
                               box.yaw)
@@ -648,6 +654,10 @@ class ScanInserter:
         if blocked.sum() > c.max_blocked_share * through.sum():
             return False
         fin = np.isfinite(r)
+        # returns under the footprint below the ground estimate: the object would float
+        below = fin & box.contains(b.xyz[idx], 0.0, -1.0, -c.ground_tolerance_m - box.size[2])
+        if below.sum() > c.max_occupied:
+            return False
         known = b.labels[idx] == 0 if c.labelled_ground_only else b.labels[idx] != 1
         ground = fin & known & box.contains(b.xyz[idx], 0.0, -c.ground_tolerance_m,
                                             c.ground_tolerance_m - box.size[2])

@@ -465,7 +465,7 @@ def point_beams_reference(points: np.ndarray, ring: np.ndarray | None, bounds: n
     dirs[has] = p[has] / r[has, None]
     col = np.mod(np.floor((0.5 - np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi)) * cols),
                  cols).astype(np.int64)
-    elev = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    elev = np.arctan2(p[:, 2], np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2))
     rows = len(bounds) - 1
     if ring is not None:
         row = np.asarray(ring, dtype=np.int64)
@@ -507,39 +507,27 @@ def row_medians(values: np.ndarray, rows: np.ndarray, n_rows: int) -> np.ndarray
 # ----------------------------------------------------------------------------- ground grid
 
 
-#: Low percentile of a cell's point heights taken as its lowest return (robust to a stray
-#: point below the ground, as multipath returns are).
-CELL_LOW_PERCENTILE = 10.0
-
-
 @nb.njit(cache=True, nogil=True)
-def _ground_grid_kernel(points, n_sectors, n_bins, bin_m, ground0, tan_slope, min_step):
-    n = points.shape[0]
-    n_cells = n_sectors * n_bins
-    cell = np.full(n, -1, np.int64)
-    counts = np.zeros(n_cells + 1, np.int64)
-    for i in range(n):
-        x, y = np.float64(points[i, 0]), np.float64(points[i, 1])
+def _ground_grid_kernel(points, n_sectors, n_bins, bin_m, ground0, tan_slope, min_step,
+                        max_step):
+    # the cell's lowest return; its second lowest where it has three or more (one stray
+    # point below the ground, as multipath returns are, does not decide)
+    low1 = np.full((n_sectors, n_bins), np.inf)
+    low2 = np.full((n_sectors, n_bins), np.inf)
+    count = np.zeros((n_sectors, n_bins), np.int64)
+    for i in range(points.shape[0]):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
         b = int(math.sqrt(x * x + y * y) / bin_m)
         if b >= n_bins:
             continue
         s = int((math.atan2(y, x) + math.pi) / (2.0 * math.pi) * n_sectors) % n_sectors
-        cell[i] = s * n_bins + b
-        counts[cell[i] + 1] += 1
-    start = np.cumsum(counts)
-    fill = start[:-1].copy()
-    zs = np.empty(start[-1])
-    for i in range(n):
-        c = cell[i]
-        if c >= 0:
-            zs[fill[c]] = np.float64(points[i, 2])
-            fill[c] += 1
-    zlow = np.full((n_sectors, n_bins), np.inf)
-    for c in range(n_cells):
-        k = start[c + 1] - start[c]
-        if k > 0:
-            seg = np.sort(zs[start[c]:start[c + 1]])
-            zlow[c // n_bins, c % n_bins] = seg[int(CELL_LOW_PERCENTILE / 100.0 * (k - 1))]
+        count[s, b] += 1
+        if z < low1[s, b]:
+            low2[s, b] = low1[s, b]
+            low1[s, b] = z
+        elif z < low2[s, b]:
+            low2[s, b] = z
+    zlow = np.where(count >= 3, low2, low1)
     ground = np.full((n_sectors, n_bins), np.nan)
     for s in range(n_sectors):
         prev_r, prev_z = 0.0, ground0
@@ -548,32 +536,34 @@ def _ground_grid_kernel(points, n_sectors, n_bins, bin_m, ground0, tan_slope, mi
             if z == np.inf:
                 continue
             r = (b + 0.5) * bin_m
-            if abs(z - prev_z) <= max(min_step, tan_slope * (r - prev_r)):
+            if abs(z - prev_z) <= max(min_step, min(max_step, tan_slope * (r - prev_r))):
                 ground[s, b] = z
                 prev_r, prev_z = r, z
     return zlow, ground
 
 
-def ground_grid_reference(points, n_sectors, n_bins, bin_m, ground0, tan_slope, min_step):
+def ground_grid_reference(points, n_sectors, n_bins, bin_m, ground0, tan_slope, min_step,
+                          max_step):
     """Plain numpy twin of the ground cells of :meth:`GroundGrid.build`: (S, B) low height
     per cell (inf: empty) and (S, B) ground cells (NaN: not ground)."""
     p = np.asarray(points, dtype=np.float32).astype(np.float64)
     zlow = np.full((n_sectors, n_bins), np.inf)
-    b = np.floor(np.hypot(p[:, 0], p[:, 1]) / bin_m).astype(np.int64)
+    b = np.floor(np.sqrt(p[:, 0] ** 2 + p[:, 1] ** 2) / bin_m).astype(np.int64)
     s = np.floor((np.arctan2(p[:, 1], p[:, 0]) + np.pi) / (2 * np.pi) * n_sectors
                  ).astype(np.int64) % n_sectors
     for si in range(n_sectors):
         for bi in range(n_bins):
-            z = p[(s == si) & (b == bi), 2]
+            z = np.sort(p[(s == si) & (b == bi), 2])
             if len(z):
-                zlow[si, bi] = np.percentile(z, CELL_LOW_PERCENTILE, method="lower")
+                zlow[si, bi] = z[1] if len(z) >= 3 else z[0]
     ground = np.full((n_sectors, n_bins), np.nan)
     for si in range(n_sectors):
         prev_r, prev_z = 0.0, ground0
         for bi in range(n_bins):
             z = zlow[si, bi]
             r = (bi + 0.5) * bin_m
-            if np.isfinite(z) and abs(z - prev_z) <= max(min_step, tan_slope * (r - prev_r)):
+            if np.isfinite(z) and abs(z - prev_z) <= max(min_step, min(max_step,
+                                                                     tan_slope * (r - prev_r))):
                 ground[si, bi] = z
                 prev_r, prev_z = r, z
     return zlow, ground
@@ -624,11 +614,12 @@ def ground_fill_reference(observed: np.ndarray, max_gap: float, extend: float) -
 class GroundGrid:
     """The ground of a scan on a polar grid (azimuth sectors × range bins around the sensor).
 
-    Per cell the lowest return (a low percentile, :data:`CELL_LOW_PERCENTILE`); walking
+    Per cell the lowest return (the second lowest where there are three or more); walking
     outwards along each sector from the ground under the sensor (``-mount_height``), a cell
-    is *ground* when its lowest return lies within
-    ``max(min_step, tan(max_slope) · distance)`` of the last ground cell's (a ray ground
-    filter): walls' feet pass, hedges, car bodies and stray points below the ground do not.
+    is *ground* when its lowest return lies within ``max(min_step, min(max_step,
+    tan(max_slope) · distance))`` of the last ground cell's (a ray ground filter): walls'
+    feet pass; hedges, car bodies, walls seen above a shadow and stray points below the
+    ground do not.
     Between ground cells of a sector the height is interpolated over gaps of at most
     ``max_gap_m`` and carried ``extend_m`` beyond the last one; elsewhere it is unknown.
 
@@ -647,14 +638,15 @@ class GroundGrid:
     @classmethod
     def build(cls, points: np.ndarray, mount_height: float, n_sectors: int = 360,
               max_range: float = 100.0, bin_m: float = 1.0, max_slope_deg: float = 6.0,
-              min_step: float = 0.15, max_gap_m: float = 20.0, extend_m: float = 5.0
-              ) -> GroundGrid:
+              min_step: float = 0.15, max_step: float = 0.5, max_gap_m: float = 20.0,
+              extend_m: float = 5.0) -> GroundGrid:
         """The ground grid of (N, 3) float32 points [m] (class docstring)."""
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         n_bins = int(math.ceil(max_range / bin_m))
         zmin, obs = _ground_grid_kernel(pts, int(n_sectors), n_bins, float(bin_m),
                                         -float(mount_height),
-                                        math.tan(math.radians(max_slope_deg)), float(min_step))
+                                        math.tan(math.radians(max_slope_deg)), float(min_step),
+                                        float(max_step))
         height = _ground_fill_kernel(obs, max_gap_m / bin_m, extend_m / bin_m)
         return cls(zmin, obs, height, float(bin_m))
 

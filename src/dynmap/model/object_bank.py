@@ -265,13 +265,17 @@ def elevation_rows(points: np.ndarray, sensor: SensorModel) -> np.ndarray:
 
 
 def build_object_bank(scans: Sequence[LabelledScan], sensor: SensorModel, *,
-                      min_points: int = 10, ground_cut: float = 0.12, box_margin: float = 0.1
-                      ) -> ObjectBank:
+                      min_points: int = 10, ground_cut: float = 0.12, box_margin: float = 0.1,
+                      max_ground_mismatch: float = 0.2) -> ObjectBank:
     """Cut the objects out of labelled scans.
 
     For every box: the ground height under it is the scan's own
-    (:class:`~dynmap.model.insert_geometry.GroundGrid`, the median over the footprint; the
-    box's bottom where the scan shows no ground there); the object's points are those
+    (:class:`~dynmap.model.insert_geometry.GroundGrid`, the median over the footprint, as the
+    ground of the scans objects go into is measured), unless that is unknown or differs from
+    the box's bottom by more than ``max_ground_mismatch`` [m]: under an object the scan sees
+    no ground, and far away the grid can take a car's flank for it (on the 18 KITTI training
+    frames: within 0.15 m of the box bottoms for 90 % of the objects nearer than 30 m, within
+    0.36 m beyond), and the box's bottom is used. The object's points are those
     inside the box grown by ``box_margin`` [m] horizontally, from ``ground_cut`` [m] above
     that ground to ``box_margin`` above the top, and not labelled static; objects with fewer
     than ``min_points`` are left out.
@@ -303,7 +307,9 @@ def build_object_bank(scans: Sequence[LabelledScan], sensor: SensorModel, *,
         for box in scan.boxes:
             h = grid.height_at(footprint_samples(box.center, box.size[0], box.size[1],
                                                  box.yaw))
-            ground = float(np.median(h[np.isfinite(h)])) if np.isfinite(h).any() else box.base_z
+            ground = float(np.median(h[np.isfinite(h)])) if np.isfinite(h).any() else np.nan
+            if not abs(ground - box.base_z) <= max_ground_mismatch:
+                ground = box.base_z  # under the object the scan's ground is a guess
             rebased = ObjectBox(box.cls, box.center, ground,
                                 (box.size[0], box.size[1],
                                  max(box.base_z + box.size[2] - ground, 0.3)), box.yaw)
