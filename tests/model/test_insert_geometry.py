@@ -301,7 +301,9 @@ def test_ground_grid_separates_ground_from_objects():
     keep = ~((np.abs(ground[:, 0] - 10) < 2.2) & (np.abs(ground[:, 1]) < 0.9))  # under the car
     keep &= ground[:, 1] < 20  # beyond the wall: no returns
     car = np.array([[x, y, z] for x in np.arange(7.8, 12.2, 0.1) for y in (-0.9, 0.9)
-                    for z in np.arange(-1.4, -0.2, 0.1)])
+                    for z in np.arange(-1.4, -0.2, 0.1)]
+                   + [[x, y, -0.25] for x in np.arange(7.8, 12.2, 0.1)
+                      for y in np.arange(-0.85, 0.9, 0.1)])  # sides and roof
     wall = np.array([[x, 20.0, z] for x in np.arange(-40, 40, 0.1)
                      for z in np.arange(-1.73, 2, 0.1)])
     pts = np.concatenate([ground[keep], car, wall]).astype(np.float32)
@@ -311,8 +313,9 @@ def test_ground_grid_separates_ground_from_objects():
     assert h[1] == pytest.approx(-1.73, abs=1e-3)  # under the car, from around it
     assert h[2] == pytest.approx(-1.73, abs=1e-3)
     assert np.isnan(h[3])  # 10 m behind the wall
-    s, b, _ = grid.cells(np.array([[9.0, 0.85]]))
-    assert np.isnan(grid.observed[s, b]).all()  # the car's side is no ground cell
+    s, b, _ = grid.cells(np.array([[10.5, 0.0]]))
+    assert np.isfinite(grid.zmin[s, b]).all()
+    assert np.isnan(grid.observed[s, b]).all()  # the car's roof is no ground cell
     assert np.isnan(GroundGrid.build(np.zeros((0, 3), np.float32), 1.73).height).all()
 
 

@@ -13,6 +13,7 @@ from torch.utils.data import DataLoader
 
 import tiny_lidar
 from dynmap.io.readers import open_dataset
+from dynmap.model.insert import InsertConfig
 from dynmap.model.samples import point_labels, scan_rings
 from dynmap.model.training import (
     ScanImages,
@@ -175,3 +176,40 @@ def test_class_weights_parsing():
         TrainConfig(class_weights="heavy")
     with pytest.raises(ValueError):
         TrainConfig(channels=["range", "colour"])
+
+
+def test_training_with_inserted_objects_is_seeded_and_resumes_exactly(tmp_path):
+    """Object insertion on: the bank comes from the training scans only, a scan's images do
+    not depend on when they are made, and a resumed run ends as an uninterrupted one."""
+    root = tiny_lidar.write_kitti_object(tmp_path / "training", 4, seed=3)
+    reader = open_dataset(root, "kitti-object", sensor=VLP16)
+    train = ScanSet(reader, point_labels, VLP16, "boxes", True, [0, 1, 2])
+    insert = InsertConfig(enabled=True, probability=1.0, range_bands_m=[(5.0, 20.0)],
+                          range_band_weights=[1.0])
+    cfg = _cfg(epochs=2, insert=insert)
+    full = Trainer(cfg, train)
+    bank = full.insertion.bank
+    assert len(bank) > 0 and {o.source for o in bank.objects} <= {0, 1, 2}
+    data = full.data
+    data.set_epoch(0)
+    a = [y for _, y in data]
+    b = [y for _, y in data]
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    plain = ScanImages(train, full.sample_config, cfg.seed, full.means, full.stds)
+    plain.set_epoch(0)
+    dyn_plain = sum(int((y == 1).sum()) for _, y in plain)
+    assert sum(int((y == 1).sum()) for y in a) > dyn_plain  # objects were inserted
+    full.fit()
+    saved = {}
+
+    def kill_after_first(tr, rec):
+        saved["ckpt"] = _snapshot(tr.checkpoint())
+        raise Killed
+
+    with pytest.raises(Killed):
+        Trainer(cfg, train).fit(on_epoch_end=kill_after_first)
+    resumed = Trainer(cfg, train, state=saved["ckpt"])
+    resumed.fit()
+    for k, v in full.net.state_dict().items():
+        assert torch.equal(v, resumed.net.state_dict()[k]), k
+    assert saved["ckpt"]["meta"]["train_config"]["insert"]["enabled"] is True

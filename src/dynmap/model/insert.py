@@ -79,12 +79,12 @@ from pydantic import Field, field_validator, model_validator
 from dynmap.config import Strict
 from dynmap.model.insert_geometry import (
     GroundGrid,
+    beam_elevation_table,
     cast_triangles,
     footprint_samples,
     point_beams,
     ray_box,
     rectangles_overlap,
-    row_medians,
 )
 from dynmap.model.object_bank import (
     CLASS_CODE,
@@ -233,7 +233,7 @@ class PlacedObject:
     Attributes:
         box: the object's box in the augmented scan (base on the ground there).
         source: ``synthetic``, ``bank-rotate`` or ``bank-resample``.
-        points: visible points it added.
+        points: visible points it added (an object inserted later may hide some).
         removed: scan points it hid (or that stood inside it).
         bank_source: key of the scan a bank object came from (None for synthetic).
     """
@@ -347,13 +347,7 @@ class ScanBeams:
         rows_n, cols_n = sensor.shape
         rng, dirs, col, row, elev = point_beams(pts, ring, sensor.row_boundaries_rad(), cols_n)
         ok = row >= 0
-        table = np.degrees(row_medians(elev, row, rows_n))
-        have = np.isfinite(table)
-        if have.sum() >= 2:
-            idx = np.arange(rows_n)
-            table = np.interp(idx, idx[have], table[have])
-        else:
-            table = np.asarray(sensor.elevations_deg, dtype=np.float64)
+        table = beam_elevation_table(elev, row, np.asarray(sensor.elevations_deg))
         if ring is not None:  # new points go to the beam of nearest elevation
             el = np.radians(table)
             step = (el[0] - el[-1]) / max(rows_n - 1, 1)

@@ -663,3 +663,27 @@ class GroundGrid:
         """(K,) float64 ground height at (K, 2) positions [m], NaN where unknown."""
         s, b, inside = self.cells(xy)
         return np.where(inside, self.height[s, b], np.nan)
+
+
+def beam_elevation_table(elevation: np.ndarray, rows: np.ndarray,
+                         nominal_deg: np.ndarray) -> np.ndarray:
+    """(R,) float64 elevation [deg] of every beam of a scan: the median elevation of its
+    points; a beam without points gets the nominal elevation shifted by its neighbours'
+    offset from the nominal table (KITTI's unit sits about 0.8° above it), so the beams of an
+    empty sky still point where the sensor fires. Where the medians are not strictly
+    decreasing (too few points), the nominal table shifted by their median offset.
+
+    Args:
+        elevation: (N,) point elevations [rad]; rows: (N,) their beam rows (others < 0).
+        nominal_deg: (R,) the sensor's table [deg], decreasing.
+    """
+    nominal = np.asarray(nominal_deg, dtype=np.float64)
+    med = np.degrees(row_medians(elevation, rows, len(nominal)))
+    known = np.isfinite(med)
+    if not known.any():
+        return nominal.copy()
+    idx = np.arange(len(nominal))
+    table = nominal + np.interp(idx, idx[known], (med - nominal)[known])
+    if len(table) > 1 and not (np.diff(table) < 0).all():
+        table = nominal + float(np.median((med - nominal)[known]))
+    return table

@@ -29,12 +29,12 @@ from dynmap.io.frame import Frame
 from dynmap.io.kitti import KittiCalib, ObjectLabel
 from dynmap.model.insert_geometry import (
     GroundGrid,
+    beam_elevation_table,
     box_contains,
     footprint_samples,
     point_beams,
     strip_triangles,
 )
-from dynmap.projection import estimate_elevation_table
 from dynmap.sensors import SensorModel
 
 #: Object classes of inserted points; the index is the per-point code.
@@ -208,8 +208,8 @@ class BankObject:
         rows: (M,) int16 their beam rows (the ring, or from the elevation where the scan had
             no beam order).
         has_ring: whether ``rows`` are the scan's beam indices.
-        table: (rows,) float64 elevation [deg] of each beam of the source scan (median over
-            its points; :func:`dynmap.projection.estimate_elevation_table`).
+        table: (rows,) float64 elevation [deg] of each beam of the source scan
+            (:func:`~dynmap.model.insert_geometry.beam_elevation_table`).
         triangles: (T, 3) int32 surface over ``points`` (may be empty for sparse objects).
         source: key of the scan it came from.
     """
@@ -299,10 +299,9 @@ def build_object_bank(scans: Sequence[LabelledScan], sensor: SensorModel, *,
         rows = (np.asarray(scan.ring, dtype=np.int64) if has_ring
                 else elevation_rows(pts, sensor))
         ok = rows >= 0
-        try:
-            table = estimate_elevation_table(pts[ok], rows[ok], sensor.rows)
-        except ValueError:
-            table = np.asarray(sensor.elevations_deg, dtype=np.float64)
+        elev = np.arctan2(pts[:, 2].astype(np.float64), np.hypot(pts[:, 0], pts[:, 1]))
+        table = beam_elevation_table(elev, np.where(ok, rows, -1),
+                                     np.asarray(sensor.elevations_deg))
         grid = GroundGrid.build(pts, sensor.mount_height, max_range=sensor.max_range)
         for box in scan.boxes:
             h = grid.height_at(footprint_samples(box.center, box.size[0], box.size[1],
