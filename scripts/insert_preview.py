@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
                crop.apply(lab_img(after, res.labels, res.inserted), 3), cmap_lab, (0, 4))]
     for k, (title, img, cmap, (lo, hi)) in enumerate(panels):
         ax = fig.add_subplot(gs[k, :])
-        shown = np.ma.masked_where(img == 0, img) if "range" in title else img
+        shown = np.ma.masked_where(img == 0, img) if k < 2 else img  # empty range pixels
         ax.imshow(shown[:64, :crop.width], cmap=cmap, vmin=lo, vmax=hi, aspect="auto",
                   interpolation="nearest")
         ax.set_title(title, fontsize=9, loc="left")
