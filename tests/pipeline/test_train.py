@@ -128,3 +128,15 @@ def test_torchrun_two_cpu_processes(tiny_seq, tmp_path):
     assert [h["images"] for h in hist] == [8, 8]
     assert hist[1]["loss"] < hist[0]["loss"]
     load_checkpoint(run / "best.pt")
+
+
+def test_train_with_inserted_objects(tiny_kitti, tmp_path):
+    run = tmp_path / "run"
+    r = _cli("--data", tiny_kitti, "--format", "kitti-object", "--out", run, "--epochs", 1,
+             "--val-split", "0.34", "--insert-objects", *TINY)
+    assert r.exit_code == 0, r.output
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    assert cfg["training"]["insert"]["enabled"] is True
+    assert (30.0, 60.0) in [tuple(b) for b in cfg["training"]["insert"]["range_bands_m"]]
+    r = _cli("--out", run, "--resume", "--no-insert-objects", "--epochs", 1, *TINY)
+    assert r.exit_code == 1 and "insert_objects" in r.output

@@ -103,6 +103,11 @@ def train(
                                 "(default: auto)"),
     box_grow: float = typer.Option(None, help="Grow KITTI boxes by this much in length and "
                                    "width, in metres. (default: 0.4)"),
+    insert_objects: bool = typer.Option(
+        None, "--insert-objects/--no-insert-objects", help="Insert simulated vehicles, "
+        "people and cyclists and real objects cut from the other training scans into the "
+        "training scans, ray-cast along their own beams (training.insert in config.yaml "
+        "holds the settings). (default: --no-insert-objects)"),
     workers: int = typer.Option(None, help="Data-loader worker processes making the images "
                                 "(0 = in the training process). (default: 0)"),
     threads: int = typer.Option(None, help="Torch CPU threads. On a machine whose cores are "
@@ -146,6 +151,8 @@ def train(
             diff = [k for k, v in run.items() if getattr(saved, k) != v]
             diff += [k for k, v in training.items() if k not in _MAY_CHANGE_ON_RESUME
                      and getattr(saved.training, _TRAINING_KEYS[k]) != v]
+            if insert_objects is not None and saved.training.insert.enabled != insert_objects:
+                diff.append("insert_objects")
             if diff:
                 fail(f"--resume continues {out} with its saved configuration; these options "
                      f"differ from it: {', '.join(sorted(diff))}")
@@ -161,6 +168,8 @@ def train(
             if run["format"] not in ("kitti-object", "semantickitti"):
                 fail(f"training needs labelled data: --format kitti-object or semantickitti "
                      f"(the folder looks like {run['format']!r})")
+            if insert_objects is not None:
+                training["insert"] = {"enabled": insert_objects}
             cfg = TrainRunConfig(**run, training=training)
             summary = train_run(cfg, out, progress=progress, echo=typer.echo)
     except ValidationError as exc:
