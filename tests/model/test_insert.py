@@ -410,3 +410,29 @@ def test_insertion_into_real_training_frames(shared_data):
         az = np.degrees(np.arctan2(res.points[res.inserted, 1], res.points[res.inserted, 0]))
         span = np.degrees(np.arctan2(f.points[:, 1], f.points[:, 0]))
         assert az.min() >= span.min() - 1 and az.max() <= span.max() + 1
+
+
+def test_rotated_object_from_another_unit_takes_the_target_beams(bank_obj):
+    """A real object (KITTI's table) put into a scan of a unit whose beams sit 0.8° lower (the
+    simulator's nominal table): its points keep range and elevation, and each goes to the
+    target's beam of nearest elevation."""
+    import dataclasses
+
+    low = dataclasses.replace(HDL64E, elevations_deg=tuple(e - 0.8 for e in
+                                                            HDL64E.elevations_deg))
+    obj = bank_obj.objects[0]
+    pts, inten, _ = tiny_lidar.cast_scan([], low, room=20.0, seed=8)
+    labels = np.zeros(len(pts), np.uint8)
+    ring = scan_rings(pts, low, ordered=True)
+    ins = ScanInserter(pts, inten, ring, labels, low, CFG, np.random.default_rng(0))
+    placed = ins.bank_rotate(obj, azimuth=0.5, mirror=False)
+    assert placed is not None
+    res = ins.result()
+    new = res.insert_source == SRC_ROTATE
+    p = res.points[new].astype(np.float64)
+    el = np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
+    table = np.asarray(low.elevations_deg)
+    nearest = np.abs(el[:, None] - table[None, :]).argmin(1)
+    assert (np.abs(res.ring[new] - nearest) <= 1).all()
+    assert (res.ring[new] == nearest).mean() > 0.9
+    assert np.median(obj.rows) - np.median(res.ring[new]) >= 1  # its beams sit higher there
