@@ -16,6 +16,7 @@ from dynmap.odometry import (
     deskew_points,
     kiss_icp_poses,
     orthonormalize,
+    rotation_angle_deg,
     se3_log,
     trajectory_drift,
 )
@@ -105,6 +106,19 @@ def test_drift_of_identical_and_offset_trajectories():
     d2 = trajectory_drift(other, gt)
     assert d2["final_position_error_m"] == pytest.approx(0, abs=1e-9)
     assert d2["max_rotation_error_deg"] == pytest.approx(0, abs=1e-6)
+
+
+def test_rotation_angle_of_tiny_known_rotations():
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(50, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[0.0, 1e-12, 1e-9, 1e-7, 1e-5], rng.uniform(0, np.pi, 45)])
+    R = Rotation.from_rotvec(axes * angles[:, None]).as_matrix()
+    got = np.radians(rotation_angle_deg(R))
+    # a rotation matrix holds its angle to about 1e-16 absolute: the error is rounding only
+    np.testing.assert_allclose(got, angles, rtol=1e-9, atol=1e-14)
+    assert rotation_angle_deg(np.eye(3)) == 0.0
+    assert rotation_angle_deg(np.diag([1.0, -1.0, -1.0])) == pytest.approx(180.0)
 
 
 def test_drift_of_a_short_and_turned_estimate():

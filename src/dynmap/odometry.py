@@ -207,9 +207,18 @@ def _check_trajectory(poses: np.ndarray, name: str) -> np.ndarray:
     return poses
 
 
-def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angle [deg] of (..., 3, 3) rotation matrices, exact for tiny angles too.
+
+    ``arccos((tr − 1) / 2)`` loses everything below ~1e-6 rad in float64 (the cosine is 1 to
+    machine precision there); ``atan2(sin, cos)`` with the sine from the skew part does not.
+    """
+    R = np.asarray(R, dtype=np.float64)
     cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                     R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = np.linalg.norm(skew, axis=-1) / 2.0
+    return np.degrees(np.arctan2(sin, cos))
 
 
 def trajectory_drift(estimated: np.ndarray, ground_truth: np.ndarray) -> dict[str, float]:
@@ -240,7 +249,7 @@ def trajectory_drift(estimated: np.ndarray, ground_truth: np.ndarray) -> dict[st
     gt = np.linalg.inv(gt[0])[None] @ gt
     err = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
     path = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
-    rot = _rotation_angle_deg(np.swapaxes(est[:, :3, :3], -1, -2) @ gt[:, :3, :3])
+    rot = rotation_angle_deg(np.swapaxes(est[:, :3, :3], -1, -2) @ gt[:, :3, :3])
     if len(est) > 1:
         d_est = np.linalg.inv(est[:-1]) @ est[1:]
         d_gt = np.linalg.inv(gt[:-1]) @ gt[1:]
