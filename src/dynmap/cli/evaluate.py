@@ -1,4 +1,4 @@
-"""`dynmap evaluate`: IoU of a trained model on labelled scans."""
+"""`dynmap evaluate`: how well a trained model segments labelled scans."""
 
 from __future__ import annotations
 
@@ -15,10 +15,13 @@ def evaluate(
     model: str = typer.Option(..., "--model", "-m", help="A checkpoint (e.g. RUN/best.pt), an "
                               ".onnx file, a run folder, or a shipped model name: light, "
                               "adapnet."),
-    data: Path = typer.Option(..., "--data", help="Labelled dataset folder: KITTI object "
-                              "'training' (label_2/) or a SemanticKITTI sequence (labels/)."),
+    data: list[Path] = typer.Option(..., "--data", help="Labelled dataset folder: KITTI object "
+                                    "'training' (label_2/) or a SemanticKITTI sequence "
+                                    "(labels/). Repeat for several datasets: each is "
+                                    "reported on its own (OUT/NAME/) and all pooled."),
     out: Path = typer.Option(Path("dynmap-evaluate"), "--out", "-o",
-                             help="Folder for metrics.json and config.yaml."),
+                             help="Folder for metrics.json, report.md, reliability.png, "
+                             "figures/ and config.yaml."),
     format: str = typer.Option("auto", help="kitti-object, semantickitti or auto (detect)."),
     view: str = typer.Option("auto", help="Image window evaluated: auto (camera's forward 90° "
                              "for kitti-object, whose labels exist only there; full 360° for "
@@ -27,7 +30,10 @@ def evaluate(
                                 "sits beside the checkpoint)."),
     device: str = typer.Option("cpu", help="Torch device: cpu or cuda."),
     sensor: str = typer.Option(None, help="Sensor model (default: the model's)."),
-    max_scans: int = typer.Option(None, help="Evaluate at most this many scans."),
+    max_scans: int = typer.Option(None, help="Evaluate at most this many scans per dataset."),
+    figures: int = typer.Option(3, help="Fig. 1 pictures per dataset (camera image with p, "
+                                "range image with p, ground truth), frames evenly spread; "
+                                "0 = none."),
     threads: int = typer.Option(None, help="Inference threads (default: all cores)."),
     intensity_mean: str = typer.Option(None, help="Replace the model's intensity mean, since "
                                        "reflectance scales differ between sensors: a number, "
@@ -35,19 +41,25 @@ def evaluate(
                                        "for its own sensor)."),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
-    """Per-class IoU (static, dynamic, mean) of a model on labelled scans, counted on points
-    (each point gets its pixel's probability; ignore labels left out), plus the confusion
-    matrix, into metrics.json."""
+    """IoU (static, dynamic, mean) of a model on labelled scans, counted on points (each point
+    gets its pixel's probability; ignore labels left out), per frame, per distance band, the
+    share of each movable class found, and the calibration of p (ECE, reliability diagram),
+    into metrics.json and report.md, with Fig. 1 pictures."""
     from dynmap.errors import DataError
-    from dynmap.pipeline.evaluate import evaluate_run
+    from dynmap.pipeline.evaluate import evaluate_dataset, evaluate_datasets, summary_tables
 
+    options = dict(format=format, view=view, backend=backend, device=device, sensor=sensor,
+                   max_scans=max_scans, threads=threads, figures=figures,
+                   intensity_mean=parse_intensity_mean(intensity_mean), progress=progress)
     try:
-        m = evaluate_run(model, data, out, format=format, view=view, backend=backend,
-                         device=device, sensor=sensor, max_scans=max_scans, threads=threads,
-                         intensity_mean=parse_intensity_mean(intensity_mean), progress=progress)
+        if len(data) == 1:
+            result = evaluate_dataset(model, data[0], out, **options)
+            typer.echo(f"{result.scans} scans, {result.points_evaluated} labelled points "
+                       f"({result.view} view, {result.backend})")
+        else:
+            result = evaluate_datasets(model, data, out, **options)
     except (DataError, ValueError) as exc:
         fail(str(exc))
-    typer.echo(f"{m['scans']} scans, {m['points_evaluated']} labelled points ({m['view']} "
-               f"view, {m['backend']}): IoU static {m['iou_static']:.3f}  dynamic "
-               f"{m['iou_dynamic']:.3f}  mean {m['iou_mean']:.3f}")
-    typer.echo(f"wrote {out / 'metrics.json'}")
+    for title, table in summary_tables(result):
+        typer.echo(f"\n{title}\n{table.plain()}")
+    typer.echo(f"\nwrote {out / 'metrics.json'} and {out / 'report.md'}")

@@ -16,6 +16,40 @@ import numpy as np
 from dynmap.classes import IGNORE
 
 
+def check_labels(labels: np.ndarray) -> np.ndarray:
+    """Flattened integer labels 0 / 1 / 2; ValueError for a float array or other values."""
+    lab = np.asarray(labels)
+    if not np.issubdtype(lab.dtype, np.integer):
+        raise ValueError(f"labels must be integer 0/1/2, got {lab.dtype}")
+    lab = lab.ravel()
+    if lab.size and (lab.min() < 0 or lab.max() > IGNORE):
+        raise ValueError(f"labels must be 0, 1 or 2, found {np.unique(lab)[:10].tolist()}")
+    return lab
+
+
+def predicted_dynamic(prediction: np.ndarray, threshold: float = 0.5) -> np.ndarray:
+    """Flattened bool "predicted dynamic" from probabilities (``p > threshold``) or classes.
+
+    Args:
+        prediction: floating point = p(dynamic) in [0, 1], integer or bool = predicted class
+            0 / 1; any shape.
+
+    Raises:
+        ValueError: NaN probabilities, classes outside 0-1, another dtype.
+    """
+    pred = np.asarray(prediction).ravel()
+    if np.issubdtype(pred.dtype, np.floating):
+        if np.isnan(pred).any():
+            raise ValueError("prediction contains NaN")
+        return pred > threshold
+    if pred.dtype == np.bool_ or np.issubdtype(pred.dtype, np.integer):
+        if pred.size and (pred.min() < 0 or pred.max() > 1):
+            raise ValueError(f"predicted classes must be 0 or 1, found "
+                             f"{np.unique(pred)[:10].tolist()}")
+        return pred.astype(bool)
+    raise ValueError(f"prediction must be float probabilities or 0/1 classes, got {pred.dtype}")
+
+
 def confusion_matrix(labels: np.ndarray, prediction: np.ndarray,
                      threshold: float = 0.5) -> np.ndarray:
     """(2, 2) int64 counts [true, predicted] over entries whose label is not 2.
@@ -29,28 +63,11 @@ def confusion_matrix(labels: np.ndarray, prediction: np.ndarray,
     Raises:
         ValueError: shapes differ, labels outside 0-2, classes outside 0-1, NaN probabilities.
     """
-    lab = np.asarray(labels)
-    pred = np.asarray(prediction)
-    if lab.shape != pred.shape:
-        raise ValueError(f"labels {lab.shape} and prediction {pred.shape} differ in shape")
-    if not np.issubdtype(lab.dtype, np.integer):
-        raise ValueError(f"labels must be integer 0/1/2, got {lab.dtype}")
-    lab = lab.ravel()
-    if lab.size and (lab.min() < 0 or lab.max() > IGNORE):
-        raise ValueError(f"labels must be 0, 1 or 2, found {np.unique(lab)[:10].tolist()}")
-    pred = pred.ravel()
-    if np.issubdtype(pred.dtype, np.floating):
-        if np.isnan(pred).any():
-            raise ValueError("prediction contains NaN")
-        cls = pred > threshold
-    elif pred.dtype == np.bool_ or np.issubdtype(pred.dtype, np.integer):
-        if pred.size and (pred.min() < 0 or pred.max() > 1):
-            raise ValueError(f"predicted classes must be 0 or 1, found "
-                             f"{np.unique(pred)[:10].tolist()}")
-        cls = pred.astype(bool)
-    else:
-        raise ValueError(f"prediction must be float probabilities or 0/1 classes, "
-                         f"got {pred.dtype}")
+    if np.shape(labels) != np.shape(prediction):
+        raise ValueError(f"labels {np.shape(labels)} and prediction {np.shape(prediction)} "
+                         "differ in shape")
+    lab = check_labels(labels)
+    cls = predicted_dynamic(prediction, threshold)
     keep = lab != IGNORE
     idx = lab[keep].astype(np.int64) * 2 + cls[keep]
     return np.bincount(idx, minlength=4).reshape(2, 2).astype(np.int64)

@@ -1,4 +1,4 @@
-"""``dynmap evaluate``: IoU of a trained model on a labelled dataset (METHOD.md §5).
+"""``dynmap evaluate``: how well a trained model segments labelled scans (METHOD.md §5).
 
 IoU is computed on **points**, not pixels: each scan is projected, the network predicts a
 probability per pixel, and every point gets the probability of its pixel (back-projection,
@@ -10,56 +10,182 @@ outside the camera window) count as predicted static and are reported.
 Views: the camera window for ``kitti-object`` data (its labels exist only there), the full
 360° image for ``semantickitti`` data.
 
-Output: ``OUT/metrics.json`` (``iou_static``, ``iou_dynamic``, ``iou_mean``, the confusion
-matrix [[TN, FP], [FN, TP]] with rows = true class, per-scan values, counts) and
-``OUT/config.yaml`` (what was evaluated, with which settings).
+Besides the pooled IoU (static, dynamic, mean) it reports, with the definitions of
+:data:`dynmap.evaluation.results.DEFINITIONS` (also written into ``metrics.json``): the IoU of
+every scan, per movable class and type the share of points found (recall; a binary network
+predicts no class, so there is no per-class IoU) and the share of objects found (≥ 50 % of
+their points), the pooled false-positive rate (and, for SemanticKITTI, per static class), the
+IoU per distance band from the sensor (0–10, 10–20, 20–40, > 40 m), and the calibration of p
+(ECE over 15 equal-width bins, Brier score, reliability diagram). A point's class comes from
+the grown KITTI box it lies in (its ``type``) or from its SemanticKITTI class id.
+
+Output of one dataset (``OUT``)::
+
+    metrics.json        :class:`Evaluation`: the pooled IoU (``iou_static``, ``iou_dynamic``,
+                        ``iou_mean``, ``confusion_matrix`` [[TN, FP], [FN, TP]] with rows =
+                        true class), per scan, per class/type/band, calibration, objects
+    report.md/.html     the tables and pictures
+    reliability.png     the reliability diagram
+    figures/NNNNNN.png  the paper's Fig. 1 for a few frames: camera image (where present)
+                        with the points' p and their ground truth, range image, p, truth
+    config.yaml         what was evaluated, with which settings
+
+Several datasets (:func:`evaluate_datasets`): one such folder per dataset under ``OUT/NAME``,
+and in ``OUT`` a ``metrics.json`` (:class:`EvaluationSet`: every dataset's results and the
+counts of all of them pooled), ``report.md``/``.html`` and the pooled reliability diagram.
 """
 
 from __future__ import annotations
 
-import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from pydantic import Field
 
-from dynmap.config import save_config
+from dynmap.config import Strict, save_config
 from dynmap.errors import DataError
-from dynmap.evaluation.iou import IoUAccumulator
+from dynmap.evaluation.calibration import DEFAULT_BINS
+from dynmap.evaluation.objects import (
+    kitti_box_objects,
+    semantickitti_objects,
+    semantickitti_static_index,
+    semantickitti_type_index,
+)
+from dynmap.evaluation.results import (
+    DEFINITIONS,
+    BandIoU,
+    Breakdown,
+    Calibration,
+    ClassRecall,
+    EvaluationTally,
+    ObjectFound,
+    ScanIoU,
+    StaticClassFP,
+)
 from dynmap.io.atomic import atomic_write_text
-from dynmap.model.samples import view_for
-from dynmap.pipeline.predict import open_inference
+from dynmap.io.frame import Frame
+from dynmap.model.labels import pixel_labels
+from dynmap.model.samples import ViewInput, view_for
+from dynmap.pipeline.predict import InferenceSetup, open_inference
 from dynmap.pipeline.progress import SCANS_PER_S, progress_bar
+from dynmap.pipeline.report import Section, Table, write_report
 from dynmap.pipeline.train import FORMAT_KINDS, labelled_ids, make_labeler
 
 COMPUTED_ON = ("points: every point gets its pixel's p(dynamic) by back-projection; "
                "dynamic where p > threshold; label 2 (ignore) left out; points without a "
                "pixel in the view count as static")
+#: Fig. 1 pictures drawn per dataset by default (frames evenly spread over the evaluated).
+DEFAULT_FIGURES = 3
 
 
-def evaluate_run(model: str | Path, data: str | Path, out: str | Path, format: str = "auto",
-                 view: str = "auto", backend: str = "auto", device: str = "cpu",
-                 threshold: float = 0.5, sensor: str | None = None, ordered: str = "auto",
-                 box_grow: float = 0.4, max_scans: int | None = None,
-                 threads: int | None = None, intensity_mean: float | str | None = None,
-                 progress: bool = True) -> dict:
-    """Evaluate ``model`` on the labelled scans of ``data``; writes ``out/metrics.json``.
+class Evaluation(Strict):
+    """The results of one model on one dataset (``metrics.json``); see DEFINITIONS."""
 
-    Args:
-        view: ``auto`` (camera for kitti-object, full for semantickitti), ``camera``, ``full``.
-        max_scans: evaluate at most this many labelled scans (evenly spread).
-        intensity_mean: replace the model's intensity mean (a number or ``"auto"``, see
-            :func:`dynmap.pipeline.predict.open_inference`).
+    name: str = Field(description="Short name of the dataset (the folder's, by default).")
+    iou_static: float | None = Field(description="Pooled static IoU (None: undefined).")
+    iou_dynamic: float | None = Field(description="Pooled dynamic IoU.")
+    iou_mean: float | None = Field(description="Mean of the defined IoUs.")
+    confusion_matrix: list[list[int]] = Field(description="[[TN, FP], [FN, TP]].")
+    confusion_matrix_layout: str
+    computed_on: str
+    threshold: float = Field(description="Dynamic where p > threshold.")
+    points_evaluated: int = Field(description="Labelled points (label 0 or 1).")
+    points_ignored: int = Field(description="Points labelled 2 (ignore).")
+    points_without_pixel: int = Field(description="Labelled points with no pixel in view.")
+    scans: int
+    format: str
+    view: str = Field(description="camera or full.")
+    label_source: str = Field(description="boxes (KITTI object) or semantic.")
+    model: str
+    backend: str
+    channels: list[str]
+    means: list[float]
+    intensity_mean_override: float | None
+    sensor: str
+    ordered: bool
+    data: str
+    per_scan: list[ScanIoU]
+    false_positive_rate: float | None = Field(description="FP / (TN + FP).")
+    per_class: list[ClassRecall]
+    per_type: list[ClassRecall]
+    per_band: list[BandIoU]
+    calibration: Calibration
+    static_classes: list[StaticClassFP] | None
+    objects: list[ObjectFound]
+    figures: list[str] = Field(description="Fig. 1 pictures, relative to the folder.")
+    definitions: dict[str, str]
 
-    Returns:
-        the metrics dict written to ``metrics.json``.
-    """
-    out = Path(out)
-    setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
-                           export_to=out / "model.onnx" if backend == "onnx" else None,
-                           intensity_mean=intensity_mean)
+
+class EvaluationSet(Strict):
+    """One model on several datasets (``OUT/metrics.json`` of :func:`evaluate_datasets`)."""
+
+    model: str
+    datasets: dict[str, Evaluation] = Field(description="Per dataset, by name.")
+    pooled: Breakdown = Field(description="The counts of all datasets added up.")
+    definitions: dict[str, str]
+
+
+# ----------------------------------------------------------------------------- per frame
+
+
+def _frame_classes(frame: Frame, labels: np.ndarray, box_grow: float) -> dict:
+    """Per-point type, object and static-class indices of a frame (what is known)."""
+    if frame.objects is not None and frame.calib is not None:
+        owner, types = kitti_box_objects(frame.points, frame.objects, frame.calib, box_grow)
+        point_type = np.where((owner >= 0) & (labels == 1), types[np.maximum(owner, 0)], -1)
+        return {"point_type": point_type, "object_of_point": owner, "object_type": types}
+    if frame.labels is not None:
+        out = {"point_type": semantickitti_type_index(frame.labels),
+               "static_class": semantickitti_static_index(frame.labels)}
+        if frame.instances is not None:
+            out["object_of_point"], out["object_type"] = semantickitti_objects(
+                frame.labels, frame.instances)
+        return out
+    return {}
+
+
+def _draw_frame(path: Path, frame: Frame, vi: ViewInput, p_win: np.ndarray, p: np.ndarray,
+                labels: np.ndarray, title: str) -> None:
+    """Fig. 1 of one frame (:func:`dynmap.viz.evaluation.save_frame_figure`)."""
+    from dynmap.viz.evaluation import save_frame_figure
+
+    crop = vi.crop
+    h, w = vi.image.shape[0], crop.width
+    truth = crop.apply(pixel_labels(labels, vi.image.pixel_point), 2)[:h, :w]
+    camera = uv = point_p = point_truth = None
+    if frame.image_path is not None and frame.calib is not None:
+        import matplotlib.image as mpimg
+
+        camera = mpimg.imread(frame.image_path)
+        uv_all, depth = frame.calib.project_velo_to_image(frame.points)
+        with np.errstate(invalid="ignore"):
+            seen = ((depth > 0) & (uv_all[:, 0] >= 0) & (uv_all[:, 0] < camera.shape[1])
+                    & (uv_all[:, 1] >= 0) & (uv_all[:, 1] < camera.shape[0]))
+        uv, point_p, point_truth = uv_all[seen], p[seen], labels[seen]
+    save_frame_figure(path, title, crop.apply(vi.image.range)[:h, :w],
+                      crop.apply(vi.image.valid, False)[:h, :w], p_win[:h, :w], truth, camera,
+                      uv, point_p, point_truth)
+
+
+# ----------------------------------------------------------------------------- one dataset
+
+
+def _pick(ids: list[int], n: int) -> list[int]:
+    """At most ``n`` of ``ids``, evenly spread (all of them when n >= len(ids))."""
+    if n is None or n >= len(ids):
+        return list(ids)
+    if n <= 0:
+        return []
+    return [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, n).round().astype(int))]
+
+
+def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str,
+              threshold: float, box_grow: float, max_scans: int | None, figures: int,
+              bins: int, progress: bool) -> tuple[Evaluation, EvaluationTally]:
     if setup.format not in FORMAT_KINDS:
-        raise DataError(Path(data), f"format {setup.format!r} has no labels to evaluate "
-                                    f"against; use {' or '.join(FORMAT_KINDS)}")
+        raise DataError(data, f"format {setup.format!r} has no labels to evaluate "
+                              f"against; use {' or '.join(FORMAT_KINDS)}")
     kind = FORMAT_KINDS[setup.format]
     if view == "auto":
         view = view_for(kind, training=False)
@@ -67,14 +193,14 @@ def evaluate_run(model: str | Path, data: str | Path, out: str | Path, format: s
         raise ValueError(f"view must be auto, camera or full, not {view!r}")
     ids = labelled_ids(setup.reader, setup.format)
     if not ids:
-        raise DataError(Path(data), "no labelled scans to evaluate")
-    if max_scans is not None and max_scans < len(ids):
-        ids = [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, max_scans).round()
-                                          .astype(int))]
+        raise DataError(data, "no labelled scans to evaluate")
+    ids = _pick(ids, max_scans)
+    drawn = set(_pick(ids, figures))
     labeler = make_labeler(box_grow)
-    total = IoUAccumulator(threshold)
-    per_scan = []
-    ignored = missing = 0
+    tally = EvaluationTally(threshold, bins)
+    ignored = 0
+    figure_files = []
+    out.mkdir(parents=True, exist_ok=True)
     with progress_bar(progress, "[bold]evaluate[/] {task.description}", SCANS_PER_S) as bar:
         task = bar.add_task(str(data), total=len(ids), rate=0.0)
         for i in ids:
@@ -82,35 +208,305 @@ def evaluate_run(model: str | Path, data: str | Path, out: str | Path, format: s
             labels = labeler(frame)
             vi, p_win = setup.run(frame, view)
             p = vi.point_values(p_win)
-            lost = np.isnan(p)
-            missing += int((lost & (labels != 2)).sum())
             ignored += int((labels == 2).sum())
-            cm = total.add(labels, np.where(lost, 0.0, p))
-            one = IoUAccumulator(threshold)
-            one.confusion = cm
-            per_scan.append({"frame_id": frame.frame_id, **one.as_dict()})
+            tally.add_scan(frame.frame_id, labels, p, np.linalg.norm(frame.points, axis=1),
+                           **_frame_classes(frame, labels, box_grow))
+            if i in drawn:
+                rel = f"figures/{frame.frame_id}.png"
+                (out / "figures").mkdir(exist_ok=True)
+                _draw_frame(out / rel, frame, vi, p_win, p, labels,
+                            f"{name} {frame.frame_id}  ({setup.model.path.name}, {view} view)")
+                figure_files.append(rel)
             bar.update(task, advance=1)
-    cm = total.confusion
-    metrics = {
-        "iou_static": total.static, "iou_dynamic": total.dynamic, "iou_mean": total.mean,
-        "confusion_matrix": cm.tolist(),
-        "confusion_matrix_layout": "rows: true static, dynamic; columns: predicted static, "
-                                   "dynamic ([[TN, FP], [FN, TP]])",
-        "computed_on": COMPUTED_ON, "threshold": threshold,
-        "points_evaluated": int(cm.sum()), "points_ignored": ignored,
-        "points_without_pixel": missing, "scans": len(ids), "format": setup.format,
-        "view": view, "label_source": kind, "model": str(setup.model.path),
-        "backend": setup.model.backend, "channels": list(setup.model.channels),
-        "means": list(map(float, setup.model.predictor.means or [])),
-        "intensity_mean_override": setup.model.meta.get("intensity_mean_override"),
-        "sensor": setup.sensor.name, "ordered": setup.ordered, "data": str(data),
-        "per_scan": per_scan,
-    }
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
+    b = tally.summary()
+    lm = setup.model
+    ev = Evaluation(
+        name=name, iou_static=b.pooled.iou_static, iou_dynamic=b.pooled.iou_dynamic,
+        iou_mean=b.pooled.iou_mean, confusion_matrix=tally.confusion.tolist(),
+        confusion_matrix_layout="rows: true static, dynamic; columns: predicted static, "
+                                "dynamic ([[TN, FP], [FN, TP]])",
+        computed_on=COMPUTED_ON, threshold=threshold, points_evaluated=b.points_evaluated,
+        points_ignored=ignored, points_without_pixel=b.points_without_prediction,
+        scans=len(ids), format=setup.format, view=view, label_source=kind,
+        model=str(lm.path), backend=lm.backend, channels=list(lm.channels),
+        means=list(map(float, lm.predictor.means or [])),
+        intensity_mean_override=lm.meta.get("intensity_mean_override"),
+        sensor=setup.sensor.name, ordered=setup.ordered, data=str(data),
+        per_scan=tally.per_scan(), false_positive_rate=b.false_positive_rate,
+        per_class=b.per_class, per_type=b.per_type, per_band=b.per_band,
+        calibration=b.calibration, static_classes=b.static_classes, objects=b.objects,
+        figures=figure_files, definitions=DEFINITIONS)
+    atomic_write_text(out / "metrics.json", ev.model_dump_json(indent=1))
+    _reliability_png(out / "reliability.png", b.calibration, f"{name}: {lm.path.name}")
+    write_report(out, f"Evaluation of {lm.path.name} on {name}", _dataset_sections(ev))
+    return ev, tally
+
+
+def _reliability_png(path: Path, cal: Calibration, title: str) -> None:
+    from dynmap.viz.evaluation import save_reliability_diagram
+
+    save_reliability_diagram(path, np.array(cal.bin_edges), np.array(cal.count), cal.mean_p,
+                             cal.observed_dynamic, cal.ece, title)
+
+
+def dataset_name(data: str | Path) -> str:
+    """A short name for a dataset folder: ``kitti_object`` for ``…/kitti_object/training``,
+    ``semantickitti-00`` for ``…/semantickitti/sequences/00``, else the folder's name."""
+    path = Path(data).resolve()
+    if path.name in ("training", "testing") and path.parent.name:
+        return path.parent.name
+    if path.parent.name == "sequences":
+        return f"{path.parent.parent.name}-{path.name}"
+    return path.name or "data"
+
+
+def _options(model, format, backend, device, threshold, sensor, ordered, box_grow, max_scans,
+             threads, intensity_mean, figures, bins) -> dict:
+    return {"model": str(model), "format": format, "backend": backend, "device": device,
+            "threshold": threshold, "sensor": sensor, "ordered": ordered, "box_grow": box_grow,
+            "max_scans": max_scans, "threads": threads, "intensity_mean": intensity_mean,
+            "figures": figures, "bins": bins}
+
+
+def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
+                     format: str = "auto", view: str = "auto", backend: str = "auto",
+                     device: str = "cpu", threshold: float = 0.5, sensor: str | None = None,
+                     ordered: str = "auto", box_grow: float = 0.4,
+                     max_scans: int | None = None, threads: int | None = None,
+                     intensity_mean: float | str | None = None,
+                     figures: int = DEFAULT_FIGURES, bins: int = DEFAULT_BINS,
+                     name: str | None = None, progress: bool = True) -> Evaluation:
+    """Evaluate ``model`` on the labelled scans of ``data`` into ``out`` (module docstring).
+
+    Args:
+        view: ``auto`` (camera for kitti-object, full for semantickitti), ``camera``, ``full``.
+        max_scans: evaluate at most this many labelled scans (evenly spread).
+        intensity_mean: replace the model's intensity mean (a number or ``"auto"``, see
+            :func:`dynmap.pipeline.predict.open_inference`).
+        figures: Fig. 1 pictures to draw (frames evenly spread); 0 = none.
+        bins: reliability bins for the ECE.
+        name: the dataset's name in reports (default :func:`dataset_name`).
+
+    Raises:
+        DataError: unreadable or unlabelled data. ValueError: bad options.
+    """
+    out = Path(out)
+    setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
+                           export_to=out / "model.onnx" if backend == "onnx" else None,
+                           intensity_mean=intensity_mean)
+    ev, _ = _evaluate(setup, Path(data), out, name or dataset_name(data), view, threshold,
+                      box_grow, max_scans, figures, bins, progress)
     save_config(out / "config.yaml", {
-        "model": str(model), "data": str(data), "format": setup.format, "view": view,
-        "backend": setup.model.backend, "device": device, "threshold": threshold,
-        "sensor": setup.sensor.name, "ordered": setup.ordered, "box_grow": box_grow,
-        "max_scans": max_scans, "intensity_mean": intensity_mean})
-    return metrics
+        **_options(model, setup.format, setup.model.backend, device, threshold,
+                   setup.sensor.name, ordered, box_grow, max_scans, threads, intensity_mean,
+                   figures, bins), "data": str(data), "view": ev.view, "ordered": setup.ordered})
+    return ev
+
+
+def evaluate_run(model: str | Path, data: str | Path, out: str | Path, **options) -> dict:
+    """:func:`evaluate_dataset` with its results as a plain dict (``metrics.json``)."""
+    return evaluate_dataset(model, data, out, **options).model_dump(mode="json")
+
+
+def _unique_names(datasets: Sequence[str | Path] | Mapping[str, str | Path],
+                  ) -> dict[str, Path]:
+    if isinstance(datasets, Mapping):
+        return {str(k): Path(v) for k, v in datasets.items()}
+    names: dict[str, Path] = {}
+    for d in datasets:
+        base = name = dataset_name(d)
+        k = 2
+        while name in names:
+            name, k = f"{base}-{k}", k + 1
+        names[name] = Path(d)
+    return names
+
+
+def evaluate_datasets(model: str | Path,
+                      datasets: Sequence[str | Path] | Mapping[str, str | Path],
+                      out: str | Path, format: str = "auto", view: str = "auto",
+                      backend: str = "auto", device: str = "cpu", threshold: float = 0.5,
+                      sensor: str | None = None, ordered: str = "auto",
+                      box_grow: float = 0.4, max_scans: int | None = None,
+                      threads: int | None = None, intensity_mean: float | str | None = None,
+                      figures: int = DEFAULT_FIGURES, bins: int = DEFAULT_BINS,
+                      progress: bool = True) -> EvaluationSet:
+    """Evaluate one model on several datasets in one call, each on its own and all pooled.
+
+    Args:
+        datasets: dataset folders (named by :func:`dataset_name`, made unique) or a mapping
+            name → folder. Each gets its own view (``auto``: by its format) and results in
+            ``out/NAME``.
+        max_scans, figures: per dataset. Other options: :func:`evaluate_dataset`.
+
+    Returns:
+        every dataset's :class:`Evaluation` and the pooled counts; also written to
+        ``out/metrics.json`` with ``out/report.md`` and ``out/reliability.png``.
+    """
+    named = _unique_names(datasets)
+    if not named:
+        raise ValueError("no datasets to evaluate")
+    out = Path(out)
+    results: dict[str, Evaluation] = {}
+    pooled: EvaluationTally | None = None
+    model_path = str(model)
+    for name, data in named.items():
+        setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
+                               export_to=out / name / "model.onnx" if backend == "onnx"
+                               else None, intensity_mean=intensity_mean)
+        model_path = str(setup.model.path)
+        ev, tally = _evaluate(setup, data, out / name, name, view, threshold, box_grow,
+                              max_scans, figures, bins, progress)
+        results[name] = ev
+        if pooled is None:
+            pooled = tally
+        else:
+            pooled.merge(tally)
+    result = EvaluationSet(model=model_path, datasets=results, pooled=pooled.summary(),
+                           definitions=DEFINITIONS)
+    atomic_write_text(out / "metrics.json", result.model_dump_json(indent=1))
+    _reliability_png(out / "reliability.png", result.pooled.calibration,
+                     f"all datasets pooled: {Path(model_path).name}")
+    write_report(out, f"Evaluation of {Path(model_path).name} on {len(results)} datasets",
+                 _set_sections(result))
+    save_config(out / "config.yaml", {
+        **_options(model, format, backend, device, threshold, sensor, ordered, box_grow,
+                   max_scans, threads, intensity_mean, figures, bins),
+        "datasets": {k: str(v) for k, v in named.items()}, "view": view})
+    return result
+
+
+# ----------------------------------------------------------------------------- tables
+
+_IOU = "{:.3f}"
+
+
+def _share(x: float | None) -> float | None:
+    return None if x is None else 100 * x
+
+
+def pooled_table(rows: list[tuple[str, int | None, Breakdown | Evaluation]]) -> Table:
+    """One row per (name, scans, results): pooled IoU, false-positive rate, ECE."""
+    out = []
+    for name, scans, r in rows:
+        pooled = r.pooled if isinstance(r, Breakdown) else r
+        cal = r.calibration
+        out.append([name, scans, r.points_evaluated, pooled.iou_static, pooled.iou_dynamic,
+                    pooled.iou_mean, _share(r.false_positive_rate), cal.ece, cal.brier])
+    return Table(["data", "scans", "points", "IoU static", "IoU dynamic", "IoU mean",
+                  "FP rate %", "ECE", "Brier"], out,
+                 {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU,
+                  "FP rate %": "{:.2f}", "ECE": _IOU, "Brier": _IOU})
+
+
+def class_table(rows: list[ClassRecall], caption: str = "") -> Table:
+    """Recall and object detection rate per class (or type)."""
+    return Table(["class", "group", "points", "found", "recall %", "miss %", "objects",
+                  "detected", "detection %"],
+                 [[r.name, r.group, r.points, r.found, _share(r.recall), _share(r.miss_rate),
+                   r.objects, r.objects_detected, _share(r.detection_rate)] for r in rows],
+                 {"recall %": "{:.1f}", "miss %": "{:.1f}", "detection %": "{:.0f}"},
+                 caption)
+
+
+def band_table(rows: list[BandIoU]) -> Table:
+    """IoU per distance band."""
+    return Table(["range", "points", "dynamic points", "IoU static", "IoU dynamic", "IoU mean",
+                  "FP", "FN"],
+                 [[r.band, r.points, r.fn + r.tp, r.iou_static, r.iou_dynamic, r.iou_mean, r.fp,
+                   r.fn] for r in rows],
+                 {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
+
+
+def scan_table(rows: list[ScanIoU]) -> Table:
+    """IoU per scan."""
+    return Table(["frame", "IoU static", "IoU dynamic", "IoU mean", "TN", "FP", "FN", "TP"],
+                 [[r.frame_id, r.iou_static, r.iou_dynamic, r.iou_mean, r.tn, r.fp, r.fn, r.tp]
+                  for r in rows],
+                 {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
+
+
+def _static_table(rows: list[StaticClassFP]) -> Table:
+    rows = sorted(rows, key=lambda r: -r.false_positives)
+    return Table(["static class", "points", "predicted dynamic", "FP rate %"],
+                 [[r.name, r.points, r.false_positives, _share(r.false_positive_rate)]
+                  for r in rows], {"FP rate %": "{:.2f}"})
+
+
+def _object_table(rows: list[ObjectFound]) -> Table:
+    rows = sorted(rows, key=lambda r: (r.group, r.range_m))
+    return Table(["frame", "type", "range m", "points", "found %", "detected"],
+                 [[r.frame_id, r.type, r.range_m, r.points, 100 * r.fraction_found,
+                   "yes" if r.detected else "no"] for r in rows],
+                 {"range m": "{:.1f}", "found %": "{:.0f}"})
+
+
+def _calibration_text(cal: Calibration) -> str:
+    ece = "–" if cal.ece is None else f"{cal.ece:.3f}"
+    brier = "–" if cal.brier is None else f"{cal.brier:.3f}"
+    return (f"ECE **{ece}**, Brier {brier}, over {cal.points:,} labelled points with a "
+            f"prediction, {cal.bins} equal-width bins over p(dynamic), count-weighted.")
+
+
+def _breakdown_sections(r: Breakdown | Evaluation, prefix: str = "") -> list[Section]:
+    out = [Section(f"{prefix}Per class", [DEFINITIONS["per_class"]],
+                   [class_table(r.per_class), class_table(r.per_type, "Per type.")]),
+           Section(f"{prefix}Per distance band", [DEFINITIONS["per_band"]],
+                   [band_table(r.per_band)])]
+    if r.static_classes:
+        out.append(Section(f"{prefix}False positives per static class",
+                           [DEFINITIONS["static_classes"]], [_static_table(r.static_classes)]))
+    return out
+
+
+def _dataset_sections(ev: Evaluation) -> list[Section]:
+    secs = [Section("Pooled", [
+        f"`{ev.model}` ({ev.backend}, channels {', '.join(ev.channels)}) on `{ev.data}` "
+        f"({ev.format}, {ev.view} view, labels from {ev.label_source}); "
+        f"{ev.points_ignored:,} points ignored, {ev.points_without_pixel:,} labelled points "
+        "without a pixel (counted static).", DEFINITIONS["pooled"]],
+        [pooled_table([(ev.name, ev.scans, ev)])]),
+        Section("Per frame", [], [scan_table(ev.per_scan)])]
+    secs += _breakdown_sections(ev)
+    secs.append(Section("Calibration", [_calibration_text(ev.calibration),
+                                        DEFINITIONS["calibration"]],
+                        figures=[("reliability.png", "Reliability diagram")]))
+    if ev.objects:
+        secs.append(Section("Objects", [DEFINITIONS["objects"]], [_object_table(ev.objects)]))
+    if ev.figures:
+        secs.append(Section("Pictures (the paper's Fig. 1)", figures=[
+            (f, f"{Path(f).stem}: camera image with the points' p and truth (where present), "
+                "range image, p, truth") for f in ev.figures]))
+    return secs
+
+
+def _set_sections(res: EvaluationSet) -> list[Section]:
+    rows = [(n, e.scans, e) for n, e in res.datasets.items()]
+    rows.append(("all (pooled)", sum(e.scans for e in res.datasets.values()), res.pooled))
+    secs = [Section("Pooled", [f"`{res.model}`; every dataset's own report is in its folder.",
+                               DEFINITIONS["pooled"]], [pooled_table(rows)])]
+    for name, ev in res.datasets.items():
+        secs.append(Section(f"{name}: per class and band", [],
+                            [class_table(ev.per_class), band_table(ev.per_band)]))
+    secs += _breakdown_sections(res.pooled, "All pooled: ")
+    secs.append(Section("All pooled: calibration", [_calibration_text(res.pooled.calibration)],
+                        figures=[("reliability.png", "Reliability diagram, all pooled")]))
+    return secs
+
+
+def summary_tables(result: Evaluation | EvaluationSet) -> list[tuple[str, Table]]:
+    """The short summary the CLI prints: pooled, per class, per band (titled tables)."""
+    if isinstance(result, Evaluation):
+        rows = [(result.name, result.scans, result)]
+        detail = result
+    else:
+        rows = [(n, e.scans, e) for n, e in result.datasets.items()]
+        rows.append(("all (pooled)", sum(e.scans for e in result.datasets.values()),
+                     result.pooled))
+        detail = result.pooled
+    scope = "" if isinstance(result, Evaluation) else " (all pooled)"
+    return [("pooled IoU, false-positive rate, calibration (ECE, 15 bins)", pooled_table(rows)),
+            (f"per class{scope}: share of points found, objects >= 50 % found",
+             class_table([r for r in detail.per_class if r.points])),
+            (f"per distance band{scope}", band_table(detail.per_band))]
+
