@@ -18,11 +18,13 @@ from dynmap.sensors import VLP16
 
 
 def _independent_iou(model_path, files, labels_of, camera: bool):
-    """Project, normalise, run the net and count TP/FP/FN with plain masks."""
+    """Project, normalise, run the net and count TP/FP/FN with plain masks; also returns
+    every scan's points, labels, p and which points have a pixel."""
     net, meta = load_checkpoint(model_path)
     mean = np.array(meta["means"], dtype=np.float32)[:, None, None]
     std = np.array(meta["stds"], dtype=np.float32)[:, None, None]
     tp = fp = fn = tn = 0
+    scans = []
     for scan in files:
         pts, inten, _ = read_bin(scan)
         lab = labels_of(scan, pts)
@@ -47,8 +49,9 @@ def _independent_iou(model_path, files, labels_of, camera: bool):
         fp += int((dyn & (lab == 0) & keep).sum())
         fn += int((~dyn & (lab == 1) & keep).sum())
         tn += int((~dyn & (lab == 0) & keep).sum())
+        scans.append({"points": pts, "labels": lab, "p": p, "inside": inside})
     return {"iou_static": tn / (tn + fn + fp), "iou_dynamic": tp / (tp + fp + fn),
-            "cm": [[tn, fp], [fn, tp]]}
+            "cm": [[tn, fp], [fn, tp]], "scans": scans}
 
 
 def test_evaluate_semantickitti_full_view(tiny_model, tiny_seq, tmp_path):
@@ -137,3 +140,186 @@ def test_train_and_evaluate_on_real_kitti_frames(kitti_object_dir, tiny_config, 
     assert m["points_evaluated"] == labelled
     # the camera's field of view lies inside the forward 512 columns
     assert m["points_without_pixel"] < 0.001 * labelled
+
+
+# ----------------------------------------------------------------------------- breakdowns
+
+
+def _plain_bands(scans, edges=(0, 10, 20, 40, np.inf)):
+    """[[TN, FP], [FN, TP]] per distance band with plain masks (no pixel: static)."""
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        cm = np.zeros((2, 2), int)
+        for s in scans:
+            r = np.linalg.norm(s["points"].astype(np.float64), axis=1)
+            sel = (r >= lo) & (r < hi) & (s["labels"] != 2)
+            dyn = s["p"] > 0.5
+            for t in (0, 1):
+                for q in (0, 1):
+                    cm[t, q] += int((sel & (s["labels"] == t) & (dyn == q)).sum())
+        out.append(cm.tolist())
+    return out
+
+
+def _plain_ece(scans, bins=15):
+    """Textbook ECE over labelled points with a pixel; and its tolerance: p agrees with the
+    pipeline's to float32 rounding, so a point within 1e-5 of a bin edge may sit in the
+    neighbouring bin, which moves the ECE by at most 2 / N."""
+    lab = np.concatenate([s["labels"][s["inside"]] for s in scans])
+    p = np.concatenate([s["p"][s["inside"]] for s in scans])
+    p, lab = p[lab != 2], lab[lab != 2]
+    edges = np.linspace(0, 1, bins + 1)
+    ece = 0.0
+    for b in range(bins):
+        sel = (p >= edges[b]) & ((p < edges[b + 1]) if b < bins - 1 else (p <= 1))
+        if sel.any():
+            ece += sel.sum() / len(p) * abs(p[sel].mean() - lab[sel].mean())
+    near = int((np.abs(p[:, None] - edges[None, 1:-1]) < 1e-5).sum())
+    return ece, 1e-5 + 2 * near / len(p), len(p)
+
+
+def test_evaluate_breakdowns_match_plain_computation(tiny_model, tiny_seq, tmp_path):
+    from dynmap.model.samples import png_size
+    from dynmap.pipeline.evaluate import evaluate_dataset
+
+    out = tmp_path / "ev"
+    ev = evaluate_dataset(tiny_model, tiny_seq, out, threads=1, progress=False)
+    files = sorted((tiny_seq / "velodyne").glob("*.bin"))
+    classes = {}
+
+    def labels_of(scan, pts):
+        raw = np.fromfile(scan, dtype="<f4").reshape(-1, 4)
+        cls, _ = read_semantic_label(tiny_seq / "labels" / f"{scan.stem}.label", len(raw))
+        classes[scan.stem] = cls[np.isfinite(raw).all(1)]
+        return np.where(np.isin(classes[scan.stem], [10, 30]), 1, 0)
+
+    ref = _independent_iou(tiny_model, files, labels_of, camera=False)
+    assert [[[b.tn, b.fp], [b.fn, b.tp]] for b in ev.per_band] == _plain_bands(ref["scans"])
+    ece, tol, n = _plain_ece(ref["scans"])
+    assert ev.calibration.points == n
+    assert ev.calibration.ece == pytest.approx(ece, abs=tol)
+    # per type: the tiny world's cars (10) and pedestrians (30)
+    cls = np.concatenate([classes[f.stem] for f in files])
+    dyn = np.concatenate([s["p"] > 0.5 for s in ref["scans"]])
+    rows = {r.name: r for r in ev.per_type}
+    assert set(rows) == {"car", "person"}
+    for name, cid in (("car", 10), ("person", 30)):
+        assert (rows[name].points, rows[name].found) == ((cls == cid).sum(),
+                                                        (dyn & (cls == cid)).sum())
+    groups = {r.name: r for r in ev.per_class}
+    assert groups["vehicle"].points == rows["car"].points and groups["cyclist"].points == 0
+    # every scan has one car and one pedestrian instance (id 1 for all of them)
+    assert len(ev.objects) == 2 * len(files)
+    assert {r.name for r in ev.static_classes} == {"road", "building"}
+    assert sum(r.points for r in ev.static_classes) == ev.confusion_matrix[0][0] + \
+        ev.confusion_matrix[0][1]
+    # files: metrics.json is the returned model, pictures and report beside it
+    m = json.loads((out / "metrics.json").read_text())
+    assert m == ev.model_dump(mode="json")
+    assert m["definitions"]["calibration"].startswith("over labelled points")
+    assert len(ev.figures) == 3 and all((out / f).exists() for f in ev.figures)
+    assert png_size(out / "reliability.png")[0] > 600
+    report = (out / "report.md").read_text()
+    for heading in ("Per frame", "Per class", "Per distance band", "Calibration", "ECE"):
+        assert heading in report
+
+
+def test_evaluate_kitti_camera_figure_and_objects(tiny_model, tiny_kitti, tmp_path):
+    """With image_2/ the Fig. 1 picture gets the camera rows; boxes give types and objects."""
+    import shutil
+
+    import matplotlib.pyplot as plt
+
+    from dynmap.model.labels import KITTI_IMAGE_SIZE, in_box, kitti_point_labels, velo_to_rect
+    from dynmap.model.samples import png_size
+    from dynmap.pipeline.evaluate import evaluate_dataset
+
+    data = tmp_path / "training"
+    shutil.copytree(tiny_kitti, data)
+    (data / "image_2").mkdir()
+    w, h = KITTI_IMAGE_SIZE
+    for f in sorted((data / "velodyne").glob("*.bin")):
+        plt.imsave(data / "image_2" / f"{f.stem}.png", np.full((h, w, 3), 0.5))
+    plain = evaluate_dataset(tiny_model, tiny_kitti, tmp_path / "a", figures=1, threads=1,
+                             progress=False)
+    seen = evaluate_dataset(tiny_model, data, tmp_path / "b", figures=1, threads=1,
+                            progress=False)
+    assert seen.confusion_matrix == plain.confusion_matrix  # same labels: same image size
+    fig_plain = png_size(tmp_path / "a" / plain.figures[0])
+    fig_seen = png_size(tmp_path / "b" / seen.figures[0])
+    assert fig_seen[1] > fig_plain[1] + 200  # the camera rows
+    assert {r.name for r in seen.per_type} <= {"Car", "Pedestrian"}
+    (tn, fp), (fn, tp) = seen.confusion_matrix
+    assert sum(r.points for r in seen.per_type) == fn + tp  # every dynamic point in a box
+    assert sum(o.points for o in seen.objects) == fn + tp
+    assert seen.static_classes is None
+    labelled_boxes = 0
+    for f in sorted((data / "velodyne").glob("*.bin")):
+        pts, _, _ = read_bin(f)
+        objs = read_object_labels(data / "label_2" / f"{f.stem}.txt")
+        calib = read_object_calib(data / "calib" / f"{f.stem}.txt")
+        lab = kitti_point_labels(pts, objs, calib)
+        rect = velo_to_rect(pts, calib)
+        labelled_boxes += sum(bool((in_box(rect, o) & (lab == 1)).any()) for o in objs)
+    assert 0 < len(seen.objects) <= labelled_boxes
+
+
+def test_evaluate_several_datasets(tiny_model, tiny_seq, tiny_kitti, tmp_path):
+    from dynmap.pipeline.evaluate import EvaluationSet
+
+    out = tmp_path / "ev"
+    r = CliRunner().invoke(app, ["evaluate", "--model", str(tiny_model), "--data",
+                                 str(tiny_seq), "--data", str(tiny_kitti), "--out", str(out),
+                                 "--no-progress", "--threads", "1", "--figures", "0"])
+    assert r.exit_code == 0, r.output
+    assert "all (pooled)" in r.output and "per distance band" in r.output
+    res = EvaluationSet.model_validate_json((out / "metrics.json").read_text())
+    assert list(res.datasets) == ["00", tiny_kitti.parent.name]  # …/NAME/training
+    one = {n: json.loads((out / n / "metrics.json").read_text()) for n in res.datasets}
+    assert [e.view for e in res.datasets.values()] == ["full", "camera"]
+    total = np.sum([m["confusion_matrix"] for m in one.values()], axis=0)
+    p = res.pooled.pooled
+    assert [[p.tn, p.fp], [p.fn, p.tp]] == total.tolist()
+    assert res.pooled.calibration.points == sum(m["calibration"]["points"]
+                                                for m in one.values())
+    assert sum(b.points for b in res.pooled.per_band) == total.sum()
+    assert (out / "report.md").exists() and (out / "reliability.png").exists()
+    assert all(m["figures"] == [] for m in one.values())
+
+
+@pytest.mark.realdata
+def test_evaluate_shipped_model_on_real_frames(kitti_object_dir, semantickitti_seq, tmp_path):
+    """The shipped model on the real samples: every count adds up to the pooled one."""
+    from dynmap.pipeline.evaluate import evaluate_datasets
+
+    res = evaluate_datasets("light", {"kitti": kitti_object_dir, "sk": semantickitti_seq},
+                            tmp_path / "ev", threads=1, figures=1, progress=False)
+    for name, ev in res.datasets.items():
+        (tn, fp), (fn, tp) = ev.confusion_matrix
+        assert sum(r.points for r in ev.per_type) == fn + tp
+        assert sum(r.points for r in ev.per_class) == fn + tp
+        assert sum(b.points for b in ev.per_band) == ev.points_evaluated
+        assert ev.calibration.points == ev.points_evaluated - ev.points_without_pixel
+        assert 0 <= ev.calibration.ece <= 1
+        assert len(ev.figures) == 1 and (tmp_path / "ev" / name / ev.figures[0]).exists()
+    kitti, sk = res.datasets["kitti"], res.datasets["sk"]
+    assert kitti.static_classes is None
+    assert sum(r.points for r in sk.static_classes) == sum(sk.confusion_matrix[0])
+    # SemanticKITTI objects: distinct (instance, class) of movable labelled points
+    from dynmap.classes import SEMANTICKITTI_MOVABLE
+
+    expected = 0
+    for f in sorted((semantickitti_seq / "labels").glob("*.label")):
+        cls, inst = read_semantic_label(f)
+        mov = np.isin(cls, list(SEMANTICKITTI_MOVABLE)) & (inst > 0)
+        expected += len(set(zip(cls[mov].tolist(), inst[mov].tolist(), strict=True)))
+    assert len(sk.objects) == expected
+
+
+def test_dataset_names():
+    from dynmap.pipeline.evaluate import _unique_names, dataset_name
+
+    assert dataset_name("x/kitti_object/training") == "kitti_object"
+    assert dataset_name("x/semantickitti/sequences/00") == "semantickitti-00"
+    assert dataset_name("x/scans") == "scans"
+    assert list(_unique_names(["a/training", "b/a/training", "c/a"])) == ["a", "a-2", "a-3"]

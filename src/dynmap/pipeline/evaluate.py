@@ -133,7 +133,9 @@ def _frame_classes(frame: Frame, labels: np.ndarray, box_grow: float) -> dict:
     """Per-point type, object and static-class indices of a frame (what is known)."""
     if frame.objects is not None and frame.calib is not None:
         owner, types = kitti_box_objects(frame.points, frame.objects, frame.calib, box_grow)
-        point_type = np.where((owner >= 0) & (labels == 1), types[np.maximum(owner, 0)], -1)
+        point_type = np.full(len(owner), -1, dtype=np.int64)
+        typed = (owner >= 0) & (labels == 1)
+        point_type[typed] = types[owner[typed]]
         return {"point_type": point_type, "object_of_point": owner, "object_type": types}
     if frame.labels is not None:
         out = {"point_type": semantickitti_type_index(frame.labels),
@@ -400,11 +402,13 @@ def pooled_table(rows: list[tuple[str, int | None, Breakdown | Evaluation]]) -> 
 
 
 def class_table(rows: list[ClassRecall], caption: str = "") -> Table:
-    """Recall and object detection rate per class (or type)."""
-    return Table(["class", "group", "points", "found", "recall %", "miss %", "objects",
-                  "detected", "detection %"],
-                 [[r.name, r.group, r.points, r.found, _share(r.recall), _share(r.miss_rate),
-                   r.objects, r.objects_detected, _share(r.detection_rate)] for r in rows],
+    """Recall and object detection rate per class group or per type (with its group)."""
+    types = any(r.name != r.group for r in rows)
+    return Table(["class"] + (["group"] if types else []) + [
+        "points", "found", "recall %", "miss %", "objects", "detected", "detection %"],
+                 [[r.name] + ([r.group] if types else []) + [
+                     r.points, r.found, _share(r.recall), _share(r.miss_rate), r.objects,
+                     r.objects_detected, _share(r.detection_rate)] for r in rows],
                  {"recall %": "{:.1f}", "miss %": "{:.1f}", "detection %": "{:.0f}"},
                  caption)
 
