@@ -119,12 +119,12 @@ def save_frame_figure(path: str | Path, title: str, range_m: np.ndarray, valid: 
     vmax = float(np.percentile(range_m[valid], 99)) if valid.any() else 1.0
     im = ax.imshow(np.ma.masked_where(~valid, range_m), cmap=rng_cmap, vmin=0.0, vmax=vmax,
                    aspect="auto", interpolation="nearest")
-    _range_axes(ax, "range image (blue near → red far; grey: no return)")
+    _range_axes(ax, "range image (blue near → red far; grey: no data, no point in the pixel)")
     fig.colorbar(im, ax=ax, pad=0.01, fraction=0.03).set_label("range [m]", fontsize=FONT)
     ax = fig.add_subplot(grid[r0 + 1, :])
     im = ax.imshow(np.ma.masked_where(~valid, p), cmap=cmap, norm=norm, aspect="auto",
                    interpolation="nearest")
-    _range_axes(ax, "predicted p(dynamic) per pixel (grey: no return)")
+    _range_axes(ax, "predicted p(dynamic) per pixel (grey: no data)")
     fig.colorbar(im, ax=ax, pad=0.01, fraction=0.03).set_label("p(dynamic)", fontsize=FONT)
     ax = fig.add_subplot(grid[r0 + 2, :])
     ax.imshow(truth_rgb(truth, valid), aspect="auto", interpolation="nearest")
