@@ -159,7 +159,10 @@ def _draw_frame(path: Path, frame: Frame, vi: ViewInput, p_win: np.ndarray, p: n
     if frame.image_path is not None and frame.calib is not None:
         import matplotlib.image as mpimg
 
-        camera = mpimg.imread(frame.image_path)
+        try:
+            camera = mpimg.imread(frame.image_path)
+        except (OSError, ValueError, SyntaxError) as exc:  # PIL's errors for broken PNGs
+            raise DataError(frame.image_path, f"unreadable camera image ({exc})") from None
         uv_all, depth = frame.calib.project_velo_to_image(frame.points)
         with np.errstate(invalid="ignore"):
             seen = ((depth > 0) & (uv_all[:, 0] >= 0) & (uv_all[:, 0] < camera.shape[1])
