@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from dynmap.geometry import orthonormalize, rotation_from_rotvec, rotvec_from_rotation
 from dynmap.io.frame import Frame
 from dynmap.sensors import SensorModel
 
@@ -43,10 +44,8 @@ def azimuth_times(points: np.ndarray) -> np.ndarray:
 
 def se3_log(T: np.ndarray) -> np.ndarray:
     """(6,) twist ``(v, ω)`` of a (4, 4) rigid transform: ``T = exp([v, ω])``."""
-    from scipy.spatial.transform import Rotation
-
     T = orthonormalize(T)
-    w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    w = rotvec_from_rotation(T[:3, :3])
     theta = float(np.linalg.norm(w))
     W = _skew(w)
     if theta < 1e-8:
@@ -79,13 +78,11 @@ def deskew_points(points: np.ndarray, times: np.ndarray, delta: np.ndarray,
     Returns:
         (N, 3) float64 points in the frame at ``reference``.
     """
-    from scipy.spatial.transform import Rotation
-
     p = np.asarray(points, dtype=np.float64)
     s = np.asarray(times, dtype=np.float64) - reference
     v, w = np.split(se3_log(delta), 2)
     theta = float(np.linalg.norm(w))
-    R = Rotation.from_rotvec(s[:, None] * w[None, :]).as_matrix()
+    R = rotation_from_rotvec(s[:, None] * w[None, :])
     W = _skew(w)
     Wv, WWv = W @ v, W @ (W @ v)
     if theta < 1e-8:  # series of (1 − cos sθ)/θ² and (sθ − sin sθ)/θ³
@@ -95,17 +92,6 @@ def deskew_points(points: np.ndarray, times: np.ndarray, delta: np.ndarray,
         b = (s * theta - np.sin(s * theta)) / theta ** 3
     t = s[:, None] * v + a[:, None] * Wv + b[:, None] * WWv
     return np.einsum("nij,nj->ni", R, p) + t
-
-
-def orthonormalize(T: np.ndarray) -> np.ndarray:
-    """(…, 4, 4) rigid transforms with the rotation block projected onto SO(3) (SVD).
-    KISS-ICP (Sophus) rejects rotations that are orthogonal only to file precision."""
-    T = np.array(T, dtype=np.float64)
-    U, _, Vt = np.linalg.svd(T[..., :3, :3])
-    d = np.sign(np.linalg.det(U @ Vt))
-    U[..., :, 2] *= d[..., None]
-    T[..., :3, :3] = U @ Vt
-    return T
 
 
 def kiss_icp_poses(
@@ -208,8 +194,9 @@ def _check_trajectory(poses: np.ndarray, name: str) -> np.ndarray:
 
 
 def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    # the rotation vector's length, not arccos((tr R - 1) / 2): arccos near 1 turns one ulp
+    # of the trace into ~1e-6 degrees
+    return np.degrees(np.linalg.norm(rotvec_from_rotation(R), axis=-1))
 
 
 def trajectory_drift(estimated: np.ndarray, ground_truth: np.ndarray) -> dict[str, float]:

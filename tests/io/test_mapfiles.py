@@ -1,4 +1,5 @@
-"""Map files: .npz roundtrip, PLY and PCD exports read back."""
+"""Map files: .npz roundtrip, PLY and PCD exports read back (and the point-cloud writers' field
+types and errors)."""
 
 from __future__ import annotations
 
@@ -6,15 +7,8 @@ import numpy as np
 import pytest
 
 from dynmap.errors import DataError
-from dynmap.io.mapfiles import (
-    export_static_map,
-    load_map,
-    read_pcd,
-    read_ply,
-    save_map,
-    static_map_fields,
-    write_ply,
-)
+from dynmap.io.mapfiles import export_static_map, load_map, save_map, static_map_fields
+from dynmap.io.pointcloud import read_pcd, read_ply, write_ply
 from dynmap.mapping.grid import CountingGrid, MapConfig
 
 
@@ -94,14 +88,14 @@ def test_pcd_export_reads_back_with_pypcd4(tmp_path):
     g = _map()
     n = export_static_map(tmp_path / "static.pcd", g)
     centres, fields = static_map_fields(g)
-    back = read_pcd(tmp_path / "static.pcd")
+    back, _ = read_pcd(tmp_path / "static.pcd")
     assert set(back) == {"x", "y", "z", "m", "alpha", "beta"}
     assert len(back["x"]) == n
     assert np.allclose(np.stack([back["x"], back["y"], back["z"]], 1), centres)
     assert np.allclose(back["m"], fields["m"])
     export_static_map(tmp_path / "ascii.pcd", g, binary=False)
     assert b"DATA ascii" in (tmp_path / "ascii.pcd").read_bytes()[:400]
-    assert np.allclose(read_pcd(tmp_path / "ascii.pcd")["beta"], fields["beta"])
+    assert np.allclose(read_pcd(tmp_path / "ascii.pcd")[0]["beta"], fields["beta"])
 
 
 def test_ply_field_types_and_errors(tmp_path):

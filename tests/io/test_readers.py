@@ -8,9 +8,10 @@ import pytest
 
 from dynmap.classes import DYNAMIC, IGNORE, STATIC
 from dynmap.errors import DataError
+from dynmap.geometry import pose_from_viewpoint, viewpoint_from_pose
 from dynmap.io import kitti
 from dynmap.io.frame import Frame
-from dynmap.io.pcd import pose_from_viewpoint, viewpoint_from_pose, write_pcd
+from dynmap.io.pointcloud import write_pcd
 from dynmap.io.readers import (
     READERS,
     DmbReader,
@@ -286,8 +287,7 @@ def test_folder_of_bins_with_lidar_poses(tmp_path):
 def test_folder_of_pcds_with_ring_and_intensity(tmp_path):
     pts, inten = _scan(30)
     ring = np.arange(30, dtype=np.uint16) % 16
-    write_pcd(tmp_path / "a.pcd", {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2],
-                                   "intensity": inten, "ring": ring})
+    write_pcd(tmp_path / "a.pcd", pts, {"intensity": inten, "ring": ring})
     ds = open_dataset(tmp_path, "folder")
     f = ds[0]
     assert not ds.ordered and not ds.has_poses and f.pose is None
@@ -298,7 +298,7 @@ def test_folder_of_pcds_with_ring_and_intensity(tmp_path):
 def test_folder_mixing_bin_and_pcd_is_an_error(tmp_path):
     pts, inten = _scan(5)
     kitti.write_bin(tmp_path / "a.bin", pts, inten)
-    write_pcd(tmp_path / "b.pcd", {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]})
+    write_pcd(tmp_path / "b.pcd", pts)
     with pytest.raises(DataError, match="both .bin and .pcd"):
         open_dataset(tmp_path, "folder")
 
@@ -312,10 +312,10 @@ def test_dmb_layout_points_back_in_sensor_frame(tmp_path):
     T[:3, 3] = [5.0, -2.0, 1.0]
     world = local.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
     flag = (rng.uniform(size=40) > 0.8).astype(np.float32)
-    cols = {"x": world[:, 0].astype(np.float32), "y": world[:, 1].astype(np.float32),
-            "z": world[:, 2].astype(np.float32), "intensity": flag}
-    write_pcd(tmp_path / "pcd" / "000000.pcd", cols, viewpoint_from_pose(T))
-    write_pcd(tmp_path / "gt_cloud.pcd", cols)
+    world32 = world.astype(np.float32)
+    write_pcd(tmp_path / "pcd" / "000000.pcd", world32, {"intensity": flag},
+              viewpoint=viewpoint_from_pose(T))
+    write_pcd(tmp_path / "gt_cloud.pcd", world32, {"intensity": flag})
     ds = open_dataset(tmp_path)
     assert isinstance(ds, DmbReader)
     f = ds[0]

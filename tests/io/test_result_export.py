@@ -16,6 +16,7 @@ from dynmap.classes import (
     SEMANTICKITTI_MOVING_OF,
     semantickitti_to_dynamic,
 )
+from dynmap.geometry import viewpoint_from_pose
 from dynmap.io import kitti
 from dynmap.io.export import (
     MOVING_IDS,
@@ -30,7 +31,7 @@ from dynmap.io.export import (
     write_trajectory_tum,
 )
 from dynmap.io.frame import Frame
-from dynmap.io.pcd import read_pcd, viewpoint_from_pose
+from dynmap.io.pointcloud import read_pcd
 from dynmap.io.readers import DmbReader, open_dataset
 
 # ----------------------------------------------------------------------------- labels

@@ -23,10 +23,7 @@ from dynmap.io.rosbag import (
     detect_ring_order,
     encode_pointcloud2,
     is_rosbag,
-    matrix_to_quat,
-    quat_to_matrix,
     sensor_for_ring_count,
-    slerp,
     write_rosbag,
 )
 from dynmap.projection import project_scan
@@ -205,25 +202,7 @@ def test_decode_empty_cloud():
     assert cloud.points.shape == (0, 3) and cloud.kept.shape == (0,)
 
 
-# ----------------------------------------------------------------------------- rigid maths
-
-
-def test_quaternions_and_slerp_match_scipy():
-    rng = np.random.default_rng(1)
-    R = Rotation.random(50, random_state=rng)
-    np.testing.assert_allclose(quat_to_matrix(R.as_quat()), R.as_matrix(), atol=1e-12)
-    q = matrix_to_quat(R.as_matrix())
-    assert (q[:, 3] >= 0).all()
-    np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), R.as_matrix(), atol=1e-12)
-    R2 = Rotation.random(50, random_state=rng)
-    s = rng.random(50)
-    s[:3] = [0.0, 1.0, 0.5]
-    out = slerp(R.as_quat(), R2.as_quat(), s)
-    for i in range(50):
-        ref = Slerp([0, 1], Rotation.concatenate([R[i], R2[i]]))(s[i])
-        np.testing.assert_allclose(quat_to_matrix(out[i]), ref.as_matrix(), atol=1e-9)
-    same = slerp(R.as_quat()[:1], R.as_quat()[:1], np.array([0.3]))  # zero angle
-    np.testing.assert_allclose(quat_to_matrix(same[0]), R[0].as_matrix(), atol=1e-12)
+# ----------------------------------------------------------------------------- transforms
 
 
 def test_transform_buffer_chain_and_errors():

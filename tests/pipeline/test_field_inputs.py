@@ -42,7 +42,7 @@ def test_run_on_a_32_beam_sequence(sim32, tmp_path):
     assert m["scans"] == 6 and m["network_iou"] is not None
     assert m["methods"]["dynmap"]["dynamic_cells_removed"] > 0
     from dynmap.io.kitti import read_semantic_label
-    from dynmap.io.pcd import read_pcd
+    from dynmap.io.pointcloud import read_pcd
 
     frame = open_dataset(sim32)[0]
     classes, _ = read_semantic_label(out / "labels" / "000000.label")
@@ -73,14 +73,13 @@ def test_run_on_a_ros_bag_with_odometry(sim32, tmp_path):
 
 def test_run_on_pcds_without_poses_with_kiss_icp(sim32, tmp_path):
     from dynmap.io.kitti import read_poses
-    from dynmap.io.pcd import write_pcd
+    from dynmap.io.pointcloud import write_pcd
     from dynmap.odometry import trajectory_drift
 
     folder = tmp_path / "pcds"
     frames = list(open_dataset(sim32))
     for f in frames:
-        write_pcd(folder / f"{f.frame_id}.pcd", {"x": f.points[:, 0], "y": f.points[:, 1],
-                                                 "z": f.points[:, 2], "intensity": f.intensity})
+        write_pcd(folder / f"{f.frame_id}.pcd", f.points, {"intensity": f.intensity})
     out = tmp_path / "runpcd"
     result = runner.invoke(app, ["run", "--data", str(folder), "--out", str(out),
                                  "--sensor", "hdl32e", "--no-progress"])
@@ -97,7 +96,7 @@ def test_run_on_pcds_without_poses_with_kiss_icp(sim32, tmp_path):
 
 def test_dmb_export_is_read_by_the_dmb_reader(sim32, tmp_path):
     from dynmap.io.export import write_dmb_sequence
-    from dynmap.io.pcd import read_pcd
+    from dynmap.io.pointcloud import read_pcd
 
     dmb = tmp_path / "dmb"
     write_dmb_sequence(dmb, list(open_dataset(sim32))[:3])

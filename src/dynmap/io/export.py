@@ -30,10 +30,11 @@ from typing import Literal
 import numpy as np
 
 from dynmap.classes import SEMANTICKITTI_MOVING_OF
+from dynmap.geometry import viewpoint_from_pose
 from dynmap.io import kitti
 from dynmap.io.atomic import atomic_write_text
 from dynmap.io.frame import Frame
-from dynmap.io.pcd import viewpoint_from_pose, write_pcd
+from dynmap.io.pointcloud import write_pcd
 
 #: SemanticKITTI moving-* ids (what the Dynamic Map Benchmark counts as dynamic).
 MOVING_IDS = (252, 253, 254, 255, 256, 257, 258, 259)
@@ -197,9 +198,8 @@ def write_probability_pcd(
         viewpoint = viewpoint_from_pose(pose)
     elif frame != "sensor":
         raise ValueError(f"frame must be 'sensor' or 'world', got {frame!r}")
-    pts = pts.astype(np.float32)
-    write_pcd(path, {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "intensity": inten,
-                     "p_dynamic": p}, viewpoint=viewpoint, binary=binary)
+    write_pcd(path, pts.astype(np.float32), {"intensity": inten, "p_dynamic": p},
+              viewpoint=viewpoint, encoding="binary" if binary else "binary_compressed")
 
 
 # ----------------------------------------------------------------------------- benchmark
@@ -237,8 +237,7 @@ def write_dmb_output(data_dir: str | Path, points_world: np.ndarray, method: str
     if inten.shape != (len(pts),):
         raise ValueError(f"intensity must be ({len(pts)},), got {inten.shape}")
     path = dmb_output_path(data_dir, method)
-    pts = pts.astype(np.float32)
-    write_pcd(path, {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "intensity": inten})
+    write_pcd(path, pts.astype(np.float32), {"intensity": inten})
     return path
 
 
@@ -290,8 +289,7 @@ def write_dmb_sequence(out_dir: str | Path, frames: Iterable[Frame], *,
             continue
         pts, lab = dmb_scan_fields(frame, max_range=max_range, ego_range=ego_range)
         pts32 = pts.astype(np.float32)
-        write_pcd(out_dir / "pcd" / f"{frame.frame_id}.pcd",
-                  {"x": pts32[:, 0], "y": pts32[:, 1], "z": pts32[:, 2], "intensity": lab},
+        write_pcd(out_dir / "pcd" / f"{frame.frame_id}.pcd", pts32, {"intensity": lab},
                   viewpoint=viewpoint_from_pose(frame.pose))
         written += 1
         if gt_cloud:
@@ -301,8 +299,7 @@ def write_dmb_sequence(out_dir: str | Path, frames: Iterable[Frame], *,
     if gt_cloud and clouds:
         pts = np.concatenate(clouds)
         lab = np.concatenate(labels)
-        write_pcd(out_dir / "gt_cloud.pcd", {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2],
-                                             "intensity": lab})
+        write_pcd(out_dir / "gt_cloud.pcd", pts, {"intensity": lab})
         n_points, n_moving = len(pts), int(lab.sum())
     return {"scans": written, "skipped": skipped, "points": n_points, "moving": n_moving}
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dynmap.errors import DataError
+from dynmap.geometry import rotation_error
 from dynmap.io.atomic import atomic_write_bytes, atomic_write_text
 
 # ----------------------------------------------------------------------------- scans
@@ -227,11 +228,10 @@ def write_odometry_calib(path: str | Path, P: np.ndarray, Tr: np.ndarray) -> Non
 
 def check_rigid(T: np.ndarray, path: Path, line: int, tol: float = 1e-3) -> None:
     """Raise DataError unless the 3x3 block of ``T`` is a rotation (orthonormal, det +1)."""
-    R = T[:3, :3]
-    err = np.abs(R @ R.T - np.eye(3)).max()
-    if not np.isfinite(T).all() or err > tol or np.linalg.det(R) < 0:
+    err, det = rotation_error(T)
+    if not np.isfinite(T).all() or err > tol or det < 0:
         raise DataError(path, f"line {line}: pose is not a rigid transform "
-                              f"(|R Rᵀ - I| = {err:.2g}, det R = {np.linalg.det(R):.3g})")
+                              f"(|R Rᵀ - I| = {err:.2g}, det R = {det:.3g})")
 
 
 def read_poses(path: str | Path, expected: int | None = None) -> np.ndarray:

@@ -17,69 +17,22 @@ such as labels are dropped with them).
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
-from collections.abc import Iterator
 from pathlib import Path
-from typing import ClassVar
 
 import numpy as np
 
 from dynmap.classes import semantickitti_to_dynamic
 from dynmap.errors import DataError
+from dynmap.geometry import pose_from_viewpoint
 from dynmap.io import kitti
+from dynmap.io.dataset import DatasetReader, scan_files
 from dynmap.io.frame import Frame
-from dynmap.io.pcd import pose_from_viewpoint, read_pcd
+from dynmap.io.pointcloud import read_pcd
+from dynmap.io.rosbag import RosbagReader, is_rosbag
 from dynmap.sensors import HDL64E, SensorModel
 
-
-def _scan_files(folder: Path, suffix: str) -> list[Path]:
-    if not folder.is_dir():
-        raise DataError(folder, "folder does not exist")
-    files = sorted(p for p in folder.iterdir() if p.suffix == suffix and not p.name.startswith("."))
-    return files
-
-
-class DatasetReader(ABC):
-    """A sequence of scans on disk. Indexable, iterable, with a length.
-
-    Attributes:
-        format: registry name of the layout.
-        root: the folder given by the user.
-        frame_ids: scan names in order, e.g. ``["000000", "000001", …]``.
-        sensor: the sensor model assumed for range images (HDL-64E unless told).
-        ordered: scans are stored beam by beam in KITTI order (the ordered projection path
-            applies).
-        has_poses: every frame carries a pose.
-    """
-
-    format: ClassVar[str]
-    ordered: bool = False
-    has_poses: bool = False
-
-    def __init__(self, root: str | Path, sensor: SensorModel = HDL64E) -> None:
-        self.root = Path(root)
-        self.sensor = sensor
-        self.frame_ids: list[str] = []
-
-    def __len__(self) -> int:
-        return len(self.frame_ids)
-
-    def __iter__(self) -> Iterator[Frame]:
-        for i in range(len(self)):
-            yield self[i]
-
-    def __getitem__(self, index: int) -> Frame:
-        n = len(self)
-        if not -n <= index < n:
-            raise IndexError(f"{self.root}: frame {index} out of range ({n} frames)")
-        return self.read(index % n)
-
-    @abstractmethod
-    def read(self, index: int) -> Frame:
-        """Read frame ``index`` (0 ≤ index < len)."""
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}({str(self.root)!r}, {len(self)} frames)"
+__all__ = ["READERS", "DatasetReader", "DmbReader", "FolderReader", "KittiObjectReader",
+           "RosbagReader", "SemanticKittiReader", "detect_format", "open_dataset"]
 
 
 class KittiObjectReader(DatasetReader):
@@ -94,7 +47,7 @@ class KittiObjectReader(DatasetReader):
 
     def __init__(self, root: str | Path, sensor: SensorModel = HDL64E) -> None:
         super().__init__(root, sensor)
-        self._scans = _scan_files(self.root / "velodyne", ".bin")
+        self._scans = scan_files(self.root / "velodyne", ".bin")
         if not self._scans:
             raise DataError(self.root / "velodyne", "no .bin scans found")
         self.frame_ids = [p.stem for p in self._scans]
@@ -131,7 +84,7 @@ class SemanticKittiReader(DatasetReader):
                  unknown_classes: str = "error") -> None:
         super().__init__(root, sensor)
         self.unknown_classes = unknown_classes
-        self._scans = _scan_files(self.root / "velodyne", ".bin")
+        self._scans = scan_files(self.root / "velodyne", ".bin")
         if not self._scans:
             raise DataError(self.root / "velodyne", "no .bin scans found")
         self.frame_ids = [p.stem for p in self._scans]
@@ -185,8 +138,8 @@ class FolderReader(DatasetReader):
                  poses: str | Path | None = None) -> None:
         super().__init__(root, sensor)
         folder = self.root / "velodyne" if (self.root / "velodyne").is_dir() else self.root
-        bins = _scan_files(folder, ".bin")
-        pcds = _scan_files(folder, ".pcd")
+        bins = scan_files(folder, ".bin")
+        pcds = scan_files(folder, ".pcd")
         if bins and pcds:
             raise DataError(folder, "holds both .bin and .pcd scans; keep one kind per folder")
         self._scans = bins or pcds
@@ -238,7 +191,7 @@ class DmbReader(DatasetReader):
 
     def __init__(self, root: str | Path, sensor: SensorModel = HDL64E) -> None:
         super().__init__(root, sensor)
-        self._scans = _scan_files(self.root / "pcd", ".pcd")
+        self._scans = scan_files(self.root / "pcd", ".pcd")
         if not self._scans:
             raise DataError(self.root / "pcd", "no .pcd scans found")
         self.frame_ids = [p.stem for p in self._scans]
@@ -268,7 +221,8 @@ class DmbReader(DatasetReader):
 
 
 READERS: dict[str, type[DatasetReader]] = {
-    cls.format: cls for cls in (KittiObjectReader, SemanticKittiReader, FolderReader, DmbReader)
+    cls.format: cls for cls in (KittiObjectReader, SemanticKittiReader, FolderReader, DmbReader,
+                                RosbagReader)
 }
 
 
@@ -299,9 +253,3 @@ def open_dataset(path: str | Path, format: str = "auto", **options) -> DatasetRe
         raise ValueError(f"unknown dataset format {fmt!r}; known: {', '.join(READERS)}") from None
     return cls(path, **options)
 
-
-# ROS bags (ROS 1 .bag files, ROS 2 bag folders); imported last since RosbagReader subclasses
-# DatasetReader above.
-from dynmap.io.rosbag import RosbagReader, is_rosbag  # noqa: E402
-
-READERS[RosbagReader.format] = RosbagReader

@@ -44,6 +44,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from dynmap.geometry import rotation_error
 from dynmap.mapping.traversal import _dda_setup
 
 __all__ = [
@@ -737,9 +738,8 @@ def _check_pose(pose) -> np.ndarray:
         raise ValueError(f"pose must be a (4, 4) sensor-to-world transform, got {T.shape}")
     if not np.isfinite(T).all():
         raise ValueError("pose contains NaN or infinite values")
-    R = T[:3, :3]
-    err = float(np.abs(R @ R.T - np.eye(3)).max())
-    if err > 1e-3 or np.linalg.det(R) < 0:
+    err, det = rotation_error(T)
+    if err > 1e-3 or det < 0:
         raise ValueError(f"pose rotation is not a rotation (|R R^T - I| = {err:.2g})")
     return T
 

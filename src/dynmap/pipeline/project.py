@@ -9,7 +9,7 @@ import numpy as np
 from dynmap.errors import DataError
 from dynmap.io.atomic import atomic_save_npz
 from dynmap.io.kitti import read_bin
-from dynmap.io.pcd import read_pcd
+from dynmap.io.pointcloud import read_pcd
 from dynmap.projection import CHANNELS, project_scan, rings_from_scan_order
 from dynmap.resources import embedded_scan_path
 from dynmap.sensors import get_sensor

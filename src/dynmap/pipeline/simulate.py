@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from dynmap.classes import SEMANTICKITTI_MOVING_OF
+from dynmap.geometry import rotation_from_rotvec
 from dynmap.io.atomic import atomic_save_npz, atomic_write_text
 from dynmap.io.kitti import (
     lidar_to_camera_poses,
@@ -104,13 +105,7 @@ class PoseNoise:
 
 def _small_rotation(rng: np.random.Generator, sigma_rad: float) -> np.ndarray:
     """Rotation matrix of a random rotation vector with per-axis std ``sigma_rad``."""
-    w = rng.normal(0.0, sigma_rad, 3)
-    theta = float(np.linalg.norm(w))
-    if theta < 1e-15:
-        return np.eye(3)
-    k = w / theta
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(theta) * K + (1 - math.cos(theta)) * K @ K
+    return rotation_from_rotvec(rng.normal(0.0, sigma_rad, 3))
 
 
 def noisy_poses(poses: np.ndarray, noise: PoseNoise, seed: int) -> np.ndarray:

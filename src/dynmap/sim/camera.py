@@ -21,21 +21,13 @@ import math
 
 import numpy as np
 
+from dynmap.geometry import rotation_from_euler
 from dynmap.io.kitti import KittiCalib, ObjectLabel
 from dynmap.sim.lidar import PIXEL_BLOCKED, SimScan
 from dynmap.sim.raycast import count_rays_through_boxes
 from dynmap.sim.world import World
 
 IMAGE_SIZE = (1242, 375)  # width, height [px]
-
-
-def _rot(rx: float, ry: float, rz: float) -> np.ndarray:
-    cx, sx, cy, sy, cz, sz = (math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry),
-                              math.cos(rz), math.sin(rz))
-    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
 
 
 def kitti_like_calib() -> KittiCalib:
@@ -49,11 +41,12 @@ def kitti_like_calib() -> KittiCalib:
 
     P = np.stack([proj((0.0, 0.0, 0.0)), proj((0.537, 0.0, 0.0)),
                   proj((-0.06, -0.0003, -0.0027)), proj((0.47, -0.003, -0.0035))])
-    R0 = _rot(math.radians(0.23), math.radians(-0.49), math.radians(0.58))
+    deg = math.radians
+    R0 = rotation_from_euler(deg(0.23), deg(-0.49), deg(0.58))
     velo_axes = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-    R = _rot(math.radians(0.17), math.radians(0.40), math.radians(-0.07)) @ velo_axes
+    R = rotation_from_euler(deg(0.17), deg(0.40), deg(-0.07)) @ velo_axes
     Tr = np.hstack([R, np.array([[-0.0040], [-0.0760], [-0.2720]])])
-    Ti = np.hstack([_rot(math.radians(0.85), math.radians(-0.12), math.radians(0.04)),
+    Ti = np.hstack([rotation_from_euler(deg(0.85), deg(-0.12), deg(0.04)),
                     np.array([[-0.8087], [0.3196], [-0.7997]])])
     return KittiCalib(P=P, R0_rect=R0, Tr_velo_to_cam=Tr, Tr_imu_to_velo=Ti)
 

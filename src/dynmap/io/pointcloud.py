@@ -1,0 +1,257 @@
+"""Point-cloud files: PLY through `plyfile`, PCD through `pypcd4` (maintained parsers; we do
+not hand-parse either format).
+
+One convention for both formats: a cloud is (N, 3) coordinates plus named (N,) scalar fields
+(float32/64, (u)int8/16/32; int64 is stored as int32 and bool as uint8). Writers are atomic
+(a killed job never leaves half a file):
+
+* :func:`write_ply` / :func:`read_ply` — binary little-endian (default) or ASCII;
+* :func:`write_pcd` / :func:`read_pcd` — ``DATA binary`` (default), ``ascii`` or
+  ``binary_compressed``, with the ``VIEWPOINT`` header (``tx ty tz qw qx qy qz``; see
+  :func:`dynmap.geometry.pose_from_viewpoint`);
+* :func:`write_cloud_stream` — the same files from chunks of points, for clouds larger than
+  one process should hold: the records go to a scratch file first and the libraries write
+  the header (which needs the total count) and stream the body from it.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from dynmap.errors import DataError
+from dynmap.io.atomic import atomic_write_bytes
+
+__all__ = ["cloud_columns", "read_pcd", "read_ply", "write_cloud_stream", "write_pcd",
+           "write_ply"]
+
+#: dtypes a field may have in a written file
+_FIELD_DTYPES = {np.dtype(t) for t in ("float32", "float64", "int8", "uint8", "int16",
+                                       "uint16", "int32", "uint32")}
+PcdEncoding = Literal["binary", "ascii", "binary_compressed"]
+
+
+def cloud_columns(points, fields: dict[str, np.ndarray] | None = None,
+                  xyz_dtype=np.float32) -> dict[str, np.ndarray]:
+    """``x``, ``y``, ``z`` (``xyz_dtype``) and the fields as (N,) arrays of writable dtypes.
+
+    Raises:
+        ValueError: points not (N, 3), a field of another length, a bad or duplicate name,
+            an unsupported dtype.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {pts.shape}")
+    cols = {"x": pts[:, 0].astype(xyz_dtype), "y": pts[:, 1].astype(xyz_dtype),
+            "z": pts[:, 2].astype(xyz_dtype)}
+    for name, arr in (fields or {}).items():
+        a = np.asarray(arr)
+        if a.shape != (len(pts),):
+            raise ValueError(f"field {name!r} has shape {a.shape}, expected ({len(pts)},)")
+        if not name.isidentifier() or name in cols:
+            raise ValueError(f"invalid or duplicate field name {name!r}")
+        if a.dtype == np.int64:
+            a = a.astype(np.int32)
+        elif a.dtype == np.bool_:
+            a = a.astype(np.uint8)
+        if a.dtype not in _FIELD_DTYPES:
+            raise ValueError(f"field {name!r}: unsupported dtype {a.dtype}")
+        cols[name] = a
+    return cols
+
+
+def _records(cols: dict[str, np.ndarray]) -> np.ndarray:
+    n = len(cols["x"])
+    rec = np.empty(n, dtype=[(name, a.dtype.newbyteorder("<")) for name, a in cols.items()])
+    for name, a in cols.items():
+        rec[name] = a
+    return rec
+
+
+# ----------------------------------------------------------------------------- PLY
+
+
+def _ply_data(rec: np.ndarray, binary: bool):
+    from plyfile import PlyData, PlyElement
+
+    return PlyData([PlyElement.describe(rec, "vertex")], text=not binary, byte_order="<",
+                   comments=["written by dynmap"])
+
+
+def write_ply(path: str | Path, points, fields: dict[str, np.ndarray] | None = None,
+              binary: bool = True, xyz_dtype=np.float32) -> None:
+    """Write points and per-point scalar fields as a PLY file (atomic).
+
+    Args:
+        points: (N, 3) coordinates [m].
+        fields: name -> (N,) array (see the module docstring for the dtypes).
+        binary: binary little-endian (default) or ASCII.
+        xyz_dtype: float32 (default) or float64 for the coordinates.
+    """
+    buf = io.BytesIO()
+    _ply_data(_records(cloud_columns(points, fields, xyz_dtype)), binary).write(buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def read_ply(path: str | Path) -> dict[str, np.ndarray]:
+    """The ``vertex`` element of a PLY file: property name -> (N,) array.
+
+    Raises:
+        DataError: missing file, not PLY, no vertex element, list properties, truncated data.
+    """
+    from plyfile import PlyData
+
+    path = Path(path)
+    if not path.exists():
+        raise DataError(path, "PLY file does not exist")
+    if not path.read_bytes()[:4].startswith(b"ply"):
+        raise DataError(path, "not a PLY file (no 'ply' magic)")
+    try:
+        ply = PlyData.read(str(path), mmap=False)
+    except Exception as exc:  # plyfile raises PlyParseError, ValueError, … on bad files
+        problem = "truncated" if "end-of-file" in str(exc) or "early end" in str(exc) \
+            else "unreadable"
+        raise DataError(path, f"{problem} PLY file ({exc})") from None
+    if "vertex" not in ply:
+        raise DataError(path, "no vertex element")
+    data = ply["vertex"].data
+    names = data.dtype.names or ()
+    if any(data.dtype[n].kind == "O" for n in names):
+        raise DataError(path, "list properties are not supported")
+    return {n: np.ascontiguousarray(data[n]).astype(data.dtype[n].newbyteorder("="))
+            for n in names}
+
+
+# ----------------------------------------------------------------------------- PCD
+
+
+def _encoding(encoding: PcdEncoding):
+    from pypcd4 import Encoding
+
+    try:
+        return {"binary": Encoding.BINARY, "ascii": Encoding.ASCII,
+                "binary_compressed": Encoding.BINARY_COMPRESSED}[encoding]
+    except KeyError:
+        raise ValueError(f"unknown PCD encoding {encoding!r}; use binary, ascii or "
+                         "binary_compressed") from None
+
+
+def write_pcd(path: str | Path, points, fields: dict[str, np.ndarray] | None = None, *,
+              viewpoint: np.ndarray | tuple | None = None, encoding: PcdEncoding = "binary",
+              xyz_dtype=np.float32) -> None:
+    """Write points and per-point scalar fields as a PCD file with pypcd4 (atomic).
+
+    Args:
+        points: (N, 3) coordinates [m].
+        fields: name -> (N,) array.
+        viewpoint: ``tx ty tz qw qx qy qz`` for the header (default identity).
+        encoding: ``binary`` (default), ``ascii`` or ``binary_compressed``.
+        xyz_dtype: float32 (default) or float64 for the coordinates.
+    """
+    from pypcd4 import PointCloud
+
+    cols = cloud_columns(points, fields, xyz_dtype)
+    pc = PointCloud.from_points(list(cols.values()), tuple(cols),
+                                tuple(a.dtype.type for a in cols.values()))
+    if viewpoint is not None:
+        pc.metadata.viewpoint = tuple(float(v) for v in viewpoint)
+    buf = io.BytesIO()
+    pc.save(buf, encoding=_encoding(encoding))
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def read_pcd(path: str | Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Read a PCD file.
+
+    Returns:
+        fields: name -> (N,) array for every field (``x``, ``y``, ``z``, ``intensity``, …).
+        viewpoint: (7,) float64 ``tx ty tz qw qx qy qz`` from the VIEWPOINT header.
+
+    Raises:
+        DataError: missing file, unreadable PCD, or no x/y/z fields.
+    """
+    from pypcd4 import PointCloud
+
+    path = Path(path)
+    if not path.exists():
+        raise DataError(path, "PCD file does not exist")
+    try:
+        pc = PointCloud.from_path(path)
+    except Exception as exc:  # pypcd4 raises assorted errors on bad headers / truncated data
+        raise DataError(path, f"cannot read PCD: {exc}") from None
+    data = pc.pc_data
+    names = data.dtype.names or ()
+    if not {"x", "y", "z"} <= set(names):
+        raise DataError(path, f"PCD has no x, y, z fields (fields: {', '.join(names)})")
+    fields = {n: np.ascontiguousarray(data[n]) for n in names}
+    return fields, np.asarray(pc.metadata.viewpoint, dtype=np.float64)
+
+
+# ----------------------------------------------------------------------------- streamed
+
+
+def write_cloud_stream(path: str | Path,
+                       chunks: Iterable[tuple[np.ndarray, dict[str, np.ndarray]]]) -> int:
+    """Write a ``.ply`` or ``.pcd`` (binary, chosen by the suffix) from chunks of
+    ``(points (N_i, 3), fields)``, holding one chunk at a time; atomic.
+
+    Every chunk must have the same fields in the same order. Returns the number of points.
+
+    Raises:
+        ValueError: unknown suffix, no chunks. DataError: a chunk's fields differ.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".ply", ".pcd"):
+        raise ValueError(f"{path}: unknown point-cloud suffix {path.suffix!r} (use .ply or "
+                         ".pcd)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    body = path.with_name(f".{path.name}.body.tmp")
+    final = path.with_name(f".{path.name}.tmp")
+    total = 0
+    dtype: np.dtype | None = None
+    try:
+        with open(body, "wb") as fh:
+            for k, (points, fields) in enumerate(chunks):
+                rec = _records(cloud_columns(points, fields))
+                if dtype is None:
+                    dtype = rec.dtype
+                elif rec.dtype != dtype:
+                    raise DataError(path, f"chunk {k}: fields {rec.dtype.names} differ from "
+                                          f"the first chunk's {dtype.names}")
+                fh.write(rec.tobytes())
+                total += len(rec)
+        if dtype is None:
+            raise ValueError(f"{path}: nothing to write (no chunks)")
+        with open(final, "wb") as out:
+            if suffix == ".ply":
+                # plyfile writes the header and the body from a memory map of the records
+                records = np.memmap(body, dtype=dtype, mode="r", shape=(total,)) if total \
+                    else np.zeros(0, dtype)
+                _ply_data(records, binary=True).write(out)
+                del records
+            else:
+                out.write(_pcd_header(dtype, total).encode("ascii"))
+                with open(body, "rb") as src:
+                    shutil.copyfileobj(src, out, 1 << 24)
+        os.replace(final, path)
+    finally:
+        body.unlink(missing_ok=True)
+        final.unlink(missing_ok=True)
+    return total
+
+
+def _pcd_header(dtype: np.dtype, points: int) -> str:
+    """pypcd4's header for ``points`` records of ``dtype`` (binary data)."""
+    from pypcd4 import PointCloud
+
+    empty = PointCloud.from_points([np.zeros(0, dtype[n]) for n in dtype.names], dtype.names,
+                                   tuple(dtype[n].type for n in dtype.names))
+    meta = empty.metadata.model_copy(update={"points": points, "width": points})
+    return meta.compose_header(data=_encoding("binary"))
