@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dynmap.api import Predictor, ScanResult, back_project_probability
 from dynmap.io.readers import open_dataset
 from dynmap.mapping.grid import CountingGrid, map_config
+from dynmap.model.predictor import Predictor, ScanResult, back_project_probability
 from dynmap.projection import (
     no_return_directions,
     point_normals,

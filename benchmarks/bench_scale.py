@@ -57,12 +57,12 @@ def data_folder(scans: int, tmp: Path) -> tuple[Path, str]:
 
 
 def timed_write_results():
-    """Wrap _write_results (both paths call it) to time what the driver writes."""
-    import dynmap.pipeline.distributed as dist
-    import dynmap.pipeline.mapping as mapping
+    """Wrap write_results (both engines call it) to time what the driver writes."""
+    import dynmap.pipeline.distributed.engine as engine
+    import dynmap.pipeline.mapping.run as mapping
 
     spent = []
-    orig = mapping._write_results
+    orig = mapping.write_results
 
     def wrapped(*a, **k):
         t = time.perf_counter()
@@ -71,8 +71,8 @@ def timed_write_results():
         finally:
             spent.append(time.perf_counter() - t)
 
-    mapping._write_results = wrapped
-    dist._write_results = wrapped
+    mapping.write_results = wrapped
+    engine.write_results = wrapped
     return spent
 
 
@@ -85,10 +85,9 @@ def throughput(data: Path, n: int, model: str, workers: list[int], tmp: Path) ->
                           max_scans=n)
     rows = {}
     # warm-up (numba cache, ONNX Runtime) as for the Ray workers below
-    run_maps(cfg.model_copy(update={"max_scans": 2}), tmp / "warm", progress=False,
-             echo=lambda *a: None)
+    run_maps(cfg.model_copy(update={"max_scans": 2}), tmp / "warm", progress=False)
     t = time.perf_counter()
-    m = run_maps(cfg, tmp / "single", progress=False, echo=lambda *a: None)
+    m = run_maps(cfg, tmp / "single", progress=False)
     total = time.perf_counter() - t
     rows["1 process"] = {"build": total - spent[-1], "total": total, "rss": m["peak_rss_MB"],
                          "cells": None}
@@ -96,10 +95,10 @@ def throughput(data: Path, n: int, model: str, workers: list[int], tmp: Path) ->
         with ray_session(None, w, log_to_driver=False):  # a local Ray with w CPUs
             warm = cfg.model_copy(update={"max_scans": 2 * w})
             run_maps_ray(warm, tmp / f"warm{w}", options=RayOptions(workers=w),
-                         progress=False, echo=lambda *a: None)
+                         progress=False)
             t = time.perf_counter()
             m = run_maps_ray(cfg, tmp / f"ray{w}", options=RayOptions(workers=w),
-                             progress=False, echo=lambda *a: None)
+                             progress=False)
             total = time.perf_counter() - t
         r = m["ray"]
         per_chunk = [i["seconds"] / i["scans"] for i in r["chunk_infos"]]
@@ -121,8 +120,8 @@ def throughput(data: Path, n: int, model: str, workers: list[int], tmp: Path) ->
 
 def scan_grids(data: Path, n: int, model: str):
     """Per-scan inputs (points, pose, p, dirs, normals) for the dynmap map, predicted once."""
-    from dynmap.api import Predictor
     from dynmap.io.readers import open_dataset
+    from dynmap.model.predictor import Predictor
     from dynmap.projection import no_return_directions, point_normals, rings_from_scan_order
 
     pred = Predictor(model)
@@ -160,7 +159,7 @@ def median_time(fn, repeats: int) -> float:
 def merge_cost(data: Path, n: int, model: str, repeats: int, tmp: Path) -> dict:
     from dynmap.io.mapfiles import save_map
     from dynmap.mapping.grid import map_config
-    from dynmap.pipeline.distributed import GridPart
+    from dynmap.mapping.parts import GridPart
 
     config = map_config("dynmap", track_probability=True)  # as the dynmap method's map
     scans = scan_grids(data, n, model)

@@ -137,8 +137,7 @@ def run_row(args, channels: tuple[str, ...], augment: bool, train_data: Path,
     start = time.perf_counter()
     resume = (run / "last.pt").exists()
     print(f"[train] {key}: {epochs} epochs{' (resuming)' if resume else ''}", flush=True)
-    train_run(None if resume else cfg, run, resume=resume, progress=not args.no_progress,
-              echo=None)
+    train_run(None if resume else cfg, run, resume=resume, progress=not args.no_progress)
     train_s = time.perf_counter() - start
     m = evaluate_run(run / "last.pt", val_data, run / "eval", format=args.format,
                      backend="torch", device=args.device, threads=args.threads,

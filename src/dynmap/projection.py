@@ -460,6 +460,18 @@ def rings_from_scan_order(points: np.ndarray, sensor: SensorModel = HDL64E,
     return row_of_run[runs].astype(np.int16)
 
 
+def scan_rings(points: np.ndarray, sensor: SensorModel, ring: np.ndarray | None = None,
+               ordered: bool = False) -> np.ndarray | None:
+    """Beam index per point for the ordered path: ``ring`` if given, else recovered from the
+    KITTI point order when ``ordered`` (:func:`rings_from_scan_order`); None = the unordered
+    path. The one place a scan's beams are recovered."""
+    if ring is not None:
+        return np.asarray(ring)
+    if ordered and len(points):
+        return rings_from_scan_order(points, sensor)
+    return None
+
+
 def estimate_elevation_table(points: np.ndarray, ring: np.ndarray, rows: int) -> np.ndarray:
     """(rows,) float64 median elevation [deg] of each beam of an ordered scan.
 
@@ -602,85 +614,3 @@ def _pixel_directions(sensor: SensorModel) -> np.ndarray:
     dirs = sensor.pixel_directions()
     dirs.flags.writeable = False
     return dirs
-
-
-# ----------------------------------------------------------------------------- crop and pad
-
-
-def next_power_of_two(n: int) -> int:
-    return 1 << max(0, int(n - 1).bit_length())
-
-
-@dataclass(frozen=True)
-class CropPad:
-    """A column window of a full range image, zero-padded to a power-of-two size.
-
-    ``apply`` maps full images (…, H, W) to network inputs (…, out_h, out_w); ``invert`` maps
-    network outputs back to full images (pixels outside the window get ``fill``); and
-    ``crop_point_pixel`` maps the points' flat pixel indices into the padded window (−1 if a
-    point lies outside it). The window may wrap around the 360° seam.
-
-    Attributes:
-        full_shape: (H, W) of the full image.
-        col_start: first column of the window in the full image.
-        width: window width in columns.
-        out_shape: padded (H', W') with H' ≥ H, W' ≥ width; padding goes at the bottom and right.
-    """
-
-    full_shape: tuple[int, int]
-    col_start: int
-    width: int
-    out_shape: tuple[int, int]
-
-    @classmethod
-    def make(cls, full_shape: tuple[int, int], col_start: int = 0, width: int | None = None,
-             multiple: int | None = None) -> CropPad:
-        """Window of ``width`` columns from ``col_start``, padded to powers of two (or, with
-        ``multiple``, to the next multiple of it)."""
-        h, w = full_shape
-        width = w if width is None else width
-        if not 0 < width <= w:
-            raise ValueError(f"crop width {width} must be in (0, {w}]")
-        if multiple:
-            out = (-(-h // multiple) * multiple, -(-width // multiple) * multiple)
-        else:
-            out = (next_power_of_two(h), next_power_of_two(width))
-        return cls((h, w), col_start % w, width, out)
-
-    @classmethod
-    def forward(cls, sensor: SensorModel, width: int = 512) -> CropPad:
-        """The ``width`` columns facing forward (+x), centred on column cols/2: KITTI's camera
-        field of view for width 512 of 2048 (90°)."""
-        return cls.make(sensor.shape, sensor.cols // 2 - width // 2, width)
-
-    @property
-    def columns(self) -> np.ndarray:
-        """(width,) int64 full-image columns of the window, in order."""
-        return (self.col_start + np.arange(self.width)) % self.full_shape[1]
-
-    def apply(self, image: np.ndarray, fill: float = 0) -> np.ndarray:
-        """(…, H, W) → (…, out_h, out_w): the window, padded with ``fill``."""
-        image = np.asarray(image)
-        if image.shape[-2:] != self.full_shape:
-            raise ValueError(f"image shape {image.shape[-2:]} does not match {self.full_shape}")
-        out = np.full(image.shape[:-2] + self.out_shape, fill, dtype=image.dtype)
-        out[..., : self.full_shape[0], : self.width] = image[..., self.columns]
-        return out
-
-    def invert(self, window: np.ndarray, fill: float = 0) -> np.ndarray:
-        """(…, out_h, out_w) → (…, H, W): put the window back; other pixels get ``fill``."""
-        window = np.asarray(window)
-        if window.shape[-2:] != self.out_shape:
-            raise ValueError(f"window shape {window.shape[-2:]} does not match {self.out_shape}")
-        out = np.full(window.shape[:-2] + self.full_shape, fill, dtype=window.dtype)
-        out[..., self.columns] = window[..., : self.full_shape[0], : self.width]
-        return out
-
-    def crop_point_pixel(self, point_pixel: np.ndarray) -> np.ndarray:
-        """(N,) flat full-image indices → (N,) flat indices into the padded window, or −1."""
-        point_pixel = np.asarray(point_pixel, dtype=np.int64)
-        w_full = self.full_shape[1]
-        row, col = np.divmod(point_pixel, w_full)
-        rel = (col - self.col_start) % w_full
-        inside = (point_pixel >= 0) & (rel < self.width)
-        return np.where(inside, row * self.out_shape[1] + rel, -1)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 import numpy as np
 
@@ -49,3 +49,8 @@ class StageTimer:
         n = min(len(self.samples[s]) for s in stages) if stages else 0
         return np.sum([np.asarray(self.samples[s][:n]) for s in stages], axis=0) if n else \
             np.zeros(0)
+
+
+def timed(timer: StageTimer | None, stage: str):
+    """``timer(stage)``, or a context that records nothing when there is no timer."""
+    return timer(stage) if timer is not None else nullcontext()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from dynmap.evaluation.map_metrics import (
+    CellLabelCounts,
     cell_scores,
     evaluate_map,
     ground_truth_cells,
@@ -133,3 +134,20 @@ def test_streaming_counts_match_evaluate_map():
         ref = evaluate_map(static_keys, pts, lab, 0.5, mixed=rule)
         got = counts.evaluate(static_keys, mixed=rule)
         assert got.as_dict() == pytest.approx(ref.as_dict(), nan_ok=True)
+
+
+def test_label_counts_sum_like_one_accumulator():
+    rng = np.random.default_rng(1)
+    whole = CellLabelCounts(0.5)
+    parts = []
+    for _ in range(4):
+        pts = rng.normal(0, 3, (500, 3))
+        lab = rng.integers(0, 3, 500)
+        whole.add(pts, lab)
+        one = CellLabelCounts(0.5)
+        one.add(pts, lab)
+        parts.append(one)
+    got = CellLabelCounts.merge(parts).counts()
+    for a, b in zip(whole.counts(), got, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len(CellLabelCounts.merge([CellLabelCounts(0.5)]).counts()[0]) == 0

@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from dynmap.errors import DataError
-from dynmap.io.mapfiles import export_static_map, load_map, save_map, static_map_fields
+from dynmap.io.mapfiles import (
+    export_static_map,
+    export_static_map_shards,
+    load_map,
+    save_map,
+    static_map_fields,
+)
 from dynmap.io.pointcloud import read_pcd, read_ply, write_ply
 from dynmap.mapping.grid import CountingGrid, MapConfig
 
@@ -121,3 +127,28 @@ def test_ply_field_types_and_errors(tmp_path):
         read_ply(tmp_path / "cut.ply")
     with pytest.raises(DataError, match="does not exist"):
         read_pcd(tmp_path / "none.pcd")
+
+
+def test_streamed_export_equals_the_merged_export(tmp_path):
+    rng = np.random.default_rng(3)
+    grid = CountingGrid(MapConfig(voxel_size=0.5, track_probability=True))
+    for _ in range(4):
+        pose = np.eye(4)
+        pose[:3, 3] = rng.normal(0, 2, 3)
+        grid.insert_scan(rng.normal(0, 6, (300, 3)), pose, rng.uniform(0, 1, 300))
+    files = []
+    for k, part in enumerate(grid.partition(3)):
+        files.append(tmp_path / f"shard_{k:02d}.npz")
+        save_map(files[-1], part)
+    for suffix, read in ((".ply", read_ply), (".pcd", lambda path: read_pcd(path)[0])):
+        n = export_static_map_shards(tmp_path / f"streamed{suffix}", files)
+        assert n == export_static_map(tmp_path / f"whole{suffix}", grid) > 0
+        a, b = read(tmp_path / f"streamed{suffix}"), read(tmp_path / f"whole{suffix}")
+        assert list(a) == list(b)
+        order_a = np.lexsort((a["z"], a["y"], a["x"]))
+        order_b = np.lexsort((b["z"], b["y"], b["x"]))
+        for name in a:
+            np.testing.assert_array_equal(a[name][order_a], b[name][order_b])
+    assert not list(tmp_path.glob(".*tmp"))
+    with pytest.raises(ValueError, match="suffix"):
+        export_static_map_shards(tmp_path / "x.txt", files)

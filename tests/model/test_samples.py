@@ -19,13 +19,12 @@ from dynmap.model.samples import (
     parse_channels,
     png_size,
     point_labels,
-    scan_rings,
     scan_samples,
     shifted_origins,
     view_for,
     view_input,
 )
-from dynmap.projection import project_scan
+from dynmap.projection import project_scan, scan_rings
 from dynmap.sensors import VLP16
 
 

@@ -43,5 +43,5 @@ def tiny_seq(tmp_path_factory):
 def tiny_model(tiny_seq, tmp_path_factory):
     """best.pt of a 2-epoch run on ``tiny_seq``."""
     out = tmp_path_factory.mktemp("run") / "run"
-    train_run(tiny_run_config(tiny_seq), out, progress=False, echo=None)
+    train_run(tiny_run_config(tiny_seq), out, progress=False)
     return out / "best.pt"

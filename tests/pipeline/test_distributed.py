@@ -1,6 +1,8 @@
 """Map building and batch inference on Ray (a local 2-CPU Ray started here) against the
-single-process pipeline, cell by cell; a worker killed mid-run; the shard tools and the
-merge arithmetic without Ray; and that nothing but ``--ray`` imports Ray."""
+single-process pipeline, cell by cell; a worker killed mid-run; EM on shards without Ray;
+and that nothing but ``--ray`` imports Ray. (The merge arithmetic of partial maps:
+tests/mapping/test_parts.py; summed ground truth: tests/evaluation; the streamed shard
+export: tests/io/test_mapfiles.py.)"""
 
 from __future__ import annotations
 
@@ -14,16 +16,19 @@ import pytest
 from typer.testing import CliRunner
 
 import tiny_lidar
-from dynmap.evaluation.map_metrics import CellLabelCounts
 from dynmap.io.kitti import lidar_to_camera_poses, write_poses
-from dynmap.io.mapfiles import export_static_map, load_map, read_pcd, read_ply, save_map
+from dynmap.io.mapfiles import load_map
+from dynmap.io.pointcloud import read_pcd, read_ply
 from dynmap.mapping.em import em_static_map
 from dynmap.mapping.grid import CountingGrid, map_config
+from dynmap.mapping.parts import GridPart
 from dynmap.pipeline.mapping import make_run_config, run_maps
+from map_asserts import assert_same_map
 
 ray = pytest.importorskip("ray")
 
 from dynmap.pipeline import distributed as dist  # noqa: E402  (needs ray)
+from dynmap.pipeline.distributed import engine, shards  # noqa: E402
 
 #: maps whose α and β are sums of whole numbers: identical bits in any order
 EXACT = ("all-static", "em", "oracle", "paper-static")
@@ -82,18 +87,6 @@ def cells(path):
     return load_map(path).to_cells()
 
 
-def assert_same_map(a, b, exact: bool):
-    """Cell by cell: the same cells; α, β (and p sums) equal, or within float32 rounding."""
-    np.testing.assert_array_equal(a.keys, b.keys)
-    fields = ["alpha", "beta"] + (["sum_p", "end_count"] if a.sum_p is not None else [])
-    for f in fields:
-        x, y = getattr(a, f), getattr(b, f)
-        if exact:
-            np.testing.assert_array_equal(x, y, err_msg=f)
-        else:
-            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5, err_msg=f)
-
-
 def same_scores(ma, mb, names):
     for name in names:
         a, b = ma["methods"][name], mb["methods"][name]
@@ -149,7 +142,7 @@ def test_sharded_map_and_streamed_export(local_ray, moving_seq, tiny_model, sing
     same_scores(ref, m, ("all-static", "em"))
     assert m["main_method"] == "dynmap"
     ply = read_ply(out / "static_map.ply")
-    pcd = read_pcd(out / "static_map.pcd")
+    pcd, _ = read_pcd(out / "static_map.pcd")
     want = read_ply(ref_out / "static_map.ply")
     assert m["exports"]["ply"]["points"] == len(ply["x"]) == len(pcd["x"]) == len(want["x"])
 
@@ -162,13 +155,26 @@ def test_sharded_map_and_streamed_export(local_ray, moving_seq, tiny_model, sing
 
 
 def test_killed_worker_is_retried_and_the_map_stays_exact(local_ray, moving_seq, tiny_model,
-                                                          single, tmp_path):
+                                                          single, tmp_path, monkeypatch):
     ref_out, _ = single
     marker = tmp_path / "chunk1_died"
     out = tmp_path / "crash"
     cfg = run_config(moving_seq, tiny_model, methods=["all-static", "oracle"])
-    m = dist.run_maps_ray(cfg, out, workers=2, chunk_size=2, progress=False,
-                          _crash_chunk_once=(1, marker))
+    real = engine.map_chunk
+
+    def die_once(spec, marker=str(marker), real=real):
+        # a nested function travels to the worker by value; its first attempt at chunk 1
+        # kills the worker process (os._exit), as an out-of-memory kill would leave it
+        import os
+        from pathlib import Path
+
+        if spec.index == 1 and not os.path.exists(marker):
+            Path(marker).write_text(str(os.getpid()))
+            os._exit(1)
+        return real(spec)
+
+    monkeypatch.setattr(engine, "map_chunk", die_once)
+    m = dist.run_maps_ray(cfg, out, workers=2, chunk_size=2, progress=False)
     assert marker.exists()  # chunk 1's first attempt killed its worker process (os._exit)
     died = int(marker.read_text())
     pids = {i["pid"] for i in m["ray"]["chunk_infos"] if i["chunk"] == 1}
@@ -319,75 +325,6 @@ def test_bad_scan_stops_the_run_with_its_error(local_ray, moving_seq, tiny_model
 # ----------------------------------------------------------------------------- no Ray needed
 
 
-def random_grid(rng, scans=3, track=False, **cfg):
-    config = map_config("dynmap", voxel_size=0.5, track_probability=track, **cfg)
-    grid = CountingGrid(config)
-    for _ in range(scans):
-        pts = rng.normal(0, 6, (300, 3))
-        pose = np.eye(4)
-        pose[:3, 3] = rng.normal(0, 2, 3)
-        grid.insert_scan(pts, pose, rng.uniform(0, 1, 300).astype(np.float32))
-    return grid
-
-
-def test_grid_parts_add_up_like_grids():
-    rng = np.random.default_rng(0)
-    grids = [random_grid(rng, track=True) for _ in range(3)]
-    merged = dist.GridPart.merge([dist.GridPart.of(g) for g in grids]).grid().to_cells()
-    want = grids[0].copy().add_(grids[1]).add_(grids[2]).to_cells()
-    assert_same_map(want, merged, exact=False)
-    # split by shard: disjoint, blocks as CountingGrid.partition puts them, summing back
-    part = dist.GridPart.of(grids[0])
-    pieces = part.split(4)
-    assert sum(len(p) for p in pieces) == len(part)
-    for piece, ref in zip(pieces, grids[0].partition(4), strict=True):
-        assert_same_map(ref.to_cells(), piece.grid().to_cells(), exact=True)
-    assert_same_map(grids[0].to_cells(), dist.GridPart.merge(pieces).grid().to_cells(),
-                    exact=True)
-    with pytest.raises(ValueError, match="different settings"):
-        dist.GridPart.merge([part, dist.GridPart.of(CountingGrid(map_config("paper")))])
-
-
-@pytest.mark.parametrize("spread", [5, 3_000_000])  # packed codes; > 63 bits: lexsort
-def test_merge_matches_a_plain_python_sum(spread):
-    rng = np.random.default_rng(spread)
-    config = map_config("paper", track_probability=True)
-    parts, want = [], {}
-    for n in (0, 40, 7, 25):
-        keys = rng.integers(-spread, spread, (n, 3)).astype(np.int32)
-        keys[n // 2:] = keys[: n - n // 2]  # duplicates inside a part too
-        vals = rng.uniform(0, 2, (4, n)).astype(np.float32)
-        parts.append(dist.GridPart(config, keys, *vals))
-        for i in range(n):
-            acc = want.setdefault(tuple(int(x) for x in keys[i]), [0.0] * 4)
-            for j in range(4):
-                acc[j] += float(vals[j, i])
-    got = dist.GridPart.merge(parts)
-    cells = sorted(want)
-    np.testing.assert_array_equal(got.keys, np.array(cells, dtype=np.int32))
-    for j, name in enumerate(("alpha", "beta", "sum_p", "end_count")):
-        np.testing.assert_allclose(getattr(got, name), [want[c][j] for c in cells], rtol=1e-6)
-    empty = dist.GridPart(config, np.zeros((0, 3), np.int32), *np.zeros((4, 0), np.float32))
-    assert len(dist.GridPart.merge([empty, empty])) == 0
-
-
-def test_label_counts_sum_like_one_accumulator():
-    rng = np.random.default_rng(1)
-    whole = CellLabelCounts(0.5)
-    parts = []
-    for _ in range(4):
-        pts = rng.normal(0, 3, (500, 3))
-        lab = rng.integers(0, 3, 500)
-        whole.add(pts, lab)
-        one = CellLabelCounts(0.5)
-        one.add(pts, lab)
-        parts.append(one.counts())
-    got = dist.sum_label_counts(parts)
-    for a, b in zip(whole.counts(), got, strict=True):
-        np.testing.assert_array_equal(a, b)
-    assert len(dist.sum_label_counts([])[0]) == 0
-
-
 def test_em_on_shards_equals_em_on_the_merged_map():
     rng = np.random.default_rng(2)
     grid = CountingGrid(map_config("dynmap", voxel_size=0.5))
@@ -397,37 +334,16 @@ def test_em_on_shards_equals_em_on_the_merged_map():
         grid.insert_scan(rng.normal(0, 5, (400, 3)), pose)
     for tol, max_it in ((1e-4, 100), (1e-2, 100), (1e-9, 7)):
         want = em_static_map(grid, 0.1, tol, max_it)
-        shards = [dist.GridPart.of(p) for p in grid.partition(3)]
-        hist = [dist._em_history({"all-static": s}, 0.1, max_it) for s in shards]
+        parts = [GridPart.of(p) for p in grid.partition(3)]
+        hist = [shards.em_history({"all-static": s}, 0.1, max_it) for s in parts]
         rounds, converged = dist.em_rounds(hist, tol, max_it)
         assert (rounds, converged) == (want.iterations, want.converged)
-        got = [dist._em_shard({"all-static": s}, 0.1, rounds, None, k)[1]
-               for k, s in enumerate(shards)]
+        got = [shards.em_shard({"all-static": s}, 0.1, rounds, None, k)[1]
+               for k, s in enumerate(parts)]
         total = got[0]
         for g in got[1:]:
             total = total + g
         assert_same_map(want.grid.to_cells(), total.to_cells(), exact=True)
-
-
-def test_streamed_export_equals_the_merged_export(tmp_path):
-    rng = np.random.default_rng(3)
-    grid = random_grid(rng, scans=4, track=True)
-    files = []
-    for k, part in enumerate(grid.partition(3)):
-        files.append(tmp_path / f"shard_{k:02d}.npz")
-        save_map(files[-1], part)
-    for suffix, read in ((".ply", read_ply), (".pcd", read_pcd)):
-        n = dist.export_static_map_shards(tmp_path / f"streamed{suffix}", files)
-        assert n == export_static_map(tmp_path / f"whole{suffix}", grid) > 0
-        a, b = read(tmp_path / f"streamed{suffix}"), read(tmp_path / f"whole{suffix}")
-        assert list(a) == list(b)
-        order_a = np.lexsort((a["z"], a["y"], a["x"]))
-        order_b = np.lexsort((b["z"], b["y"], b["x"]))
-        for name in a:
-            np.testing.assert_array_equal(a[name][order_a], b[name][order_b])
-    assert not list(tmp_path.glob(".*tmp"))
-    with pytest.raises(ValueError, match="suffix"):
-        dist.export_static_map_shards(tmp_path / "x.txt", files)
 
 
 def test_options_are_checked():

@@ -119,7 +119,7 @@ def test_train_and_evaluate_on_real_kitti_frames(kitti_object_dir, tiny_config, 
 
     cfg = tiny_config(kitti_object_dir, "kitti-object", epochs=1, augment=False)
     cfg = cfg.model_copy(update={"sensor": "hdl64e", "val_split": 0.0})
-    train_run(cfg, tmp_path / "run", progress=False, echo=None)
+    train_run(cfg, tmp_path / "run", progress=False)
     m = evaluate_run(tmp_path / "run" / "best.pt", kitti_object_dir, tmp_path / "ev",
                      threads=1, progress=False)
     assert m["view"] == "camera" and m["ordered"] and m["scans"] == 4

@@ -13,8 +13,9 @@ import pytest
 from typer.testing import CliRunner
 
 from dynmap.cli import app
-from dynmap.io.mapfiles import load_map, read_ply
-from dynmap.pipeline.mapping import make_run_config, run_maps
+from dynmap.io.mapfiles import load_map
+from dynmap.io.pointcloud import read_ply
+from dynmap.pipeline.mapping import RunState, make_run_config, run_maps
 
 runner = CliRunner()
 
@@ -106,17 +107,16 @@ def test_probabilities_folder_is_used_as_p(tiny_seq, tmp_path):
 
 KILL_SCRIPT = """
 import json, os, signal, sys
-from dynmap.pipeline import mapping
-from dynmap.pipeline.mapping import MapRunConfig, run_maps
+from dynmap.pipeline.mapping import MapRunConfig, RunState, run_maps
 
-save = mapping.SequenceMapper.save_checkpoint
+save = RunState.save
 
-def save_then_die(self, folder, next_position):
-    save(self, folder, next_position)
+def save_then_die(self, folder, next_position, cfg):
+    save(self, folder, next_position, cfg)
     if next_position == 2:
         os.kill(os.getpid(), signal.SIGKILL)  # no clean-up, as a crash or an OOM kill
 
-mapping.SequenceMapper.save_checkpoint = save_then_die
+RunState.save = save_then_die
 run_maps(MapRunConfig(**json.loads(sys.argv[1])), sys.argv[2], progress=False)
 """
 
@@ -145,10 +145,26 @@ def test_resume_after_a_real_kill_gives_the_uninterrupted_map(tiny_seq, tmp_path
     assert resumed["labelled_scans"] == straight["labelled_scans"] == 4
 
 
-def test_resume_refuses_other_settings(tiny_seq, tmp_path):
+class _Stopped(Exception):
+    """Raised right after a checkpoint, to stop a run as a kill would (in this process)."""
+
+
+def test_resume_refuses_other_settings(tiny_seq, tmp_path, monkeypatch):
     cfg = make_run_config(data=str(tiny_seq), methods=["all-static"], sensor="vlp16",
                           checkpoint_every=1)
-    assert run_maps(cfg, tmp_path, progress=False, stop_after=2) == {"stopped_at": 2}
+    save = RunState.save
+
+    def save_then_stop(self, folder, next_position, config):
+        save(self, folder, next_position, config)
+        if next_position == 2:
+            raise _Stopped
+
+    with monkeypatch.context() as m:
+        m.setattr(RunState, "save", save_then_stop)
+        with pytest.raises(_Stopped):
+            run_maps(cfg, tmp_path, progress=False)
+    state = json.loads((tmp_path / "checkpoint" / "state.json").read_text())
+    assert state["next_position"] == 2  # stopped at scan 2, checkpointed
     other = make_run_config(data=str(tiny_seq), methods=["all-static"], sensor="vlp16",
                             checkpoint_every=1, stride=2)
     with pytest.raises(ValueError, match="other settings"):

@@ -71,7 +71,7 @@ cfg = TrainRunConfig.model_validate_json(sys.argv[1])
 def kill(trainer, rec):
     if rec.epoch == 1:
         os.kill(os.getpid(), signal.SIGKILL)  # no clean-up, as a crash or an OOM kill
-train_run(cfg, sys.argv[2], progress=False, on_epoch_end=kill, echo=None)
+train_run(cfg, sys.argv[2], progress=False, on_epoch_end=kill)
 """
 
 
@@ -95,7 +95,7 @@ def test_resume_after_a_real_kill_ends_as_an_uninterrupted_run(tiny_seq, tiny_co
     from dynmap.pipeline.train import train_run
 
     whole = tmp_path / "whole"
-    train_run(cfg, whole, progress=False, echo=None)
+    train_run(cfg, whole, progress=False)
     a = torch.load(whole / "last.pt", weights_only=True)
     b = torch.load(killed / "last.pt", weights_only=True)
     assert b["training"]["epoch"] == 3

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import typer
 
 from dynmap import __version__
@@ -29,6 +31,23 @@ def main(
                                  help="Print the version and exit."),
 ) -> None:
     """dynmap command-line interface."""
+    show_logging()
+
+
+class _EchoHandler(logging.Handler):
+    """Log records as lines on the terminal (resolved at each record, so a captured or
+    redirected stdout gets them)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        typer.echo(self.format(record))
+
+
+def show_logging(level: int = logging.INFO) -> None:
+    """Print the library's log messages (``dynmap.*`` loggers) from ``level`` on."""
+    logger = logging.getLogger("dynmap")
+    if not any(isinstance(h, _EchoHandler) for h in logger.handlers):
+        logger.addHandler(_EchoHandler())
+    logger.setLevel(level)
 
 
 def fail(message: str) -> None:

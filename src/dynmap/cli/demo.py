@@ -27,13 +27,13 @@ def demo(
     DUFOMap), score them against the exact ground truth, print the table and write
     report.md / report.html into --out."""
     from dynmap.errors import DataError
-    from dynmap.pipeline.run import print_table, run_demo
+    from dynmap.pipeline.run import run_demo, table_text
 
     try:
         metrics = run_demo(out, scans=scans, seed=seed, model=model,
                            methods=[m.strip() for m in methods.split(",") if m.strip()],
-                           progress=progress, echo=typer.echo)
+                           progress=progress)
     except (DataError, ValueError, FileExistsError) as exc:
         fail(str(exc))
-    print_table(metrics, echo=typer.echo)
+    typer.echo(table_text(metrics))
     typer.echo(f"report: {out / 'report.html'} (and report.md)")

@@ -8,8 +8,8 @@ import typer
 
 from dynmap.cli.app import app, fail
 
-#: CLI option name -> key of TrainConfig
-_TRAINING_KEYS = {
+#: CLI option name -> field of TrainConfig (the ``training`` section)
+TRAINING_OPTIONS = {
     "model": "model", "channels": "channels", "epochs": "epochs", "batch_size": "batch_size",
     "lr": "lr", "weight_decay": "weight_decay", "class_weights": "class_weights",
     "seed": "seed", "device": "device", "workers": "workers", "threads": "threads",
@@ -18,6 +18,12 @@ _TRAINING_KEYS = {
     "augment_per_image": "augment_per_image", "crop_width": "crop_width",
     "model_kwargs": "model_kwargs",
 }
+#: CLI option name -> field of TrainRunConfig
+RUN_OPTIONS = {name: name for name in (
+    "data", "format", "val_data", "val_split", "train_list", "val_list", "max_scans",
+    "max_val_scans", "sensor", "ordered", "box_grow")}
+#: options that are not configuration
+NON_CONFIG_OPTIONS = ("out", "model_arg", "resume", "progress", "config")
 _MAY_CHANGE_ON_RESUME = {"device", "workers", "threads"}
 
 
@@ -113,6 +119,8 @@ def train(
                                 "only --device, --workers and --threads may be changed."),
     progress: bool = typer.Option(True, "--progress/--no-progress",
                                   help="Show a progress bar."),
+    config: Path = typer.Option(None, "--config", help="Start from the config.yaml a previous "
+                                "training run wrote; options given here replace its values."),
 ) -> None:
     """Train a network that predicts, per range-image pixel, the probability that it shows a
     movable object. Writes checkpoints after every epoch (last.pt to resume, best.pt for
@@ -141,28 +149,32 @@ def train(
                    box_grow=box_grow)
         training = {k: v for k, v in given.items() if v is not None}
         run = {k: v for k, v in run.items() if v is not None}
+        if config is not None and not resume:
+            base = load_run_config(config)
+            run = {**base.model_dump(exclude={"training"}), **run}
+            training = {**base.training.model_dump(), **training}
         if resume:
             saved = load_run_config(out)
             diff = [k for k, v in run.items() if getattr(saved, k) != v]
             diff += [k for k, v in training.items() if k not in _MAY_CHANGE_ON_RESUME
-                     and getattr(saved.training, _TRAINING_KEYS[k]) != v]
+                     and getattr(saved.training, TRAINING_OPTIONS[k]) != v]
             if diff:
                 fail(f"--resume continues {out} with its saved configuration; these options "
                      f"differ from it: {', '.join(sorted(diff))}")
             summary = train_run(None, out, resume=True, device=training.get("device"),
                                 workers=training.get("workers"),
-                                threads=training.get("threads"), progress=progress,
-                                echo=typer.echo)
+                                threads=training.get("threads"), progress=progress)
         else:
-            if data is None:
-                fail("--data is required (the folder of labelled scans to train on)")
+            if "data" not in run:
+                fail("--data is required (the folder of labelled scans to train on), or "
+                     "--config FILE of a previous run")
             if "format" not in run:
-                run["format"] = detect_format(data)
+                run["format"] = detect_format(run["data"])
             if run["format"] not in ("kitti-object", "semantickitti"):
                 fail(f"training needs labelled data: --format kitti-object or semantickitti "
                      f"(the folder looks like {run['format']!r})")
             cfg = TrainRunConfig(**run, training=training)
-            summary = train_run(cfg, out, progress=progress, echo=typer.echo)
+            summary = train_run(cfg, out, progress=progress)
     except ValidationError as exc:
         fail("invalid option: " + "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}"
                                             for e in exc.errors()))

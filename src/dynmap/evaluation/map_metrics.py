@@ -34,11 +34,12 @@ A figure whose denominator is empty is NaN.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from dynmap.mapping.grid import pack_keys
+from dynmap.mapping.cells import pack_keys
 
 __all__ = [
     "CellLabelCounts",
@@ -276,9 +277,27 @@ class CellLabelCounts:
     def from_counts(cls, voxel_size: float, cells, n_static, n_dynamic) -> CellLabelCounts:
         """Rebuild from :meth:`counts` output (a checkpoint, or a worker's partial)."""
         out = cls(voxel_size)
+        out.add_counts(cells, n_static, n_dynamic)
+        return out
+
+    def add_counts(self, cells, n_static, n_dynamic) -> None:
+        """Add per-cell counts (:meth:`counts` output of another accumulator)."""
         cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
         if len(cells):
-            out._push(cells, np.asarray(n_static, np.int64), np.asarray(n_dynamic, np.int64))
+            self._push(cells, np.asarray(n_static, np.int64), np.asarray(n_dynamic, np.int64))
+
+    @classmethod
+    def merge(cls, parts: Sequence[CellLabelCounts]) -> CellLabelCounts:
+        """The sum of accumulators of the same voxel size (e.g. of chunks of a sequence):
+        the same counts as one accumulator fed every scan."""
+        if not parts:
+            raise ValueError("nothing to merge")
+        out = cls(parts[0].voxel_size)
+        for part in parts:
+            if part.voxel_size != out.voxel_size:
+                raise ValueError(f"cannot merge ground truth at voxel sizes {out.voxel_size} "
+                                 f"and {part.voxel_size}")
+            out.add_counts(*part.counts())
         return out
 
     def counts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

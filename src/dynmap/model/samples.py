@@ -31,7 +31,8 @@ Pixel labels come from the point that gives the pixel its range (``pixel_point``
   the 20 images draws its own window;
 * ``full``: all columns — validation and inference where labels cover 360°.
 
-Windows are zero-padded (labels 2) to powers of two as in the paper (:class:`CropPad`).
+Windows are zero-padded (labels 2) to powers of two as in the paper
+(:class:`~dynmap.model.window.CropPad`; the windows live in :mod:`dynmap.model.window`).
 
 **Decision: crop before augmenting.** The paper trains on 512 × 64 crops; augmenting the crop
 keeps the augmentations' pixel parameters (translate ±50 columns, crop 0.8–0.9 of each side)
@@ -61,17 +62,23 @@ from dynmap.model.labels import (
     pixel_labels,
     semantickitti_point_labels,
 )
-from dynmap.projection import (
-    CHANNELS,
+from dynmap.model.window import (
+    VIEWS,
     CropPad,
-    RangeImage,
-    estimate_elevation_table,
-    project_scan,
-    rings_from_scan_order,
+    ViewInput,
+    check_channels,
+    make_crop,
+    parse_channels,
+    view_input,
 )
+from dynmap.projection import RangeImage, estimate_elevation_table, project_scan
 from dynmap.sensors import SensorModel
 
-VIEWS = ("camera", "random", "full")
+__all__ = ["LABEL_KINDS", "VIEWS", "Sample", "SampleConfig", "ViewInput", "channel_sums",
+           "check_channels", "label_kind", "make_crop", "matched_sensor", "means_stds",
+           "parse_channels", "png_size", "point_labels", "scan_samples", "shifted_origins",
+           "view_for", "view_input"]
+
 #: Label sources: KITTI object boxes (camera field of view only) or per-point classes (360°).
 LABEL_KINDS = ("boxes", "semantic")
 
@@ -158,24 +165,6 @@ class Sample:
         return self.params is not None
 
 
-def check_channels(channels: tuple[str, ...] | list[str]) -> tuple[str, ...]:
-    """Validate modality names; returns them as a tuple."""
-    names = tuple(channels)
-    if not names:
-        raise ValueError("need at least one channel")
-    bad = [c for c in names if c not in CHANNELS]
-    if bad:
-        raise ValueError(f"unknown channel(s) {', '.join(bad)}; known: {', '.join(CHANNELS)}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"channel listed twice in {', '.join(names)}")
-    return names
-
-
-def parse_channels(text: str) -> tuple[str, ...]:
-    """``"rangediff,intensity,height"`` → validated tuple (case-insensitive, spaces allowed)."""
-    return check_channels(tuple(c.strip().lower() for c in text.split(",") if c.strip()))
-
-
 # ----------------------------------------------------------------------------- labels
 
 
@@ -233,18 +222,6 @@ def view_for(kind: str, training: bool) -> str:
 # ----------------------------------------------------------------------------- geometry
 
 
-def scan_rings(points: np.ndarray, sensor: SensorModel, ring: np.ndarray | None = None,
-               ordered: bool = False) -> np.ndarray | None:
-    """Beam index per point for the ordered path: ``ring`` if given, else recovered from the
-    KITTI point order when ``ordered`` (:func:`dynmap.projection.rings_from_scan_order`);
-    None = the unordered path."""
-    if ring is not None:
-        return np.asarray(ring)
-    if ordered and len(points):
-        return rings_from_scan_order(points, sensor)
-    return None
-
-
 def matched_sensor(points: np.ndarray, ring: np.ndarray, sensor: SensorModel) -> SensorModel:
     """``sensor`` with the elevation table estimated from an ordered scan (same name and
     columns); ``sensor`` itself where the estimate is unusable (beams not strictly ordered)."""
@@ -260,20 +237,6 @@ def shifted_origins(rng: np.random.Generator, n: int, radius: float = 1.0) -> np
     r = radius * np.sqrt(rng.random(n))
     a = rng.uniform(0.0, 2 * np.pi, n)
     return np.stack([r * np.cos(a), r * np.sin(a), np.zeros(n)], 1)
-
-
-def make_crop(view: str, sensor: SensorModel, width: int,
-              rng: np.random.Generator | None = None) -> CropPad:
-    """The column window of ``view`` (random windows need ``rng``)."""
-    if view == "camera":
-        return CropPad.forward(sensor, width)
-    if view == "random":
-        if rng is None:
-            raise ValueError("a random view needs a random generator")
-        return CropPad.make(sensor.shape, int(rng.integers(sensor.cols)), width)
-    if view == "full":
-        return CropPad.make(sensor.shape)
-    raise ValueError(f"unknown view {view!r}; known: {', '.join(VIEWS)}")
 
 
 def _crop_sample(ri: RangeImage, channels: tuple[str, ...], labels_full: np.ndarray,
@@ -325,46 +288,6 @@ def scan_samples(points: np.ndarray, intensity: np.ndarray | None, labels: np.nd
                 out.append(Sample(aug.channels, aug.labels, aug.valid, origin, k, aug.params,
                                   crop, None))
     return out
-
-
-@dataclass(frozen=True, eq=False)
-class ViewInput:
-    """A scan prepared for the network in one view (validation, evaluation, prediction).
-
-    Attributes:
-        channels: (C, H', W') float32 raw modalities of the window, padded.
-        crop: the window.
-        point_pixel: (N,) int64 flat index of every point's pixel in the padded window (−1:
-            the point is outside the window or the image).
-        image: the full range image (for pictures; ``image.valid`` etc.).
-    """
-
-    channels: np.ndarray
-    crop: CropPad
-    point_pixel: np.ndarray
-    image: RangeImage
-
-    def point_values(self, window_values: np.ndarray, fill: float = np.nan) -> np.ndarray:
-        """(H', W') per-pixel values of the window → (N,) float32 per point (``fill``
-        where a point has no pixel in the window)."""
-        flat = np.asarray(window_values, dtype=np.float32).reshape(-1)
-        out = np.full(len(self.point_pixel), fill, dtype=np.float32)
-        inside = self.point_pixel >= 0
-        out[inside] = flat[self.point_pixel[inside]]
-        return out
-
-
-def view_input(points: np.ndarray, intensity: np.ndarray | None, sensor: SensorModel,
-               channels: tuple[str, ...], view: str = "full", ring: np.ndarray | None = None,
-               crop_width: int | None = None, fov_margin_deg: float = 5.0) -> ViewInput:
-    """Project a scan from its own origin and cut the ``camera`` or ``full`` window."""
-    if view == "random":
-        raise ValueError("the random view is for training only; use camera or full")
-    ri = project_scan(points, intensity, sensor, ring=ring, fov_margin_deg=fov_margin_deg)
-    width = crop_width if crop_width is not None else max(1, sensor.cols // 4)
-    crop = make_crop(view, sensor, width)
-    return ViewInput(crop.apply(ri.channels(check_channels(channels)), 0.0), crop,
-                     crop.crop_point_pixel(ri.point_pixel), ri)
 
 
 def channel_sums(sample_channels: np.ndarray, valid: np.ndarray) -> np.ndarray:

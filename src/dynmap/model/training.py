@@ -66,11 +66,11 @@ from dynmap.model.samples import (
     channel_sums,
     check_channels,
     means_stds,
-    scan_rings,
     scan_samples,
     view_for,
-    view_input,
 )
+from dynmap.model.window import view_input
+from dynmap.projection import scan_rings
 from dynmap.sensors import SensorModel
 
 

@@ -32,30 +32,35 @@ from dynmap.io.atomic import atomic_write_bytes, atomic_write_text
 from dynmap.io.frame import Frame
 from dynmap.io.kitti import write_semantic_label
 from dynmap.io.readers import DatasetReader, detect_format, open_dataset
-from dynmap.model.resolve import LoadedModel, open_model
-from dynmap.model.samples import ViewInput, scan_rings, view_input
+from dynmap.model.predictor import Predictor
+from dynmap.model.resolve import LoadedModel
+from dynmap.model.window import ViewInput, view_input
 from dynmap.pipeline.progress import SCANS_PER_S, progress_bar
-from dynmap.sensors import SensorModel, get_sensor
+from dynmap.sensors import SensorModel
 from dynmap.timing import StageTimer
 
 
 @dataclass
 class InferenceSetup:
-    """A model and a dataset opened together, agreeing on sensor and projection path."""
+    """A predictor and a dataset opened together, agreeing on sensor and projection path."""
 
-    model: LoadedModel
+    predictor: Predictor
     reader: DatasetReader
     format: str
-    sensor: SensorModel
     ordered: bool
-    crop_width: int | None
+
+    @property
+    def model(self) -> LoadedModel:
+        return self.predictor.model
+
+    @property
+    def sensor(self) -> SensorModel:
+        return self.predictor.sensor
 
     def run(self, frame: Frame, view: str) -> tuple[ViewInput, np.ndarray]:
         """Project ``frame`` and predict: the view input and (H', W') float32 p(dynamic)."""
-        ring = scan_rings(frame.points, self.sensor, frame.ring, self.ordered)
-        vi = view_input(frame.points, frame.intensity, self.sensor, self.model.channels, view,
-                        ring, self.crop_width)
-        return vi, np.asarray(self.model.predictor(vi.channels), dtype=np.float32)
+        return self.predictor.predict_view(frame.points, frame.intensity, frame.ring,
+                                           self.ordered, view)
 
 
 def open_inference(model: str | Path, data: str | Path, format: str = "auto",
@@ -73,22 +78,17 @@ def open_inference(model: str | Path, data: str | Path, format: str = "auto",
     """
     if ordered not in ("auto", "yes", "no"):
         raise ValueError(f"ordered must be auto, yes or no, not {ordered!r}")
-    lm = open_model(model, backend, device, threads, export_to)
-    sens = get_sensor(sensor) if sensor else (lm.sensor or get_sensor("hdl64e"))
+    predictor = Predictor(model, backend=backend, device=device, threads=threads,
+                          sensor=sensor or None, export_to=export_to)
     fmt = detect_format(data) if format == "auto" else format
-    reader = open_dataset(data, fmt, sensor=sens)
+    reader = open_dataset(data, fmt, sensor=predictor.sensor)
     use = reader.ordered if ordered == "auto" else ordered == "yes"
-    setup = InferenceSetup(lm, reader, fmt, sens, use, lm.meta.get("crop_width"))
+    setup = InferenceSetup(predictor, reader, fmt, use)
     if intensity_mean is not None:
-        if "intensity" not in lm.channels:
+        if "intensity" not in predictor.channels:
             raise ValueError("--intensity-mean: the model takes no intensity channel")
-        value = data_channel_mean(setup, "intensity") if intensity_mean == "auto" \
-            else float(intensity_mean)
-        means = list(lm.predictor.means if lm.predictor.means is not None
-                     else [0.0] * len(lm.channels))
-        means[lm.channels.index("intensity")] = value
-        lm.predictor.means = means  # both predictors normalise with this attribute
-        lm.meta = {**lm.meta, "means": means, "intensity_mean_override": value}
+        predictor.set_intensity_mean(data_channel_mean(setup, "intensity")
+                                     if intensity_mean == "auto" else float(intensity_mean))
     return setup
 
 
@@ -100,7 +100,7 @@ def data_channel_mean(setup: InferenceSetup, channel: str, scans: int = 20) -> f
     total = count = 0.0
     for i in picks:
         frame = setup.reader[int(i)]
-        ring = scan_rings(frame.points, setup.sensor, frame.ring, setup.ordered)
+        ring = setup.predictor.rings(frame.points, frame.ring, setup.ordered)
         vi = view_input(frame.points, frame.intensity, setup.sensor, (channel,), "full", ring)
         valid = vi.image.valid
         total += float(vi.image.channel(channel)[valid].astype(np.float64).sum())
@@ -155,24 +155,20 @@ def predict_run(model: str | Path, data: str | Path, out: str | Path, format: st
     points = 0
     from dynmap.viz.range_image import save_range_and_probability_png
 
+    def write_labels(frame: Frame, p: np.ndarray) -> None:
+        cls = np.where(p >= threshold, dynamic_class, static_class)  # NaN: static
+        (out / "labels").mkdir(exist_ok=True)
+        write_semantic_label(out / "labels" / f"{frame.frame_id}.label", cls)
+
     start = time.perf_counter()
     with progress_bar(progress, "[bold]predict[/] {task.description}", SCANS_PER_S) as bar:
         task = bar.add_task(str(data), total=n, rate=0.0)
         for i in range(n):
-            with timer("read"):
-                frame = reader[i]
-            with timer("predict"):
-                vi, p_win = setup.run(frame, view)
-            p = to_file_order(vi.point_values(p_win), frame)
+            frame, vi, p_win, p = predict_to_file(setup, i, view, out, timer,
+                                                  write_labels if labels else None)
             nan_points += int(np.isnan(p).sum())
             points += len(p)
             fid = frame.frame_id
-            with timer("write"):
-                save_npy(out / "probabilities" / f"{fid}.npy", p.astype(np.float16))
-                if labels:
-                    cls = np.where(p >= threshold, dynamic_class, static_class)  # NaN: static
-                    (out / "labels").mkdir(exist_ok=True)
-                    write_semantic_label(out / "labels" / f"{fid}.label", cls)
             if png:
                 with timer("picture"):
                     (out / "pictures").mkdir(exist_ok=True)
@@ -183,16 +179,42 @@ def predict_run(model: str | Path, data: str | Path, out: str | Path, format: st
                         p_win[:h, :w], crop.apply(vi.image.valid, False)[:h, :w],
                         title=f"{fid}:")
             bar.update(task, advance=1, rate=(i + 1) / (time.perf_counter() - start))
-    summary = {
+    summary = inference_summary(setup, view, n, points, nan_points, timer, threshold=threshold,
+                                labels=labels, dynamic_class=dynamic_class,
+                                static_class=static_class)
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
+    return summary
+
+
+def predict_to_file(setup: InferenceSetup, index: int, view: str, out: Path,
+                    timer: StageTimer, also_write=None
+                    ) -> tuple[Frame, ViewInput, np.ndarray, np.ndarray]:
+    """Read scan ``index``, predict it in ``view`` and write ``probabilities/<id>.npy``
+    (float16, file order, NaN where there is no prediction) and whatever
+    ``also_write(frame, p)`` writes; stages ``read``, ``predict``, ``write``. Returns the
+    frame, the view input, the window's p and the (N_file,) p."""
+    with timer("read"):
+        frame = setup.reader[index]
+    with timer("predict"):
+        vi, p_win = setup.run(frame, view)
+    p = to_file_order(vi.point_values(p_win), frame)
+    with timer("write"):
+        save_npy(out / "probabilities" / f"{frame.frame_id}.npy", p.astype(np.float16))
+        if also_write is not None:
+            also_write(frame, p)
+    return frame, vi, p_win, p
+
+
+def inference_summary(setup: InferenceSetup, view: str, scans: int, points: int,
+                      nan_points: int, timer: StageTimer, **extra) -> dict:
+    """What ``summary.json`` of a prediction run says (``extra`` before the timing)."""
+    return {
         "model": str(setup.model.path), "backend": setup.model.backend,
         "onnx": None if setup.model.onnx_path is None else str(setup.model.onnx_path),
         "channels": list(setup.model.channels), "means": setup.model.predictor.means,
         "intensity_mean_override": setup.model.meta.get("intensity_mean_override"),
         "sensor": setup.sensor.name,
-        "ordered": setup.ordered, "format": setup.format, "view": view, "scans": n,
-        "points": points, "points_without_probability": nan_points,
-        "threshold": threshold, "labels": labels, "dynamic_class": dynamic_class,
-        "static_class": static_class, "timing": timer.summary(),
+        "ordered": setup.ordered, "format": setup.format, "view": view, "scans": scans,
+        "points": points, "points_without_probability": nan_points, **extra,
+        "timing": timer.summary(),
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
-    return summary

@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import Any
 
 from dynmap.config import save_config
-from dynmap.pipeline.mapping import (
-    METHOD_LABELS,
-    MapRunConfig,
-    comparison_rows,
-    comparison_table,
-    make_run_config,
-    run_maps,
-)
+from dynmap.pipeline.mapping import MapRunConfig, RunResults, make_run_config, run_maps
 from dynmap.pipeline.report import Section, Table, write_report
+
+log = logging.getLogger(__name__)
 
 PAPER_HZ = 20.0
 #: the stages of the online pipeline, in order (map insertion is the dynmap map's)
@@ -24,24 +20,26 @@ STAGES = (("read", "read scan"), ("projection", "projection + modalities"),
           ("normals", "normals + no-return beams"), ("insert dynmap", "map insertion"))
 
 
-def timing_table(metrics: dict[str, Any]) -> Table:
+def _results(results: RunResults | dict[str, Any]) -> RunResults:
+    return results if isinstance(results, RunResults) else RunResults.model_validate(results)
+
+
+def timing_table(results: RunResults | dict[str, Any]) -> Table:
     """Per-stage median and 95th percentile ms per scan and the resulting rate."""
-    t = metrics["timing_ms"]
+    r = _results(results)
+    t = r.timing_ms
     rows = []
-    total_med = 0.0
     for key, label in STAGES:
         if key in t:
-            rows.append([label, t[key]["median_ms"], t[key]["p95_ms"]])
-            total_med += t[key]["median_ms"]
-    pipe = metrics.get("pipeline_ms_per_scan") or {}
-    if pipe.get("median"):
-        rows.append(["whole scan (sum of the stages)", pipe["median"], pipe["p95"]])
-        hz = 1e3 / pipe["median"]
-        rows.append(["rate [Hz] from the sum (paper: 20 Hz on a GTX 980)", hz,
-                     1e3 / pipe["p95"]])
-    if metrics.get("stream_scans_per_second"):
+            rows.append([label, t[key].median_ms, t[key].p95_ms])
+    pipe = r.pipeline_ms_per_scan
+    if pipe.median:
+        rows.append(["whole scan (sum of the stages)", pipe.median, pipe.p95])
+        rows.append(["rate [Hz] from the sum (paper: 20 Hz on a GTX 980)", 1e3 / pipe.median,
+                     1e3 / pipe.p95])
+    if r.stream_scans_per_second:
         rows.append(["rate [Hz] measured over the whole stream, every map included",
-                     metrics["stream_scans_per_second"], None])
+                     r.stream_scans_per_second, None])
     return Table(["stage", "median ms", "p95 ms"], rows,
                  formats={"median ms": "{:.1f}", "p95 ms": "{:.1f}"},
                  caption="Rate rows: scans per second at the median and at the 95th "
@@ -49,17 +47,17 @@ def timing_table(metrics: dict[str, Any]) -> Table:
                          "stream can run faster than the sum of the stages.")
 
 
-def write_run_report(out: Path, metrics: dict[str, Any], cfg: MapRunConfig, title: str,
-                     intro: list[str]) -> tuple[Path, Path]:
+def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRunConfig,
+                     title: str, intro: list[str]) -> tuple[Path, Path]:
     """``report.md`` and a self-contained ``report.html`` in ``out``."""
     import yaml
 
-    rows = [r for r in comparison_rows_from_metrics(metrics)]
+    r = _results(results)
     sections = [Section("What this is", text=intro)]
     res = Section("Maps compared")
-    if metrics["labelled_scans"]:
+    if r.labelled_scans:
         res.text.append(
-            f"{metrics['scans']} scans, {metrics['labelled_scans']} with ground-truth labels. "
+            f"{r.scans} scans, {r.labelled_scans} with ground-truth labels. "
             "**dynamic cells removed**: share of ground-truth dynamic cells (movable objects, "
             "parked or moving) that the static map (m = α/(α+β) ≥ 0.5) does not contain — the "
             "paper's 95.66 % vs 78.25 %. **static cells kept**: share of ground-truth static "
@@ -68,22 +66,22 @@ def write_run_report(out: Path, metrics: dict[str, Any], cfg: MapRunConfig, titl
             "cell is static). ms / scan: time of that method's own work per scan on this "
             "machine (projection and inference are charged to every method that needs them).")
     else:
-        res.text.append(f"{metrics['scans']} scans; no labels, so no accuracy figures.")
-    res.tables.append(comparison_table(rows))
-    for name, why in metrics.get("skipped", {}).items():
+        res.text.append(f"{r.scans} scans; no labels, so no accuracy figures.")
+    res.tables.append(r.comparison_table())
+    for name, why in r.skipped.items():
         res.text.append(f"`{name}` skipped: {why}")
-    iou = metrics.get("network_iou")
+    iou = r.network_iou
     if iou:
         res.text.append(
             f"Network IoU on the labelled points (static / dynamic / mean): "
-            f"{iou['iou_static']:.3f} / {iou['iou_dynamic']:.3f} / {iou['iou_mean']:.3f} "
+            f"{iou.iou_static:.3f} / {iou.iou_dynamic:.3f} / {iou.iou_mean:.3f} "
             "(paper, KITTI object, rangeDiff+intensity+height: 0.965 / 0.695 / 0.830).")
     sections.append(res)
-    pics = metrics.get("pictures", {})
+    pics = r.pictures
     fig = Section("Pictures")
-    for f in metrics.get("figures", []):
-        fig.figures.append((f["path"], f"Fig. 1: range image of scan {f['frame']} (blue near, "
-                                       "red far) and the predicted dynamic probability"))
+    for f in r.figures:
+        fig.figures.append((f.path, f"Fig. 1: range image of scan {f.frame} (blue near, "
+                                    "red far) and the predicted dynamic probability"))
     if "mean_probability" in pics:
         fig.figures.append((pics["mean_probability"], "Fig. 4: mean predicted probability per "
                                                       "cell, top view (blue dynamic, red static)"))
@@ -93,42 +91,24 @@ def write_run_report(out: Path, metrics: dict[str, Any], cfg: MapRunConfig, titl
     if "static_map" in pics:
         fig.figures.append((pics["static_map"], "the static map, top view (max m over height)"))
     sections.append(fig)
-    if metrics.get("timing_ms"):
+    if r.timing_ms:
         sections.append(Section("Speed", text=[
             "Per-stage wall-clock time per scan of the online pipeline (read → projection → "
             "network → back-projection → insertion into the dynmap map), on this machine, "
             f"median and 95th percentile; peak memory of the process "
-            f"{metrics['peak_rss_MB']:.0f} MB."], tables=[timing_table(metrics)]))
+            f"{r.peak_rss_MB:.0f} MB."], tables=[timing_table(r)]))
     sections.append(Section("Configuration", code=[yaml.safe_dump(
         cfg.model_dump(mode="json"), sort_keys=False)]))
     return write_report(out, title, sections)
 
 
-def comparison_rows_from_metrics(metrics: dict[str, Any]) -> list[dict[str, Any]]:
-    """Rebuild the comparison rows from ``metrics.json`` content."""
-    rows = []
-    for key, m in metrics["methods"].items():
-        def pct(name, m=m):
-            v = m.get(name)
-            return None if v is None or v != v else round(v, 1)
-
-        rows.append({"method": METHOD_LABELS.get(key, key), "key": key,
-                     "dynamic_cells_removed": pct("dynamic_cells_removed"),
-                     "static_cells_kept": pct("static_cells_kept"), "SA": pct("SA"),
-                     "DA": pct("DA"), "AA": pct("AA"), "HA": pct("HA"),
-                     "ms_per_scan": round(1e3 * m["seconds_per_scan"], 1),
-                     "map_MB": None if m["map_MB"] != m["map_MB"] else round(m["map_MB"], 1),
-                     "note": m.get("note", "")})
-    return rows
-
-
 def run_pipeline(cfg: MapRunConfig, out: str | Path, resume: bool = False,
                  progress: bool = True, title: str | None = None,
-                 intro: list[str] | None = None, echo=print) -> dict[str, Any]:
+                 intro: list[str] | None = None) -> dict[str, Any]:
     """``dynmap run``: stream the scans through projection, network and map, then write the
     maps, per-scan probabilities, ``metrics.json`` and the report."""
     out = Path(out)
-    metrics = run_maps(cfg, out, resume=resume, progress=progress, echo=echo)
+    metrics = run_maps(cfg, out, resume=resume, progress=progress)
     write_run_report(out, metrics, cfg, title or f"dynmap run: {cfg.data}", intro or [
         f"`dynmap run` on `{cfg.data}` ({cfg.format}) with the `{cfg.model}` model and the "
         f"`{cfg.preset}` map preset."])
@@ -140,8 +120,7 @@ DEMO_METHODS = ["dynmap", "all-static", "em", "oracle", "paper", "paper-static",
 
 
 def run_demo(out: str | Path, scans: int = 80, seed: int = 7, model: str = "light",
-             methods: list[str] | None = None, progress: bool = True,
-             echo=print) -> dict[str, Any]:
+             methods: list[str] | None = None, progress: bool = True) -> dict[str, Any]:
     """``dynmap demo``: simulate the parking lot (a seed the shipped model never saw), map it
     with the shipped model and the baselines, evaluate against the exact ground truth, print
     the table and write the report."""
@@ -151,13 +130,13 @@ def run_demo(out: str | Path, scans: int = 80, seed: int = 7, model: str = "ligh
     t0 = time.perf_counter()
     sim_dir = out / "world"
     if not (sim_dir / "scene.json").exists():
-        echo(f"simulating the parking lot: {scans} scans, seed {seed} → {sim_dir}")
+        log.info("simulating the parking lot: %d scans, seed %d → %s", scans, seed, sim_dir)
         simulate("parking-lot", scans, seed, sim_dir, kitti_object=False, progress=progress,
                  overwrite=True)
     cfg = make_run_config(data=str(sim_dir / "sequences" / "00"), format="semantickitti",
                           methods=methods or DEMO_METHODS, model=model,
                           save_probabilities=True, figure_scans=2)
-    metrics = run_maps(cfg, out, progress=progress, echo=echo)
+    metrics = run_maps(cfg, out, progress=progress)
     save_config(out / "config.yaml", cfg)
     intro = [
         "The demo simulates a drive through the synthetic parking lot (the paper's mapping "
@@ -175,13 +154,15 @@ def run_demo(out: str | Path, scans: int = 80, seed: int = 7, model: str = "ligh
     return metrics
 
 
-def print_table(metrics: dict[str, Any], echo=print) -> None:
-    table = comparison_table(comparison_rows_from_metrics(metrics))
-    echo(table.plain())
-    iou = metrics.get("network_iou")
-    if iou:
-        echo(f"network IoU static {iou['iou_static']:.3f}  dynamic {iou['iou_dynamic']:.3f}  "
-             f"mean {iou['iou_mean']:.3f}")
+def table_text(results: RunResults | dict[str, Any]) -> str:
+    """The comparison table as plain text, and the network's IoU where it was measured."""
+    r = _results(results)
+    lines = [r.comparison_table().plain()]
+    if r.network_iou:
+        iou = r.network_iou
+        lines.append(f"network IoU static {iou.iou_static:.3f}  dynamic {iou.iou_dynamic:.3f}  "
+                     f"mean {iou.iou_mean:.3f}")
+    return "\n".join(lines)
 
 
-__all__ = ["comparison_rows", "print_table", "run_demo", "run_pipeline", "write_run_report"]
+__all__ = ["run_demo", "run_pipeline", "table_text", "timing_table", "write_run_report"]

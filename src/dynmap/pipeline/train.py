@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -49,6 +50,8 @@ from dynmap.model.training import (
 )
 from dynmap.pipeline.progress import progress_bar
 from dynmap.sensors import get_sensor
+
+log = logging.getLogger(__name__)
 
 #: dataset format -> label source
 FORMAT_KINDS = {"kitti-object": "boxes", "semantickitti": "semantic"}
@@ -243,8 +246,9 @@ def _epoch_line(rec: EpochRecord, epochs: int, best: bool) -> str:
 
 
 def load_run_config(out: str | Path) -> TrainRunConfig:
-    """The configuration saved in a run folder."""
-    path = Path(out) / "config.yaml"
+    """The configuration saved in a run folder (or the ``config.yaml`` file itself)."""
+    path = Path(out)
+    path = path if path.suffix in (".yaml", ".yml") else path / "config.yaml"
     if not path.exists():
         raise DataError(path, "no config.yaml: not a training run folder")
     try:
@@ -256,8 +260,7 @@ def load_run_config(out: str | Path) -> TrainRunConfig:
 def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
               device: str | None = None, workers: int | None = None,
               threads: int | None = None, progress: bool = True,
-              on_epoch_end: Callable[[Trainer, EpochRecord], None] | None = None,
-              echo: Callable[[str], None] | None = print) -> dict:
+              on_epoch_end: Callable[[Trainer, EpochRecord], None] | None = None) -> dict:
     """Train into the run folder ``out`` (module docstring), or continue it with ``resume``.
 
     Args:
@@ -266,7 +269,9 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
         device, workers, threads: override the configuration's (allowed on resume, e.g.
             another GPU; a different worker or thread count changes the numbers slightly).
         on_epoch_end: called after each epoch's files are written (rank 0 and others).
-        echo: one line per epoch (None: quiet).
+
+    Logs (``logging``, this module's logger) what is trained and one line per epoch (shown
+    above the progress bar where there is one).
 
     Returns:
         summary dict: main (this process is rank 0), epochs, best_epoch, best (score), last
@@ -305,13 +310,13 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
             if not resume:
                 save_config(out / "config.yaml", cfg)
         epochs = cfg.training.epochs
-        if main and echo is not None:
+        if main:
             n_val = len(val) if val is not None else 0
             what = "resuming at epoch" if resume else "starting at epoch"
-            echo(f"{len(train)} training scans × {trainer.sample_config.images_per_scan} "
-                 f"images, {n_val} validation scans; {trainer.batches_per_epoch} batches per "
-                 f"epoch; {what} {trainer.epoch + 1}/{epochs} on {trainer.device}"
-                 + (f" × {ctx.world} processes" if ctx.distributed else ""))
+            log.info(f"{len(train)} training scans × {trainer.sample_config.images_per_scan} "
+                     f"images, {n_val} validation scans; {trainer.batches_per_epoch} batches "
+                     f"per epoch; {what} {trainer.epoch + 1}/{epochs} on {trainer.device}"
+                     + (f" × {ctx.world} processes" if ctx.distributed else ""))
         with progress_bar(progress and main,
                           f"[bold]train[/] epoch {{task.fields[epoch]}}/{epochs}",
                           "loss {task.fields[loss]:.4f}", "{task.fields[rate]:.1f} img/s") as bar:
@@ -330,10 +335,10 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
                     atomic_write_text(out / "history.json", json.dumps(t.history, indent=1))
                     save_training_curve(out / "curve.png", t.history, out.name)
                     line = _epoch_line(rec, epochs, is_best)
-                    if echo is not None and progress:
+                    if progress:
                         bar.console.print(line)
-                    elif echo is not None:
-                        echo(line)
+                    else:
+                        log.info(line)
                     bar.update(task, completed=0, epoch=min(rec.epoch + 1, epochs))
                 if on_epoch_end is not None:
                     on_epoch_end(t, rec)

@@ -1,0 +1,179 @@
+"""The one inference path: a scan's points → beams → range image → network → per-point
+dynamic probability.
+
+:class:`Predictor` opens a model (:func:`~dynmap.model.resolve.open_model`) and runs it on
+scans, for every caller: the mapping pipeline and the Python API on whole 360° images
+(:meth:`Predictor.predict`, points outside the image get p = 0), ``dynmap predict`` /
+``evaluate`` in a view of the image (:meth:`Predictor.predict_view`, points outside the
+window get NaN). Beams are recovered in one place (:func:`dynmap.projection.scan_rings`).
+No file is written here; the model file is read once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dynmap.model.window import ViewInput, view_input
+from dynmap.projection import (
+    RangeImage,
+    back_project,
+    no_return_directions,
+    point_normals,
+    project_scan,
+    scan_rings,
+)
+from dynmap.sensors import HDL64E, SensorModel, get_sensor
+from dynmap.timing import StageTimer, timed
+
+__all__ = ["Predictor", "ScanResult", "back_project_probability"]
+
+
+@dataclass
+class ScanResult:
+    """What one scan turned into.
+
+    Attributes:
+        p: (N,) float32 dynamic probability per point (0 for points outside the image, and
+            for every point when no predictor is used).
+        image: the scan's range image (sensor frame, from the sensor's own origin).
+        p_image: (H, W) float32 per-pixel probability, or None without a predictor.
+        normals: (N, 3) float32 point normals from the range image, once computed.
+        no_return: (K, 3) directions of beams without a return, once computed (None: not
+            inserted).
+    """
+
+    p: np.ndarray
+    image: RangeImage
+    p_image: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    no_return: np.ndarray | None = None
+
+    def add_geometry(self, no_return_beams: bool) -> None:
+        """Compute the point normals and (with ``no_return_beams``) the no-return directions
+        the map update uses (:func:`~dynmap.projection.point_normals`,
+        :func:`~dynmap.projection.no_return_directions`)."""
+        self.normals = point_normals(self.image)
+        self.no_return = no_return_directions(self.image) if no_return_beams else None
+
+
+def back_project_probability(p_image: np.ndarray, image: RangeImage) -> np.ndarray:
+    """(N,) float32 probability of every point from its pixel; 0 outside the image."""
+    return back_project(p_image.astype(np.float32, copy=False), image.point_pixel, fill=0.0)
+
+
+class Predictor:
+    """Per-point probability that a point belongs to a movable object, from one scan.
+
+    Args:
+        model: ``"light"`` (ships with dynmap), ``"adapnet"`` (if installed), or a path to a
+            checkpoint (``.pt``), an ONNX file or a training run folder.
+        backend: ``auto`` (ONNX Runtime on the CPU where an ONNX file exists), ``onnx`` or
+            ``torch``.
+        device: torch device for the torch backend.
+        threads: intra-op threads (None: the backend's default).
+        sensor: sensor model name or object; default: the one the model was trained with,
+            else the HDL-64E.
+        intensity_mean: replace the model's stored intensity mean (another sensor's
+            reflectance scale, METHOD.md §1).
+        export_to: with ``backend="onnx"`` and a checkpoint without an ``.onnx`` beside it,
+            export one here first.
+    """
+
+    def __init__(self, model: str | Path = "light", *, backend: str = "auto",
+                 device: str = "cpu", threads: int | None = None,
+                 sensor: str | SensorModel | None = None,
+                 intensity_mean: float | None = None,
+                 export_to: str | Path | None = None) -> None:
+        from dynmap.model.resolve import open_model
+
+        self.model = open_model(model, backend, device, threads, export_to)
+        self.channels = self.model.channels
+        if isinstance(sensor, str):
+            sensor = get_sensor(sensor)
+        self.sensor: SensorModel = sensor or self.model.sensor or HDL64E
+        if intensity_mean is not None:
+            self.set_intensity_mean(intensity_mean)
+
+    @property
+    def backend(self) -> str:
+        return self.model.backend
+
+    @property
+    def means(self) -> list[float] | None:
+        """Per-channel means the network's input is normalised with."""
+        return self.model.predictor.means
+
+    @property
+    def crop_width(self) -> int | None:
+        """Columns of the camera window the model was trained on (None: a quarter)."""
+        return self.model.meta.get("crop_width")
+
+    def set_intensity_mean(self, value: float) -> None:
+        """Normalise the intensity channel with ``value`` instead of the stored mean.
+
+        Raises:
+            ValueError: the model takes no intensity channel.
+        """
+        if "intensity" not in self.channels:
+            raise ValueError("intensity mean given, but the model takes no intensity channel")
+        pred = self.model.predictor
+        means = list(pred.means if pred.means is not None else [0.0] * len(self.channels))
+        means[self.channels.index("intensity")] = float(value)
+        pred.means = means  # both backends normalise with this attribute
+        self.model.meta = {**self.model.meta, "means": means,
+                           "intensity_mean_override": float(value)}
+
+    # -- range images
+
+    def rings(self, points: np.ndarray, ring: np.ndarray | None = None,
+              ordered: bool = False) -> np.ndarray | None:
+        """Beam index per point (``ring``, or recovered from a KITTI-ordered scan), or None."""
+        return scan_rings(points, self.sensor, ring, ordered)
+
+    def project(self, points: np.ndarray, intensity: np.ndarray | None = None,
+                ring: np.ndarray | None = None, ordered: bool = False) -> RangeImage:
+        """The range image the predictor works on (ordered path with ``ring`` or, for a
+        KITTI-ordered scan, ``ordered=True``)."""
+        return project_scan(points, intensity, self.sensor, ring=self.rings(points, ring,
+                                                                            ordered))
+
+    # -- prediction
+
+    def predict_image(self, image: RangeImage) -> np.ndarray:
+        """(H, W) float32 p(dynamic) for a full range image (the network is fully
+        convolutional, so the whole 360° image goes through at once)."""
+        return np.asarray(self.model.predictor(image.channels(self.channels)), np.float32)
+
+    def predict(self, points: np.ndarray, intensity: np.ndarray | None = None,
+                ring: np.ndarray | None = None, ordered: bool = False,
+                timer: StageTimer | None = None) -> ScanResult:
+        """Probabilities for one scan, on its whole range image.
+
+        Args:
+            points: (N, 3) float32, sensor frame [m].
+            intensity: (N,) reflectance in [0, 1] (KITTI scale).
+            ring: (N,) beam index (0 = top beam), or None.
+            ordered: the scan is in KITTI beam order (recover beams from it).
+            timer: optional :class:`~dynmap.timing.StageTimer` (stages ``projection``,
+                ``inference``, ``back-projection``).
+        """
+        with timed(timer, "projection"):
+            image = self.project(points, intensity, ring, ordered)
+        with timed(timer, "inference"):
+            p_image = self.predict_image(image)
+        with timed(timer, "back-projection"):
+            p = back_project_probability(p_image, image)
+        return ScanResult(p, image, p_image)
+
+    def predict_view(self, points: np.ndarray, intensity: np.ndarray | None = None,
+                     ring: np.ndarray | None = None, ordered: bool = False,
+                     view: str = "full") -> tuple[ViewInput, np.ndarray]:
+        """Probabilities in one view (``full`` or ``camera``) of the scan's image, as the
+        network was validated: the view input and the (H', W') float32 p(dynamic) of its
+        padded window (:meth:`ViewInput.point_values` gives them per point, NaN outside)."""
+        vi = view_input(points, intensity, self.sensor, self.channels, view,
+                        self.rings(points, ring, ordered), self.crop_width)
+        return vi, np.asarray(self.model.predictor(vi.channels), dtype=np.float32)

@@ -1,0 +1,423 @@
+"""The map-building methods, one interface, one registry (:data:`REGISTRY`).
+
+| key            | what it is                                                            |
+| -------------- | --------------------------------------------------------------------- |
+| `dynmap`       | counting grid with the network's (or given) probabilities              |
+| `all-static`   | the same grid with p = 0: the paper's comparison map                   |
+| `em`           | Hähnel et al.'s EM, started from the all-static map                    |
+| `oracle`       | ground-truth probabilities (p = 1 on movable points): the upper bound  |
+| `paper`        | network probabilities with the paper's exact update (preset `paper`)   |
+| `paper-static` | p = 0 with the paper's exact update                                    |
+| `octomap`      | OctoMap (pyoctomap), its occupied leaves                               |
+| `dufomap`      | DUFOMap (dufomap), the cells of the points it keeps                    |
+
+A method is a class with a registry key; method names are strings only at the edge (the
+command line, a config file) and become :class:`MapMethod` objects in :func:`build_methods`.
+
+Two kinds:
+
+* **grid methods** build (or read) a counting grid that lives in the run state
+  (:class:`~dynmap.pipeline.mapping.state.RunState`): their state is a sum over scans, so it
+  is checkpointed and summed over chunks. A grid is named by :attr:`MapMethod.grid_name`;
+  methods that name the same grid share it (EM reads the all-static grid);
+  :meth:`MapMethod.probabilities` says which p goes in. A later method (e.g. one that fuses
+  probabilities) is a subclass with its own key, grid and :meth:`probabilities`.
+* **sequential methods** (the peers) keep their state in C++ objects that can be neither
+  saved nor summed: they see every scan in order in one process (:meth:`MapMethod.insert`),
+  are fed the finished scans again on resume, and run in one task under Ray.
+
+Every method ends as a :class:`MethodOutcome` (its static cells, time, memory), which
+:mod:`~dynmap.pipeline.mapping.results` scores and writes, whatever the method.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from dynmap.errors import DataError
+from dynmap.io.frame import Frame
+from dynmap.mapping.cells import GridCells
+from dynmap.mapping.config import MapConfig, map_config
+from dynmap.mapping.grid import CountingGrid
+from dynmap.model.predictor import ScanResult
+
+if TYPE_CHECKING:
+    from dynmap.pipeline.mapping.config import MapRunConfig
+    from dynmap.pipeline.mapping.state import RunState
+
+__all__ = ["METHODS", "REGISTRY", "MapMethod", "MappedScan", "MethodOutcome", "MethodSet",
+           "build_methods", "method_label"]
+
+
+@dataclass
+class MappedScan:
+    """One scan as every method sees it.
+
+    Attributes:
+        frame: the reader's frame (points in the sensor frame, pose sensor → world).
+        result: p per point, range image, normals and no-return directions.
+        labels: (N,) uint8 ground truth 0 static / 1 dynamic / 2 ignore, or None.
+    """
+
+    frame: Frame
+    result: ScanResult
+    labels: np.ndarray | None = None
+
+    @property
+    def oracle_p(self) -> np.ndarray:
+        """(N,) float32 p = 1 on the ground-truth dynamic points."""
+        if self.labels is None:
+            raise DataError(self.frame.source, "method 'oracle' needs labelled scans")
+        return (self.labels == 1).astype(np.float32)
+
+    def world_no_return(self) -> np.ndarray | None:
+        """(K, 3) no-return directions rotated to the world frame, or None."""
+        dirs = self.result.no_return
+        return None if dirs is None else dirs @ self.frame.pose[:3, :3].T
+
+
+@dataclass
+class MethodOutcome:
+    """What one method built.
+
+    Attributes:
+        key: the method's registry key.
+        static: its static cells (int64 keys; α, β where the method has them), sorted.
+        seconds: its own work over the run [s] (inference included where it needs it).
+        memory_bytes: the map's memory, or NaN where the method does not report it.
+        note: a remark for the table (EM's iterations, DUFOMap's memory).
+        extra: more figures for ``metrics.json`` (EM: ``iterations``, ``converged``).
+    """
+
+    key: str
+    static: GridCells
+    seconds: float
+    memory_bytes: float
+    note: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _keys_only(keys: np.ndarray) -> GridCells:
+    keys = np.asarray(keys, dtype=np.int64).reshape(-1, 3)
+    empty = np.zeros(len(keys), np.float32)
+    return GridCells(keys, empty, empty)
+
+
+class MapMethod:
+    """One way to build a static map (see the module docstring)."""
+
+    key: ClassVar[str]
+    label: ClassVar[str]
+    #: needs per-point probabilities from the network or probability files
+    needs_p: ClassVar[bool] = False
+    #: is charged for the range image and its normals (the grid methods)
+    uses_image: ClassVar[bool] = True
+    #: state in C++ objects: sees every scan in one process, replayed on resume
+    sequential: ClassVar[bool] = False
+    #: the counting grid it builds or reads (None: none)
+    grid_name: ClassVar[str | None] = None
+    #: the grid holding its finished map (default: :attr:`grid_name`)
+    map_name: ClassVar[str | None] = None
+
+    @property
+    def map_grid(self) -> str | None:
+        """Name of the grid in the run state that holds the finished map."""
+        return self.map_name or self.grid_name
+
+    def __init__(self, cfg: MapRunConfig) -> None:
+        self.cfg = cfg
+
+    def grid_config(self) -> MapConfig:
+        """Settings of the grid named :attr:`grid_name`."""
+        return self.cfg.mapping
+
+    def probabilities(self, scan: MappedScan) -> np.ndarray | None:
+        """(N,) p that goes into the grid (None: 0 for every point)."""
+        return None
+
+    def insert(self, scan: MappedScan) -> None:
+        """Feed one scan (sequential methods; grid methods are fed through their grid)."""
+
+    def outcome(self, state: RunState, frames_again: Callable[[], Iterable[Frame]]
+                ) -> MethodOutcome | None:
+        """The finished map (None: the method was skipped)."""
+        grid = state.grids[self.grid_name]
+        return MethodOutcome(self.key, grid.static_cells(), state.method_seconds[self.key],
+                             grid.memory_bytes)
+
+    def kept_points(self, state: RunState, outcome: MethodOutcome, frame: Frame
+                    ) -> np.ndarray:
+        """(M, 3) float64 world points of ``frame`` that the finished map keeps (what the
+        Dynamic Map Benchmark scores): grid methods keep a point whose cell's m reaches the
+        static threshold."""
+        grid = state.grids[self.map_grid]
+        world = frame.world_points()
+        return world[grid.lookup(world).reflectance >= grid.config.static_threshold]
+
+
+class DynmapMethod(MapMethod):
+    key, label, needs_p, grid_name = "dynmap", "dynmap (predicted p)", True, "dynmap"
+
+    def grid_config(self) -> MapConfig:
+        return self.cfg.mapping.model_copy(update={"track_probability": True})
+
+    def probabilities(self, scan: MappedScan) -> np.ndarray:
+        return scan.result.p
+
+
+class AllStaticMethod(MapMethod):
+    key, label, grid_name = "all-static", "all static (p = 0)", "all-static"
+
+
+class OracleMethod(MapMethod):
+    key, label, grid_name = "oracle", "ground-truth p (upper bound)", "oracle"
+
+    def grid_config(self) -> MapConfig:
+        return self.cfg.mapping.model_copy(update={"track_probability": True})
+
+    def probabilities(self, scan: MappedScan) -> np.ndarray:
+        return scan.oracle_p
+
+
+def _paper_config(mapping: MapConfig) -> MapConfig:
+    """The paper's exact update at the run's cell size, ranges and thresholds."""
+    keep = ("voxel_size", "block_size", "max_range", "min_range", "static_threshold",
+            "min_observations")
+    return map_config("paper", **{k: v for k, v in mapping.model_dump().items() if k in keep})
+
+
+class PaperMethod(MapMethod):
+    key, label, needs_p, grid_name = "paper", "predicted p, paper's exact update", True, "paper"
+
+    def grid_config(self) -> MapConfig:
+        return _paper_config(self.cfg.mapping)
+
+    def probabilities(self, scan: MappedScan) -> np.ndarray:
+        return scan.result.p
+
+
+class PaperStaticMethod(MapMethod):
+    key, label, grid_name = "paper-static", "p = 0, paper's exact update", "paper-static"
+
+    def grid_config(self) -> MapConfig:
+        return _paper_config(self.cfg.mapping)
+
+
+class EMMethod(MapMethod):
+    """Hähnel et al.'s EM on the all-static grid (shared with ``all-static``); its map is
+    added to the run state's grids as ``em`` when it finishes."""
+
+    key, label, grid_name, map_name = "em", "EM (Hähnel et al.)", "all-static", "em"
+
+    def outcome(self, state: RunState, frames_again) -> MethodOutcome:
+        from dynmap.mapping.em import em_static_map
+
+        t = time.perf_counter()
+        em = em_static_map(state.grids["all-static"], prior=self.cfg.em_prior,
+                           tol=self.cfg.em_tolerance, max_iterations=self.cfg.em_max_iterations)
+        state.method_seconds[self.key] += time.perf_counter() - t
+        state.grids["em"] = em.grid
+        return em_outcome(em.grid.static_cells(), state.method_seconds[self.key],
+                          em.grid.memory_bytes, em.iterations, em.converged)
+
+
+def em_outcome(static: GridCells, seconds: float, memory_bytes: float, iterations: int,
+               converged: bool) -> MethodOutcome:
+    """EM's outcome (also for EM run shard by shard)."""
+    return MethodOutcome(
+        "em", static, seconds, memory_bytes,
+        note=f"{iterations} iterations, {'converged' if converged else 'not converged'}",
+        extra={"iterations": iterations, "converged": converged})
+
+
+class _PeerMethod(MapMethod):
+    """A peer mapping system (:mod:`dynmap.mapping.peers`); skipped where not installed."""
+
+    uses_image, sequential = False, True
+
+    def __init__(self, cfg: MapRunConfig) -> None:
+        from dynmap.mapping.peers import PeerUnavailable
+
+        super().__init__(cfg)
+        self.skipped: str | None = None
+        self.peer: Any = None
+        try:
+            self.peer = self.make_peer()
+        except PeerUnavailable as exc:
+            self.skipped = str(exc)
+
+    def make_peer(self) -> Any:
+        raise NotImplementedError
+
+
+class OctoMapMethod(_PeerMethod):
+    key, label = "octomap", "OctoMap"
+
+    def make_peer(self):
+        from dynmap.mapping.peers import OctoMapPeer
+
+        m = self.cfg.mapping
+        return OctoMapPeer(m.voxel_size, max_range=m.max_range,
+                           no_return_range=m.no_return_range)
+
+    def insert(self, scan: MappedScan) -> None:
+        self.peer.insert(scan.frame.world_points(), scan.frame.pose[:3, 3],
+                         scan.world_no_return())
+
+    def outcome(self, state: RunState, frames_again) -> MethodOutcome:
+        return MethodOutcome(self.key, _keys_only(self.peer.static_cells()),
+                             state.method_seconds[self.key], self.peer.memory_bytes)
+
+    def kept_points(self, state: RunState, outcome: MethodOutcome, frame: Frame
+                    ) -> np.ndarray:
+        world = frame.world_points()
+        return world[_in_cells(world, outcome.static.keys, self.peer.voxel_size)]
+
+
+class DufoMapMethod(_PeerMethod):
+    key, label = "dufomap", "DUFOMap"
+
+    def make_peer(self):
+        from dynmap.mapping.peers import DufoMapPeer
+
+        return DufoMapPeer(self.cfg.mapping.voxel_size)
+
+    def insert(self, scan: MappedScan) -> None:
+        self.peer.insert(scan.frame.world_points(), scan.frame.pose)
+
+    def outcome(self, state: RunState, frames_again) -> MethodOutcome:
+        """DUFOMap labels the points of every scan again once it has seen them all."""
+        t = time.perf_counter()
+        self.peer.finish()
+        keys = []
+        for frame in frames_again():
+            world = frame.world_points()
+            lab = self.peer.dynamic_labels(world, frame.pose)
+            keys.append(np.unique(np.floor(world[lab == 0] / self.peer.voxel_size)
+                                  .astype(np.int64), axis=0))
+        static = np.unique(np.concatenate(keys), axis=0) if keys else np.zeros((0, 3),
+                                                                              np.int64)
+        state.method_seconds[self.key] += time.perf_counter() - t
+        return MethodOutcome(self.key, _keys_only(static), state.method_seconds[self.key],
+                             float("nan"), note="memory not reported by dufomap")
+
+    def kept_points(self, state: RunState, outcome: MethodOutcome, frame: Frame
+                    ) -> np.ndarray:
+        world = frame.world_points()
+        return world[self.peer.dynamic_labels(world, frame.pose) == 0]
+
+
+def _in_cells(points_world: np.ndarray, cells: np.ndarray, voxel_size: float) -> np.ndarray:
+    from dynmap.mapping.cells import pack_keys
+
+    keys = np.floor(np.asarray(points_world) / voxel_size).astype(np.int64)
+    return np.isin(pack_keys(keys), pack_keys(cells)) if len(cells) else \
+        np.zeros(len(keys), bool)
+
+
+#: every method, by registry key, in the order the peers are reported
+REGISTRY: dict[str, type[MapMethod]] = {cls.key: cls for cls in (
+    DynmapMethod, AllStaticMethod, EMMethod, OracleMethod, PaperMethod, PaperStaticMethod,
+    OctoMapMethod, DufoMapMethod)}
+METHODS = tuple(REGISTRY)
+
+
+def method_label(key: str) -> str:
+    """The table label of a method key (the key itself for unknown ones)."""
+    cls = REGISTRY.get(key)
+    return cls.label if cls is not None else key
+
+
+def check_method_keys(keys: Iterable[str]) -> list[str]:
+    """``keys`` if every one is registered. Raises ValueError naming the unknown ones."""
+    keys = list(keys)
+    unknown = [k for k in keys if k not in REGISTRY]
+    if unknown:
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    return keys
+
+
+class MethodSet:
+    """The methods of one run, in the run's order (peers last, in registry order, as the
+    results report them), and the grids they need.
+
+    Attributes:
+        methods: key → method, the peers that are not installed left out.
+        skipped: key → why (a peer that is not installed).
+    """
+
+    def __init__(self, cfg: MapRunConfig, keys: Iterable[str] | None = None) -> None:
+        keys = check_method_keys(cfg.methods if keys is None else keys)
+        order = [k for k in keys if not REGISTRY[k].sequential] + \
+            [k for k in REGISTRY if k in keys and REGISTRY[k].sequential]
+        self.methods: dict[str, MapMethod] = {}
+        self.skipped: dict[str, str] = {}
+        for key in order:
+            method = REGISTRY[key](cfg)
+            if getattr(method, "skipped", None):
+                self.skipped[key] = method.skipped
+            else:
+                self.methods[key] = method
+
+    def __iter__(self):
+        return iter(self.methods.values())
+
+    @property
+    def keys(self) -> list[str]:
+        return list(self.methods)
+
+    @property
+    def needs_p(self) -> bool:
+        return any(m.needs_p for m in self)
+
+    @property
+    def grid_methods(self) -> list[MapMethod]:
+        return [m for m in self if not m.sequential]
+
+    @property
+    def sequential(self) -> list[MapMethod]:
+        return [m for m in self if m.sequential]
+
+    def grids(self) -> dict[str, tuple[MapConfig, MapMethod]]:
+        """Grid name → (settings, the first method that names it, which decides its p)."""
+        out: dict[str, tuple[MapConfig, MapMethod]] = {}
+        for m in self.grid_methods:
+            if m.grid_name is not None and m.grid_name not in out:
+                out[m.grid_name] = (m.grid_config(), m)
+        return out
+
+    def new_grids(self) -> dict[str, CountingGrid]:
+        """Empty grids, one per grid name."""
+        return {name: CountingGrid(cfg) for name, (cfg, _) in self.grids().items()}
+
+    def sharing(self, grid_name: str) -> list[str]:
+        """Keys of the methods charged for inserting into ``grid_name``."""
+        return [m.key for m in self.grid_methods if m.grid_name == grid_name]
+
+    def charge(self, state: RunState, seconds: float, *, needs_p: bool = False) -> None:
+        """Add ``seconds`` of shared per-scan work to the methods that use it: the network's
+        to those that need p (``needs_p``), the range image's to those that use it."""
+        for m in self:
+            if (m.needs_p if needs_p else m.uses_image):
+                state.method_seconds[m.key] += seconds
+
+    def main(self) -> str | None:
+        """The method whose map is exported as ``static_map.ply``/``.pcd``: the first with a
+        counting grid of its own."""
+        return next((m.key for m in self.grid_methods if m.map_grid is not None), None)
+
+    def outcomes(self, state: RunState, frames_again: Callable[[], Iterable[Frame]],
+                 keys: Iterable[str] | None = None) -> dict[str, MethodOutcome]:
+        """Every method's (or ``keys``') finished map, in the run's order."""
+        wanted = set(self.methods if keys is None else keys)
+        return {m.key: m.outcome(state, frames_again) for m in self if m.key in wanted}
+
+
+def build_methods(cfg: MapRunConfig, keys: Iterable[str] | None = None) -> MethodSet:
+    """The :class:`MethodSet` of ``cfg.methods`` (or of ``keys``)."""
+    return MethodSet(cfg, keys)

@@ -1,0 +1,292 @@
+"""The steps of a mapping run, and the single-process engine that runs them.
+
+One way through for a scan, whichever engine runs it (:class:`ScanStep`):
+
+    reader → Frame → Predictor (or given p) → MappedScan → MapMethod / grids → RunState
+
+:func:`run_maps` streams the selected scans through those steps in one process (inserting
+scan k into the maps in a second thread while the network works on scan k+1, in order, so
+the maps are those of a sequential run), checkpoints the :class:`RunState` every
+``checkpoint_every`` scans (``resume`` goes on from the last one; the peers, whose state
+cannot be saved, are fed the finished scans again), and hands the finished state to
+:func:`~dynmap.pipeline.mapping.results.write_results`. The Ray engine
+(:mod:`dynmap.pipeline.distributed`) runs the same steps on chunks of scans.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dynmap.config import save_config
+from dynmap.errors import DataError
+from dynmap.io.frame import Frame
+from dynmap.model.predictor import Predictor, ScanResult
+from dynmap.pipeline.mapping.config import MapRunConfig
+from dynmap.pipeline.mapping.inputs import (
+    RunInputs,
+    frame_labels,
+    open_inputs,
+    probability_file,
+    selected_positions,
+)
+from dynmap.pipeline.mapping.methods import MappedScan, MethodSet, build_methods
+from dynmap.pipeline.mapping.results import GridStore, write_results
+from dynmap.pipeline.mapping.state import RunState
+from dynmap.pipeline.progress import progress_bar
+from dynmap.projection import project_scan, scan_rings
+from dynmap.timing import timed
+
+__all__ = ["ScanStep", "figure_positions", "run_maps"]
+
+log = logging.getLogger(__name__)
+
+
+def figure_positions(cfg: MapRunConfig, n: int) -> frozenset[int]:
+    """Indices (among ``n`` selected scans) of the scans that get a Fig. 1 picture:
+    ``cfg.figure_scans`` of them, evenly spread, the last scan among them."""
+    every = max(1, n // max(cfg.figure_scans, 1)) if cfg.figure_scans else 0
+    if not every:
+        return frozenset()
+    return frozenset([k for k in range(n) if k % every == every // 2 or k == n - 1]
+                     [:cfg.figure_scans])
+
+
+class ScanStep:
+    """The per-scan steps of a run, shared by every engine.
+
+    Args:
+        cfg: the run's settings.
+        methods: its methods (all of them, or the part an engine runs here).
+        inputs: its opened inputs.
+        out: the results folder (per-scan files: probabilities, exports, Fig. 1 pictures).
+        labels: read each frame's ground truth (off where nothing is scored).
+    """
+
+    def __init__(self, cfg: MapRunConfig, methods: MethodSet, inputs: RunInputs,
+                 out: Path, labels: bool = True) -> None:
+        self.cfg, self.methods, self.inputs, self.out = cfg, methods, inputs, Path(out)
+        self.labels = labels
+        self.grids = methods.grids()
+        self.predictor = inputs.predictor if methods.needs_p else None
+
+    # -- the steps
+
+    def read(self, state: RunState, position: int) -> Frame:
+        with state.timer("read"):
+            return self.inputs.reader[position]
+
+    def prepare(self, state: RunState, frame: Frame) -> MappedScan:
+        """Probabilities (network, files, or none), range image, normals and no-return
+        beams of one frame, so that insertion only inserts."""
+        p_file = None
+        if self.cfg.probabilities and self.methods.needs_p:
+            p_file = probability_file(Path(self.cfg.probabilities), frame)
+        t = time.perf_counter()
+        if self.predictor is not None and p_file is None:
+            result = self.predictor.predict(frame.points, frame.intensity, frame.ring,
+                                            self.inputs.ordered, state.timer)
+            self.methods.charge(state, time.perf_counter() - t, needs_p=True)
+        else:
+            result = self.project(frame, state)
+            self.methods.charge(state, time.perf_counter() - t)
+            if p_file is not None:
+                result.p = p_file
+        t = time.perf_counter()
+        with state.timer("normals"):
+            result.add_geometry(self.cfg.no_return_beams)
+        self.methods.charge(state, time.perf_counter() - t)
+        return MappedScan(frame, result, frame_labels(frame) if self.labels else None)
+
+    def project(self, frame: Frame, state: RunState | None = None) -> ScanResult:
+        """The frame's range image without the network (p = 0)."""
+        sensor = self.inputs.sensor
+        ring = scan_rings(frame.points, sensor, frame.ring, self.inputs.ordered)
+        with timed(None if state is None else state.timer, "projection"):
+            image = project_scan(frame.points, frame.intensity, sensor, ring=ring)
+        return ScanResult(np.zeros(frame.num_points, np.float32), image)
+
+    def insert(self, state: RunState, scan: MappedScan) -> None:
+        """Insert one scan into every grid and every sequential method, and count it."""
+        frame = scan.frame
+        if frame.pose is None:
+            raise DataError(frame.source, "scan has no pose; mapping needs poses (give a "
+                                          "poses file, or use --poses kiss-icp)")
+        result = scan.result
+        for name, (_, owner) in self.grids.items():
+            p = owner.probabilities(scan)
+            t = time.perf_counter()
+            with state.timer(f"insert {name}"):
+                state.grids[name].insert_scan(frame.points, frame.pose, p, result.no_return,
+                                              result.normals)
+            dt = time.perf_counter() - t
+            for key in self.methods.sharing(name):
+                state.method_seconds[key] += dt
+        for method in self.methods.sequential:
+            t = time.perf_counter()
+            method.insert(scan)
+            state.method_seconds[method.key] += time.perf_counter() - t
+        state.add(scan, score_p=self.methods.needs_p)
+
+    def replay(self, frame: Frame) -> None:
+        """Feed a finished frame to the sequential methods only (resuming: their state is
+        not in the checkpoint)."""
+        if not self.methods.sequential:
+            return
+        result = self.project(frame)
+        result.add_geometry(self.cfg.no_return_beams)
+        scan = MappedScan(frame, result)
+        for method in self.methods.sequential:
+            method.insert(scan)
+
+    def write_scan_outputs(self, scan: MappedScan) -> None:
+        """The scan's own files: float16 probabilities (``save_probabilities``) and the
+        ``--export`` labels / PCD files (network probabilities only)."""
+        frame, result = scan.frame, scan.result
+        if result.p_image is None:
+            return
+        if self.cfg.save_probabilities:
+            from dynmap.pipeline.predict import save_npy, to_file_order
+
+            save_npy(self.out / "probabilities" / f"{frame.frame_id}.npy",
+                     to_file_order(result.p, frame).astype(np.float16))
+        if "labels" in self.cfg.exports:
+            from dynmap.io.export import write_probability_labels
+
+            write_probability_labels(self.out / "labels" / f"{frame.frame_id}.label",
+                                     result.p, kept_mask=frame.kept_mask,
+                                     instances=frame.instances)
+        if "pcd" in self.cfg.exports:
+            from dynmap.io.export import write_probability_pcd
+
+            write_probability_pcd(self.out / "pcd" / f"{frame.frame_id}.pcd", frame.points,
+                                  result.p, frame.intensity, pose=frame.pose)
+
+    def figure(self, state: RunState, k: int, scan: MappedScan) -> None:
+        """The Fig. 1 picture of scan ``k`` (range image above, p below)."""
+        from dynmap.viz.range_image import save_range_and_probability_png
+
+        frame, result = scan.frame, scan.result
+        if result.p_image is None:
+            return
+        rel = f"pictures/fig1_{frame.frame_id}.png"
+        (self.out / "pictures").mkdir(parents=True, exist_ok=True)
+        save_range_and_probability_png(self.out / rel, result.image.range, result.p_image,
+                                       result.image.valid, title=f"scan {frame.frame_id}:")
+        state.figures.append((k, {"path": rel, "frame": frame.frame_id}))
+
+    def map_scan(self, state: RunState, k: int, position: int, figures: frozenset[int],
+                 insert=None) -> MappedScan:
+        """Every step for scan ``k`` (reader index ``position``); ``insert`` replaces
+        :meth:`insert` (an overlapping inserter)."""
+        scan = self.prepare(state, self.read(state, position))
+        (insert or self.insert)(state, scan)
+        self.write_scan_outputs(scan)
+        if k in figures:
+            self.figure(state, k, scan)
+        return scan
+
+
+class _Inserter:
+    """Runs :meth:`ScanStep.insert` for each scan, in order, in one worker thread (the numba
+    kernels release the GIL, as does ONNX Runtime), so inserting scan k overlaps the
+    network's work on scan k+1; or inline when ``overlap`` is off. At most two scans wait."""
+
+    def __init__(self, step: ScanStep, overlap: bool) -> None:
+        self.step = step
+        self.pending: list[Future] = []
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynmap-insert") \
+            if overlap else None
+
+    def __enter__(self) -> _Inserter:
+        return self
+
+    def insert(self, state: RunState, scan: MappedScan) -> None:
+        if self.pool is None:
+            self.step.insert(state, scan)
+            return
+        self.pending.append(self.pool.submit(self.step.insert, state, scan))
+        while len(self.pending) > 2:
+            self.pending.pop(0).result()  # re-raises an error of the worker
+
+    def drain(self) -> None:
+        while self.pending:
+            self.pending.pop(0).result()
+
+    def __exit__(self, *exc) -> None:
+        try:
+            if exc[0] is None:
+                self.drain()
+        finally:
+            if self.pool is not None:
+                self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress: bool = True,
+             reader: Any = None, predictor: Predictor | None = None) -> dict[str, Any]:
+    """Build the maps of ``cfg.methods`` over ``cfg.data`` in this process and write the
+    results to ``out``.
+
+    Writes ``config.yaml``, ``metrics.json``, ``comparison.md``/``.csv``, ``maps/<grid>.npz``,
+    ``static_map.ply``/``.pcd`` (the first method's), per-scan probabilities if asked, and
+    pictures (``pictures/``). Returns the metrics (:meth:`RunResults.metrics`).
+
+    Args:
+        resume: continue from ``out/checkpoint`` (same settings required).
+        reader, predictor: already opened ones to use.
+    """
+    out = Path(out)
+    ckpt = out / "checkpoint"
+    if not resume and RunState.exists(ckpt):
+        raise FileExistsError(f"{out} holds an unfinished run; use --resume, or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    threads = cfg.threads
+    if threads is None and cfg.overlap:
+        from dynmap.model.predict import available_cores
+
+        threads = max(1, available_cores() - 1)  # one core is the insertion thread's
+    inputs = open_inputs(cfg, out, threads=threads, reader=reader, predictor=predictor)
+    methods = build_methods(cfg)
+    for name, why in methods.skipped.items():
+        log.warning("skipping %s: %s", name, why)
+    step = ScanStep(cfg, methods, inputs, out)
+    positions = selected_positions(cfg, len(inputs.reader))
+    if not positions:
+        raise DataError(inputs.reader.root, "no scans selected")
+    start = 0
+    state = RunState.new(cfg, methods)
+    if resume:
+        state, start = RunState.load(ckpt, cfg, methods)
+        for pos in positions[:start]:
+            step.replay(inputs.reader[pos])
+        log.info("resuming at scan %d of %d", start, len(positions))
+    save_config(out / "config.yaml", cfg)
+    figures = figure_positions(cfg, len(positions))
+    wall = time.perf_counter()
+    with _Inserter(step, cfg.overlap) as inserter, \
+            progress_bar(progress, "[bold]mapping", "{task.fields[rate]}") as bar:
+        task = bar.add_task("map", total=len(positions), completed=start, rate="")
+        for k in range(start, len(positions)):
+            step.map_scan(state, k, positions[k], figures, inserter.insert)
+            if (k + 1) % cfg.checkpoint_every == 0 and k + 1 < len(positions):
+                inserter.drain()
+                state.save(ckpt, k + 1, cfg)
+            rate = (k + 1 - start) / max(time.perf_counter() - wall, 1e-9)
+            bar.update(task, advance=1, rate=f"{rate:.1f} scans/s")
+        inserter.drain()
+    stream = (len(positions) - start) / max(time.perf_counter() - wall, 1e-9)
+
+    def frames_again():
+        return (inputs.reader[pos] for pos in positions)
+
+    outcomes = methods.outcomes(state, frames_again)
+    results = write_results(out, cfg, methods, state, outcomes, GridStore(state.grids),
+                            len(positions), frames_again, stream_scans_per_second=stream)
+    shutil.rmtree(ckpt, ignore_errors=True)
+    return results.metrics()
