@@ -77,6 +77,8 @@ def test_euler_and_rotation_vectors_match_the_plain_formulas():
         Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
         Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
         np.testing.assert_allclose(rotation_from_euler(rx, ry, rz), Rz @ Ry @ Rx, atol=1e-12)
+        ref = Rotation.from_euler("ZYX", [rz, ry, rx]).as_matrix()
+        np.testing.assert_allclose(rotation_from_euler(rx, ry, rz), ref, atol=1e-12)
     for w in rng.normal(0, 1, (10, 3)):
         theta = np.linalg.norm(w)
         k = w / theta

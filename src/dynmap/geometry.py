@@ -87,8 +87,17 @@ def rigid(t: np.ndarray, q: np.ndarray, scalar_first: bool = False) -> np.ndarra
 
 def rotation_from_euler(rx: float, ry: float, rz: float) -> np.ndarray:
     """(3, 3) float64 ``Rz(rz) · Ry(ry) · Rx(rx)`` (angles [rad] about the fixed x, y, z axes,
-    applied in that order)."""
-    return _rotation().from_euler("ZYX", [rz, ry, rx]).as_matrix()
+    applied in that order; scipy's ``from_euler("ZYX", [rz, ry, rx])``).
+
+    Composed from the three elementary rotations rather than through scipy's quaternions,
+    whose last bits differ: the simulator's calibration is built with it, and the same seed
+    must keep giving the same bytes."""
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), \
+        np.sin(rz)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
 
 
 def rotation_from_rotvec(w: np.ndarray) -> np.ndarray:

@@ -13,7 +13,6 @@ import inspect
 from pathlib import Path
 from typing import Any
 
-import click
 import typer
 
 from dynmap.cli.app import app, fail
@@ -99,6 +98,9 @@ def run_options(command):
               for name, (ann, path, extra) in CONFIG_OPTIONS.items()]
     shared += [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=ann,
                                  default=opt) for name, (ann, opt) in RUN_ONLY_OPTIONS.items()]
+    # typer passes the click context here: which options the user gave
+    shared.append(inspect.Parameter("ctx", inspect.Parameter.KEYWORD_ONLY,
+                                    annotation=typer.Context))
 
     @functools.wraps(command)
     def wrapper(**kwargs):
@@ -108,10 +110,11 @@ def run_options(command):
     return wrapper
 
 
-def _given(name: str) -> bool:
+def _given(options: dict[str, Any], name: str) -> bool:
     """The user gave option ``name`` on the command line (or in the environment)."""
-    source = click.get_current_context().get_parameter_source(name)
-    return source not in (None, click.core.ParameterSource.DEFAULT)
+    source = options["ctx"].get_parameter_source(name)
+    # typer brings its own click: compare by name, not with click's enum
+    return source is not None and source.name not in ("DEFAULT", "DEFAULT_MAP")
 
 
 def make_config(options: dict[str, Any], command_fields: dict[str, Any]):
@@ -128,7 +131,7 @@ def make_config(options: dict[str, Any], command_fields: dict[str, Any]):
     top: dict[str, Any] = {}
     mapping: dict[str, Any] = {}
     for name, (_, path, _) in CONFIG_OPTIONS.items():
-        if file is not None and not _given(name):
+        if file is not None and not _given(options, name):
             continue
         value = options[name]
         if name == "export":
@@ -217,6 +220,18 @@ def _config(options: dict[str, Any], command_fields: dict[str, Any]):
         fail(str(exc))
 
 
+def _run_command(options: dict[str, Any], out: Path, data: Path | None, model: str,
+                 methods: list[str], methods_option: str, save_probabilities: bool) -> None:
+    """``compare`` and ``run``: with ``--config``, the model and methods only where given
+    (``methods_option`` is the option that chooses them)."""
+    options.update(out=out, data=data)
+    file = options["config"] is not None
+    fields = {"model": model if not file or _given(options, "model") else None,
+              "methods": methods if not file or _given(options, methods_option) else None,
+              "save_probabilities": None if file else save_probabilities}
+    _run(_config(options, fields), options, report=True)
+
+
 @app.command("map")
 @run_options
 def map_command(
@@ -268,13 +283,8 @@ def compare(
     """Run several mapping methods on the same scans in one pass and print and save one
     table: method, dynamic cells removed, static cells kept, SA, DA, AA, HA, ms per scan,
     map memory (comparison.md, comparison.csv, metrics.json, report.html)."""
-    options.update(out=out, data=data)
-    file = options["config"] is not None
     names = [m.strip() for m in methods.split(",") if m.strip()]
-    fields = {"model": model if not file or _given("model") else None,
-              "methods": names if not file or _given("methods") else None,
-              "save_probabilities": None if file else False}
-    _run(_config(options, fields), options, report=True)
+    _run_command(options, out, data, model, names, "methods", save_probabilities=False)
 
 
 @app.command()
@@ -292,10 +302,5 @@ def run(
     back-projection and map insertion; write the static map and its exports, per-scan
     probabilities (probabilities/NNNNNN.npy), metrics.json (network IoU and map figures
     where labels exist), and report.md / report.html with pictures and per-stage timing."""
-    options.update(out=out, data=data)
-    file = options["config"] is not None
     names = ["dynmap"] + (["all-static", "em", "octomap", "dufomap"] if baselines else [])
-    fields = {"model": model if not file or _given("model") else None,
-              "methods": names if not file or _given("baselines") else None,
-              "save_probabilities": None if file else True}
-    _run(_config(options, fields), options, report=True)
+    _run_command(options, out, data, model, names, "baselines", save_probabilities=True)

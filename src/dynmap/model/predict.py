@@ -96,6 +96,16 @@ def _as_batch(channels: np.ndarray, in_channels: int | None) -> tuple[np.ndarray
     return x, single
 
 
+def _network_input(channels: np.ndarray, predictor) -> tuple[np.ndarray, bool, int, int]:
+    """The batch a predictor runs: normalised with its means / stds and zero-padded to its
+    size multiple; whether the input was one image, and the unpadded height and width."""
+    x, single = _as_batch(channels, predictor.in_channels)
+    h, w = x.shape[-2:]
+    x = pad_to_multiple(normalize_channels(x, predictor.means, predictor.stds),
+                        predictor.size_multiple)
+    return x, single, h, w
+
+
 class TorchPredictor:
     """Run a PyTorch network and return the dynamic probability.
 
@@ -135,9 +145,7 @@ class TorchPredictor:
 
     def predict(self, channels: np.ndarray) -> np.ndarray:
         """(C, H, W) or (N, C, H, W) raw channels -> (H, W) or (N, H, W) float32 p(dynamic)."""
-        x, single = _as_batch(channels, self.in_channels)
-        h, w = x.shape[-2:]
-        x = pad_to_multiple(normalize_channels(x, self.means, self.stds), self.size_multiple)
+        x, single, h, w = _network_input(channels, self)
         with torch.inference_mode():
             logits = self.model(torch.from_numpy(np.ascontiguousarray(x)).to(self.device))
             p = dynamic_probability(logits)[:, :h, :w].float().cpu().numpy()
@@ -196,9 +204,7 @@ class OnnxPredictor:
 
     def predict(self, channels: np.ndarray) -> np.ndarray:
         """(C, H, W) or (N, C, H, W) raw channels -> (H, W) or (N, H, W) float32 p(dynamic)."""
-        x, single = _as_batch(channels, self.in_channels)
-        h, w = x.shape[-2:]
-        x = pad_to_multiple(normalize_channels(x, self.means, self.stds), self.size_multiple)
+        x, single, h, w = _network_input(channels, self)
         out = self.session.run([self.output_name],
                                {self.input_name: np.ascontiguousarray(x, dtype=np.float32)})[0]
         if self.output_kind == "logits":

@@ -147,16 +147,9 @@ def plot_static_map_top_view(cells: GridCells, voxel_size: float,
     keep = _select(cells.keys, voxel_size, z_range)
     img, extent = top_view_raster(cells.keys[keep], cells.reflectance[keep], voxel_size, "max",
                                   max_pixels=max_pixels)
-    fig, ax = plt.subplots(figsize=_figsize(extent), layout="constrained")
-    im = ax.imshow(img, origin="lower", extent=extent, cmap="viridis", vmin=0.5, vmax=1.0,
-                   interpolation="nearest")
-    ax.set_facecolor("white")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal")
-    ax.set_title(f"{title} ({int(keep.sum())} cells, {voxel_size} m), max over height")
-    fig.colorbar(im, ax=ax, label="reflectance m = α / (α + β)", shrink=0.8)
-    return _finish(fig, path)
+    return _raster_figure(plt, img, extent, "viridis", (0.5, 1.0),
+                          f"{title} ({int(keep.sum())} cells, {voxel_size} m), max over height",
+                          "reflectance m = α / (α + β)", path, background="white")
 
 
 def plot_mean_probability_top_view(keys, mean_p, voxel_size: float, counts=None,
@@ -178,14 +171,23 @@ def plot_mean_probability_top_view(keys, mean_p, voxel_size: float, counts=None,
     w = None if counts is None else np.asarray(counts, dtype=np.float64)[keep]
     img, extent = top_view_raster(k[keep], np.asarray(mean_p)[keep], voxel_size, "mean",
                                   weights=w, max_pixels=max_pixels)
+    return _raster_figure(plt, img, extent, "coolwarm_r", (0.0, 1.0), title,
+                          "mean p(dynamic) of the end points", path)
+
+
+def _raster_figure(plt, img, extent, cmap: str, limits: tuple[float, float], title: str,
+                   label: str, path, background: str | None = None):
+    """A top-view raster in metres with its colour bar, written to ``path`` if given."""
     fig, ax = plt.subplots(figsize=_figsize(extent), layout="constrained")
-    im = ax.imshow(img, origin="lower", extent=extent, cmap="coolwarm_r", vmin=0.0, vmax=1.0,
-                   interpolation="nearest")
+    im = ax.imshow(img, origin="lower", extent=extent, cmap=cmap, vmin=limits[0],
+                   vmax=limits[1], interpolation="nearest")
+    if background is not None:
+        ax.set_facecolor(background)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal")
     ax.set_title(title)
-    fig.colorbar(im, ax=ax, label="mean p(dynamic) of the end points", shrink=0.8)
+    fig.colorbar(im, ax=ax, label=label, shrink=0.8)
     return _finish(fig, path)
 
 

@@ -146,7 +146,8 @@ def run_sequential(cfg: MapRunConfig, positions: tuple[int, ...], network: bool,
         state = RunState.new(cfg, methods)
         for pos in positions:
             step.insert(state, step.prepare(state, inputs.reader[pos]))
-        outcomes = methods.outcomes(state, lambda: (inputs.reader[pos] for pos in positions))
+        outcomes = methods.outcomes(state.grids, state.method_seconds,
+                                    lambda: (inputs.reader[pos] for pos in positions))
     return outcomes, methods.skipped, _task_info(t0)
 
 
@@ -324,7 +325,7 @@ def _finish_job(job: _Job, opts: RayOptions) -> dict[str, Any]:
         parts: dict[str, GridPart] = _get(job.final[0])
         state.grids = {name: part.grid() for name, part in parts.items()}
         del parts
-        outcomes = methods.outcomes(state, frames_again)
+        outcomes = methods.outcomes(state.grids, state.method_seconds, frames_again)
         store = GridStore(state.grids)
     else:
         outcomes, store = _finish_shards(job, state, methods, opts)

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = ["RayOptions", "default_chunk_size", "ray_module", "ray_session", "unwrap"]
 
@@ -19,47 +20,29 @@ def ray_module():
     return ray
 
 
-@dataclass(frozen=True)
-class RayOptions:
-    """How a run is spread over Ray.
+class RayOptions(BaseModel):
+    """How a run is spread over Ray (every value checked; a bad one is a ValueError)."""
 
-    Attributes:
-        address: Ray cluster address (``auto``, ``ray://head:10001``, ``host:6379``); None
-            starts a local Ray with ``workers`` CPUs for the run (or uses the Ray this process
-            already initialised).
-        workers: chunk tasks in flight at once (and CPUs of a local Ray).
-        chunk_size: scans per chunk task; None: :func:`default_chunk_size`.
-        shards: split every map by block over this many reducers (1: one map, merged on the
-            driver, written as ``maps/<method>.npz`` like a single-process run).
-        fan_in: partials per merge task (2 or more).
-        cpus_per_worker: CPUs each chunk task asks for (inference threads default to this).
-        gpus_per_worker: GPUs each chunk task asks for (0: CPU only); with > 0 the network
-            runs on ``cuda`` (the GPU Ray assigns) unless the run names another device.
-        max_retries: times Ray redoes a task whose worker died.
-    """
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
-    address: str | None = None
-    workers: int = 2
-    chunk_size: int | None = None
-    shards: int = 1
-    fan_in: int = 4
-    cpus_per_worker: float = 1.0
-    gpus_per_worker: float = 0.0
-    max_retries: int = 3
-
-    def __post_init__(self) -> None:
-        if self.workers < 1:
-            raise ValueError(f"workers must be at least 1, got {self.workers}")
-        if self.chunk_size is not None and self.chunk_size < 1:
-            raise ValueError(f"chunk_size must be at least 1, got {self.chunk_size}")
-        if self.shards < 1:
-            raise ValueError(f"shards must be at least 1, got {self.shards}")
-        if self.fan_in < 2:
-            raise ValueError(f"fan_in must be at least 2, got {self.fan_in}")
-        if self.cpus_per_worker <= 0 or self.gpus_per_worker < 0:
-            raise ValueError("cpus_per_worker must be positive and gpus_per_worker >= 0")
-        if self.max_retries < 0:
-            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+    address: str | None = Field(None, description="Ray cluster address (auto, "
+                                "ray://head:10001, host:6379); None starts a local Ray with "
+                                "`workers` CPUs for the run (or uses the Ray this process "
+                                "already initialised).")
+    workers: int = Field(2, ge=1, description="Chunk tasks in flight at once (and CPUs of a "
+                         "local Ray).")
+    chunk_size: int | None = Field(None, ge=1, description="Scans per chunk task; None: "
+                                   "default_chunk_size.")
+    shards: int = Field(1, ge=1, description="Split every map by block over this many "
+                        "reducers (1: one map, merged on the driver, written as "
+                        "maps/<grid>.npz like a single-process run).")
+    fan_in: int = Field(4, ge=2, description="Partials per merge task.")
+    cpus_per_worker: float = Field(1.0, gt=0, description="CPUs each chunk task asks for "
+                                   "(inference threads default to this).")
+    gpus_per_worker: float = Field(0.0, ge=0, description="GPUs each chunk task asks for "
+                                   "(0: CPU only); with > 0 the network runs on cuda (the GPU "
+                                   "Ray assigns) unless the run names another device.")
+    max_retries: int = Field(3, ge=0, description="Times Ray redoes a task whose worker died.")
 
 
 def default_chunk_size(scans: int, workers: int) -> int:

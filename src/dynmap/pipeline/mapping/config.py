@@ -13,7 +13,8 @@ from dynmap.config import Strict, load_yaml
 from dynmap.errors import DataError
 from dynmap.mapping.config import MapConfig, map_config
 
-__all__ = ["MapRunConfig", "load_run_config", "make_run_config"]
+__all__ = ["METHOD_KEYS", "MapRunConfig", "check_method_keys", "load_run_config",
+           "make_run_config"]
 
 
 class MapRunConfig(Strict):
@@ -69,9 +70,24 @@ class MapRunConfig(Strict):
     @field_validator("methods")
     @classmethod
     def _registered(cls, methods: list[str]) -> list[str]:
-        from dynmap.pipeline.mapping.methods import check_method_keys
-
         return check_method_keys(methods)
+
+
+#: the keys of the method registry (:data:`dynmap.pipeline.mapping.methods.REGISTRY`, which
+#: checks that it registers exactly these); a new method adds its key here and its class there
+METHOD_KEYS = ("dynmap", "all-static", "em", "oracle", "paper", "paper-static", "octomap",
+               "dufomap")
+
+
+def check_method_keys(keys) -> list[str]:
+    """``keys`` as a list if every one is a method key. Raises ValueError naming the unknown
+    ones."""
+    keys = list(keys)
+    unknown = [k for k in keys if k not in METHOD_KEYS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(METHOD_KEYS)}")
+    return keys
 
 
 def make_run_config(**kw: Any) -> MapRunConfig:

@@ -19,6 +19,7 @@ from dynmap.io.frame import Frame
 from dynmap.io.readers import detect_format, open_dataset
 from dynmap.model.predictor import Predictor
 from dynmap.pipeline.mapping.config import MapRunConfig
+from dynmap.pipeline.mapping.methods import REGISTRY
 from dynmap.sensors import SensorModel, get_sensor
 
 __all__ = ["PosedReader", "RunInputs", "frame_labels", "open_inputs", "open_reader",
@@ -96,8 +97,6 @@ class RunInputs:
 
 def needs_network(cfg: MapRunConfig) -> bool:
     """The run's methods need p and no probability files give it."""
-    from dynmap.pipeline.mapping.methods import REGISTRY
-
     return any(REGISTRY[m].needs_p for m in cfg.methods) and cfg.probabilities is None
 
 

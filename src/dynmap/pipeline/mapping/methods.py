@@ -17,7 +17,8 @@ command line, a config file) and become :class:`MapMethod` objects in :func:`bui
 Two kinds:
 
 * **grid methods** build (or read) a counting grid that lives in the run state
-  (:class:`~dynmap.pipeline.mapping.state.RunState`): their state is a sum over scans, so it
+  (:class:`~dynmap.pipeline.mapping.state.RunState`; methods get its ``grids`` and
+  ``seconds`` dicts, grid name → grid, method key → seconds): their state is a sum over scans, so it
   is checkpointed and summed over chunks. A grid is named by :attr:`MapMethod.grid_name`;
   methods that name the same grid share it (EM reads the all-static grid);
   :meth:`MapMethod.probabilities` says which p goes in. A later method (e.g. one that fuses
@@ -35,7 +36,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -45,13 +46,10 @@ from dynmap.mapping.cells import GridCells
 from dynmap.mapping.config import MapConfig, map_config
 from dynmap.mapping.grid import CountingGrid
 from dynmap.model.predictor import ScanResult
-
-if TYPE_CHECKING:
-    from dynmap.pipeline.mapping.config import MapRunConfig
-    from dynmap.pipeline.mapping.state import RunState
+from dynmap.pipeline.mapping.config import METHOD_KEYS, MapRunConfig, check_method_keys
 
 __all__ = ["METHODS", "REGISTRY", "MapMethod", "MappedScan", "MethodOutcome", "MethodSet",
-           "build_methods", "method_label"]
+           "build_methods", "check_method_keys", "method_label"]
 
 
 @dataclass
@@ -143,19 +141,19 @@ class MapMethod:
     def insert(self, scan: MappedScan) -> None:
         """Feed one scan (sequential methods; grid methods are fed through their grid)."""
 
-    def outcome(self, state: RunState, frames_again: Callable[[], Iterable[Frame]]
-                ) -> MethodOutcome | None:
-        """The finished map (None: the method was skipped)."""
-        grid = state.grids[self.grid_name]
-        return MethodOutcome(self.key, grid.static_cells(), state.method_seconds[self.key],
+    def outcome(self, grids: dict[str, CountingGrid], seconds: dict[str, float],
+                frames_again: Callable[[], Iterable[Frame]]) -> MethodOutcome:
+        """The finished map, from the run's grids and seconds (which it may add to)."""
+        grid = grids[self.grid_name]
+        return MethodOutcome(self.key, grid.static_cells(), seconds[self.key],
                              grid.memory_bytes)
 
-    def kept_points(self, state: RunState, outcome: MethodOutcome, frame: Frame
-                    ) -> np.ndarray:
+    def kept_points(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
+                    frame: Frame) -> np.ndarray:
         """(M, 3) float64 world points of ``frame`` that the finished map keeps (what the
         Dynamic Map Benchmark scores): grid methods keep a point whose cell's m reaches the
         static threshold."""
-        grid = state.grids[self.map_grid]
+        grid = grids[self.map_grid]
         world = frame.world_points()
         return world[grid.lookup(world).reflectance >= grid.config.static_threshold]
 
@@ -214,16 +212,16 @@ class EMMethod(MapMethod):
 
     key, label, grid_name, map_name = "em", "EM (Hähnel et al.)", "all-static", "em"
 
-    def outcome(self, state: RunState, frames_again) -> MethodOutcome:
+    def outcome(self, grids, seconds, frames_again) -> MethodOutcome:
         from dynmap.mapping.em import em_static_map
 
         t = time.perf_counter()
-        em = em_static_map(state.grids["all-static"], prior=self.cfg.em_prior,
+        em = em_static_map(grids["all-static"], prior=self.cfg.em_prior,
                            tol=self.cfg.em_tolerance, max_iterations=self.cfg.em_max_iterations)
-        state.method_seconds[self.key] += time.perf_counter() - t
-        state.grids["em"] = em.grid
-        return em_outcome(em.grid.static_cells(), state.method_seconds[self.key],
-                          em.grid.memory_bytes, em.iterations, em.converged)
+        seconds[self.key] += time.perf_counter() - t
+        grids["em"] = em.grid
+        return em_outcome(em.grid.static_cells(), seconds[self.key], em.grid.memory_bytes,
+                          em.iterations, em.converged)
 
 
 def em_outcome(static: GridCells, seconds: float, memory_bytes: float, iterations: int,
@@ -269,12 +267,12 @@ class OctoMapMethod(_PeerMethod):
         self.peer.insert(scan.frame.world_points(), scan.frame.pose[:3, 3],
                          scan.world_no_return())
 
-    def outcome(self, state: RunState, frames_again) -> MethodOutcome:
-        return MethodOutcome(self.key, _keys_only(self.peer.static_cells()),
-                             state.method_seconds[self.key], self.peer.memory_bytes)
+    def outcome(self, grids, seconds, frames_again) -> MethodOutcome:
+        return MethodOutcome(self.key, _keys_only(self.peer.static_cells()), seconds[self.key],
+                             self.peer.memory_bytes)
 
-    def kept_points(self, state: RunState, outcome: MethodOutcome, frame: Frame
-                    ) -> np.ndarray:
+    def kept_points(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
+                    frame: Frame) -> np.ndarray:
         world = frame.world_points()
         return world[_in_cells(world, outcome.static.keys, self.peer.voxel_size)]
 
@@ -290,7 +288,7 @@ class DufoMapMethod(_PeerMethod):
     def insert(self, scan: MappedScan) -> None:
         self.peer.insert(scan.frame.world_points(), scan.frame.pose)
 
-    def outcome(self, state: RunState, frames_again) -> MethodOutcome:
+    def outcome(self, grids, seconds, frames_again) -> MethodOutcome:
         """DUFOMap labels the points of every scan again once it has seen them all."""
         t = time.perf_counter()
         self.peer.finish()
@@ -302,12 +300,12 @@ class DufoMapMethod(_PeerMethod):
                                   .astype(np.int64), axis=0))
         static = np.unique(np.concatenate(keys), axis=0) if keys else np.zeros((0, 3),
                                                                               np.int64)
-        state.method_seconds[self.key] += time.perf_counter() - t
-        return MethodOutcome(self.key, _keys_only(static), state.method_seconds[self.key],
+        seconds[self.key] += time.perf_counter() - t
+        return MethodOutcome(self.key, _keys_only(static), seconds[self.key],
                              float("nan"), note="memory not reported by dufomap")
 
-    def kept_points(self, state: RunState, outcome: MethodOutcome, frame: Frame
-                    ) -> np.ndarray:
+    def kept_points(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
+                    frame: Frame) -> np.ndarray:
         world = frame.world_points()
         return world[self.peer.dynamic_labels(world, frame.pose) == 0]
 
@@ -325,21 +323,14 @@ REGISTRY: dict[str, type[MapMethod]] = {cls.key: cls for cls in (
     DynmapMethod, AllStaticMethod, EMMethod, OracleMethod, PaperMethod, PaperStaticMethod,
     OctoMapMethod, DufoMapMethod)}
 METHODS = tuple(REGISTRY)
+if METHODS != METHOD_KEYS:  # the configuration accepts exactly the registered keys
+    raise ImportError(f"method registry {METHODS} and MapRunConfig's keys {METHOD_KEYS} differ")
 
 
 def method_label(key: str) -> str:
     """The table label of a method key (the key itself for unknown ones)."""
     cls = REGISTRY.get(key)
     return cls.label if cls is not None else key
-
-
-def check_method_keys(keys: Iterable[str]) -> list[str]:
-    """``keys`` if every one is registered. Raises ValueError naming the unknown ones."""
-    keys = list(keys)
-    unknown = [k for k in keys if k not in REGISTRY]
-    if unknown:
-        raise ValueError(f"unknown method(s) {', '.join(unknown)}; known: {', '.join(METHODS)}")
-    return keys
 
 
 class MethodSet:
@@ -399,23 +390,23 @@ class MethodSet:
         """Keys of the methods charged for inserting into ``grid_name``."""
         return [m.key for m in self.grid_methods if m.grid_name == grid_name]
 
-    def charge(self, state: RunState, seconds: float, *, needs_p: bool = False) -> None:
-        """Add ``seconds`` of shared per-scan work to the methods that use it: the network's
-        to those that need p (``needs_p``), the range image's to those that use it."""
+    def charge(self, seconds: dict[str, float], dt: float, *, needs_p: bool = False) -> None:
+        """Add ``dt`` seconds of shared per-scan work to the methods that use it: the
+        network's to those that need p (``needs_p``), the range image's to those that use it."""
         for m in self:
             if (m.needs_p if needs_p else m.uses_image):
-                state.method_seconds[m.key] += seconds
+                seconds[m.key] += dt
 
     def main(self) -> str | None:
         """The method whose map is exported as ``static_map.ply``/``.pcd``: the first with a
         counting grid of its own."""
         return next((m.key for m in self.grid_methods if m.map_grid is not None), None)
 
-    def outcomes(self, state: RunState, frames_again: Callable[[], Iterable[Frame]],
-                 keys: Iterable[str] | None = None) -> dict[str, MethodOutcome]:
-        """Every method's (or ``keys``') finished map, in the run's order."""
-        wanted = set(self.methods if keys is None else keys)
-        return {m.key: m.outcome(state, frames_again) for m in self if m.key in wanted}
+    def outcomes(self, grids: dict[str, CountingGrid], seconds: dict[str, float],
+                 frames_again: Callable[[], Iterable[Frame]]) -> dict[str, MethodOutcome]:
+        """Every method's finished map, in the run's order (``grids``: the run state's,
+        EM adds its map there; ``seconds``: the run state's, finishing work is added)."""
+        return {m.key: m.outcome(grids, seconds, frames_again) for m in self}
 
 
 def build_methods(cfg: MapRunConfig, keys: Iterable[str] | None = None) -> MethodSet:

@@ -335,7 +335,7 @@ def export_dmb(out: Path, methods: MethodSet, state: RunState,
         log.warning("the dmb export needs the whole map in one process: not written with "
                     "shards > 1")
         return ExportInfo(skipped="not available with shards > 1")
-    kept = [method.kept_points(state, outcomes[main], frame) for frame in frames_again()]
+    kept = [method.kept_points(state.grids, outcomes[main], frame) for frame in frames_again()]
     points = np.concatenate(kept) if kept else np.zeros((0, 3))
     path = write_dmb_output(out, points, "dynmap")
     return ExportInfo(path=path.name, points=int(len(points)))

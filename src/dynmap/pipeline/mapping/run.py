@@ -92,16 +92,16 @@ class ScanStep:
         if self.predictor is not None and p_file is None:
             result = self.predictor.predict(frame.points, frame.intensity, frame.ring,
                                             self.inputs.ordered, state.timer)
-            self.methods.charge(state, time.perf_counter() - t, needs_p=True)
+            self.methods.charge(state.method_seconds, time.perf_counter() - t, needs_p=True)
         else:
             result = self.project(frame, state)
-            self.methods.charge(state, time.perf_counter() - t)
+            self.methods.charge(state.method_seconds, time.perf_counter() - t)
             if p_file is not None:
                 result.p = p_file
         t = time.perf_counter()
         with state.timer("normals"):
             result.add_geometry(self.cfg.no_return_beams)
-        self.methods.charge(state, time.perf_counter() - t)
+        self.methods.charge(state.method_seconds, time.perf_counter() - t)
         return MappedScan(frame, result, frame_labels(frame) if self.labels else None)
 
     def project(self, frame: Frame, state: RunState | None = None) -> ScanResult:
@@ -285,7 +285,7 @@ def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress:
     def frames_again():
         return (inputs.reader[pos] for pos in positions)
 
-    outcomes = methods.outcomes(state, frames_again)
+    outcomes = methods.outcomes(state.grids, state.method_seconds, frames_again)
     results = write_results(out, cfg, methods, state, outcomes, GridStore(state.grids),
                             len(positions), frames_again, stream_scans_per_second=stream)
     shutil.rmtree(ckpt, ignore_errors=True)
