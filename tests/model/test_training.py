@@ -13,7 +13,7 @@ from torch.utils.data import DataLoader
 
 import tiny_lidar
 from dynmap.io.readers import open_dataset
-from dynmap.model.samples import point_labels, scan_rings
+from dynmap.model.samples import point_labels
 from dynmap.model.training import (
     ScanImages,
     ScanSet,
@@ -22,7 +22,7 @@ from dynmap.model.training import (
     masked_cross_entropy,
     parse_class_weights,
 )
-from dynmap.projection import project_scan
+from dynmap.projection import project_scan, scan_rings
 from dynmap.sensors import VLP16
 
 SMALL = {"widths": [8, 8, 16, 16]}
