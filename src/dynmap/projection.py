@@ -1,5 +1,8 @@
 """Spherical projection of a LiDAR scan into a multi-channel range image (METHOD.md §1).
 
+One idea in one module although it passes 600 lines: the range image, the numba kernels
+that make it, and what is read off it per point (beams, normals, no-return directions).
+
 Pure: arrays in, arrays out. A scan of N points becomes an image of ``sensor.rows`` ×
 ``sensor.cols`` pixels (see :mod:`dynmap.sensors` for the row/column convention). Several
 points may fall into one pixel, or none. Per pixel:

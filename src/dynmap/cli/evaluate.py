@@ -7,7 +7,13 @@ from pathlib import Path
 import typer
 
 from dynmap.cli.app import app, fail
-from dynmap.cli.predict import parse_intensity_mean
+from dynmap.cli.predict import (
+    OPT_DEVICE,
+    OPT_INTENSITY_MEAN,
+    OPT_SENSOR,
+    OPT_THREADS,
+    parse_intensity_mean,
+)
 
 
 @app.command()
@@ -25,14 +31,11 @@ def evaluate(
                              "semantickitti), camera or full."),
     backend: str = typer.Option("auto", help="onnx, torch, or auto (ONNX where an .onnx file "
                                 "sits beside the checkpoint)."),
-    device: str = typer.Option("cpu", help="Torch device: cpu or cuda."),
-    sensor: str = typer.Option(None, help="Sensor model (default: the model's)."),
+    device: str = OPT_DEVICE,
+    sensor: str = OPT_SENSOR,
     max_scans: int = typer.Option(None, help="Evaluate at most this many scans."),
-    threads: int = typer.Option(None, help="Inference threads (default: all cores)."),
-    intensity_mean: str = typer.Option(None, help="Replace the model's intensity mean, since "
-                                       "reflectance scales differ between sensors: a number, "
-                                       "or auto to recompute it on --data (as the paper did "
-                                       "for its own sensor)."),
+    threads: int = OPT_THREADS,
+    intensity_mean: str = OPT_INTENSITY_MEAN,
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """Per-class IoU (static, dynamic, mean) of a model on labelled scans, counted on points

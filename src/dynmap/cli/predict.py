@@ -9,6 +9,15 @@ import typer
 from dynmap.cli.app import app, fail
 from dynmap.cli.mapping import OPT_CHUNK, OPT_RAY_ADDRESS, OPT_WORKERS
 
+#: options every inference command takes (``predict``, ``evaluate``)
+OPT_DEVICE = typer.Option("cpu", help="Torch device: cpu or cuda.")
+OPT_SENSOR = typer.Option(None, help="Sensor model (default: the model's).")
+OPT_THREADS = typer.Option(None, help="Inference threads (default: all cores).")
+OPT_INTENSITY_MEAN = typer.Option(None, help="Replace the model's intensity mean, since "
+                                  "reflectance scales differ between sensors: a number, or "
+                                  "auto to recompute it on --data (as the paper did for its "
+                                  "own sensor).")
+
 
 def parse_intensity_mean(value: str | None) -> float | str | None:
     """``--intensity-mean``: None, ``"auto"`` or a number (user error otherwise)."""
@@ -40,7 +49,7 @@ def predict(
                              "above, probability below (the paper's Fig. 1)."),
     backend: str = typer.Option("auto", help="onnx, torch, or auto (ONNX where an .onnx file "
                                 "sits beside the checkpoint, as for light)."),
-    device: str = typer.Option("cpu", help="Torch device: cpu or cuda."),
+    device: str = OPT_DEVICE,
     view: str = typer.Option("full", help="full (360°) or camera (the forward window only)."),
     threshold: float = typer.Option(0.5, help="p(dynamic) from which a point is labelled "
                                     "dynamic in the .label files."),
@@ -48,13 +57,10 @@ def predict(
                                       "points (10 = car)."),
     static_class: int = typer.Option(0, help="Class id written for the other points "
                                      "(0 = unlabeled)."),
-    sensor: str = typer.Option(None, help="Sensor model (default: the model's)."),
+    sensor: str = OPT_SENSOR,
     max_scans: int = typer.Option(None, help="Predict at most the first N scans."),
-    threads: int = typer.Option(None, help="Inference threads (default: all cores)."),
-    intensity_mean: str = typer.Option(None, help="Replace the model's intensity mean, since "
-                                       "reflectance scales differ between sensors: a number, "
-                                       "or auto to recompute it on --data (as the paper did "
-                                       "for its own sensor)."),
+    threads: int = OPT_THREADS,
+    intensity_mean: str = OPT_INTENSITY_MEAN,
     ray: bool = typer.Option(False, "--ray", help="Batch inference on Ray: chunks of scans "
                              "as tasks on a local Ray with --workers CPUs, or on the cluster "
                              "of --ray-address. Writes probabilities/ and summary.json only "

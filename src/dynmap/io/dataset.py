@@ -56,6 +56,18 @@ class DatasetReader(ABC):
             raise IndexError(f"{self.root}: frame {index} out of range ({n} frames)")
         return self.read(index % n)
 
+    def use_scans(self, folder: Path, suffix: str) -> list[Path]:
+        """The ``suffix`` scan files of ``folder``, named in ``frame_ids``.
+
+        Raises:
+            DataError: the folder does not exist or holds no such scan.
+        """
+        scans = scan_files(folder, suffix)
+        if not scans:
+            raise DataError(folder, f"no {suffix} scans found")
+        self.frame_ids = [p.stem for p in scans]
+        return scans
+
     @abstractmethod
     def read(self, index: int) -> Frame:
         """Read frame ``index`` (0 ≤ index < len)."""

@@ -47,10 +47,7 @@ class KittiObjectReader(DatasetReader):
 
     def __init__(self, root: str | Path, sensor: SensorModel = HDL64E) -> None:
         super().__init__(root, sensor)
-        self._scans = scan_files(self.root / "velodyne", ".bin")
-        if not self._scans:
-            raise DataError(self.root / "velodyne", "no .bin scans found")
-        self.frame_ids = [p.stem for p in self._scans]
+        self._scans = self.use_scans(self.root / "velodyne", ".bin")
 
     def read(self, index: int) -> Frame:
         scan = self._scans[index]
@@ -84,10 +81,7 @@ class SemanticKittiReader(DatasetReader):
                  unknown_classes: str = "error") -> None:
         super().__init__(root, sensor)
         self.unknown_classes = unknown_classes
-        self._scans = scan_files(self.root / "velodyne", ".bin")
-        if not self._scans:
-            raise DataError(self.root / "velodyne", "no .bin scans found")
-        self.frame_ids = [p.stem for p in self._scans]
+        self._scans = self.use_scans(self.root / "velodyne", ".bin")
         n = len(self._scans)
         self.poses: np.ndarray | None = None
         self.calib_Tr: np.ndarray | None = None
@@ -191,10 +185,7 @@ class DmbReader(DatasetReader):
 
     def __init__(self, root: str | Path, sensor: SensorModel = HDL64E) -> None:
         super().__init__(root, sensor)
-        self._scans = scan_files(self.root / "pcd", ".pcd")
-        if not self._scans:
-            raise DataError(self.root / "pcd", "no .pcd scans found")
-        self.frame_ids = [p.stem for p in self._scans]
+        self._scans = self.use_scans(self.root / "pcd", ".pcd")
 
     def read(self, index: int) -> Frame:
         scan = self._scans[index]

@@ -1,5 +1,8 @@
 """Training loop for the dynamic-probability networks (METHOD.md §1–3, paper section IV-A.4).
 
+One idea in one module although it reaches 600 lines: the loop, its data stream and its
+distributed bookkeeping share the trainer's state.
+
 No file I/O: the pipeline (:mod:`dynmap.pipeline.train`) reads scans through a
 :class:`ScanSet`, and receives checkpoints as plain dicts in its ``on_epoch_end`` callback.
 
