@@ -53,8 +53,9 @@ def main() -> None:
     from dynmap.model import build_model
     from dynmap.model.insert import InsertConfig, Insertion, ScanBeams, insert_objects
     from dynmap.model.object_bank import build_object_bank, labelled_scan_from_frame
-    from dynmap.model.samples import SampleConfig, point_labels, scan_rings, scan_samples
+    from dynmap.model.samples import SampleConfig, point_labels, scan_samples
     from dynmap.model.training import masked_cross_entropy
+    from dynmap.projection import scan_rings
     from dynmap.sensors import HDL64E
 
     sensor = HDL64E

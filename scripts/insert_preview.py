@@ -40,8 +40,9 @@ def main(argv: list[str] | None = None) -> None:
     from dynmap.io.readers import open_dataset
     from dynmap.model.insert import INSERT_SOURCES, InsertConfig, insert_objects
     from dynmap.model.object_bank import build_object_bank, labelled_scan_from_frame
-    from dynmap.model.samples import point_labels, scan_rings
-    from dynmap.projection import CropPad, project_scan
+    from dynmap.model.samples import point_labels
+    from dynmap.model.window import CropPad
+    from dynmap.projection import project_scan, scan_rings
     from dynmap.sensors import HDL64E
 
     sensor = HDL64E

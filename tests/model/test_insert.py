@@ -29,7 +29,8 @@ from dynmap.model.object_bank import (
     build_object_bank,
     labelled_scan_from_frame,
 )
-from dynmap.model.samples import SampleConfig, point_labels, scan_rings, scan_samples
+from dynmap.model.samples import SampleConfig, point_labels, scan_samples
+from dynmap.projection import scan_rings
 from dynmap.sensors import HDL64E
 from dynmap.sim.objects import truck_model, van_model
 from dynmap.sim.raycast import cast_rays

@@ -19,7 +19,8 @@ from dynmap.model.object_bank import (
     kitti_boxes,
     labelled_scan_from_frame,
 )
-from dynmap.model.samples import point_labels, scan_rings
+from dynmap.model.samples import point_labels
+from dynmap.projection import scan_rings
 from dynmap.sensors import HDL64E
 
 

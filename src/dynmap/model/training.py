@@ -1,5 +1,8 @@
 """Training loop for the dynamic-probability networks (METHOD.md §1–3, paper section IV-A.4).
 
+One idea in one module although it reaches 600 lines: the loop, its data stream and its
+distributed bookkeeping share the trainer's state.
+
 No file I/O: the pipeline (:mod:`dynmap.pipeline.train`) reads scans through a
 :class:`ScanSet`, and receives checkpoints as plain dicts in its ``on_epoch_end`` callback.
 
@@ -70,11 +73,11 @@ from dynmap.model.samples import (
     channel_sums,
     check_channels,
     means_stds,
-    scan_rings,
     scan_samples,
     view_for,
-    view_input,
 )
+from dynmap.model.window import view_input
+from dynmap.projection import scan_rings
 from dynmap.sensors import SensorModel
 
 
