@@ -1,15 +1,26 @@
-"""Simulated vs real KITTI HDL-64E scans, side by side.
+"""Simulated vs real KITTI HDL-64E scans, side by side, in a table and in pictures.
 
-Reads the real scans from ``../shared/data`` relative to the repository root (KITTI object
-``training/velodyne`` and SemanticKITTI ``sequences/00/velodyne``, where present), simulates
-scans of the ``parking-lot`` and ``street`` scenes, and prints a markdown table of: points
-per scan, fill ratio of the 64 x 2048 range image, range histogram, intensity mean, spread
-and share of zeros, and per-ring counts (top / middle / bottom 8 rings). The last columns are
-the factor between each simulated figure and the real reference, the mean over the two
-sources of their means (1.00 = equal; the realism test asks for <= 1.5 on points, fill ratio,
-range histogram, intensity mean and spread).
+Reads the real scans from ``../shared/data`` relative to the repository root (the KITTI
+object training frames ``kitti_object_train``, the KITTI object frames ``kitti_object`` and
+SemanticKITTI ``sequences/00``, where present), simulates scans of the ``parking-lot`` and
+``street`` scenes, and prints a markdown table of: points per scan, fill ratio of the
+64 x 2048 range image, range histogram, intensity mean, spread and share of zeros, per-ring
+counts, the ground's intensity (and its share of zeros) by range band, the ground's
+intensity ratio across the seam of the two laser blocks, the laser-to-laser spread of the
+mean intensity, and points per laser next to the seam. The last columns are the factor
+between each simulated figure and the real reference, the mean over the sources of their
+means (1.00 = equal; the realism test asks for <= 1.5 on points, fill ratio, range
+histogram, intensity mean and spread).
 
-    python benchmarks/sim_vs_real.py [--scans 8] [--seed 0]
+Pictures (``--out``, default ``results/sim_vs_real``): ``ring_intensity.png`` (mean
+intensity, share of zeros and points per laser, real vs simulated, and the laser-to-laser
+pattern), ``ground_intensity_by_range.png`` (the ground's mean intensity and share of
+zeros by range).
+
+``--fit`` prints the per-laser response table of :mod:`dynmap.sim.calibration`, fitted on
+the training frames only.
+
+    python benchmarks/sim_vs_real.py [--scans 8] [--seed 0] [--out DIR] [--fit]
 """
 
 from __future__ import annotations
@@ -17,6 +28,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -26,16 +38,26 @@ from dynmap.sim.lidar import simulate_scan
 from dynmap.sim.realism import (
     COMPARED,
     agreement,
+    derived_statistics,
+    fit_block_gain,
+    fit_laser_response,
+    ground_profile,
+    laser_deviation,
     mean_statistics,
     reference_statistics,
+    ring_profile,
     scan_statistics,
 )
 from dynmap.sim.scenes import build_scene
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DYNMAP_SHARED_DATA", REPO.parent / "shared" / "data"))
-SOURCES = {"KITTI object": "kitti_object/training/velodyne",
+#: Real sources; the first is the training set (the only one the sensor model is fitted on).
+SOURCES = {"KITTI object train": "kitti_object_train/training/velodyne",
+           "KITTI object": "kitti_object/training/velodyne",
            "SemanticKITTI 00": "semantickitti/sequences/00/velodyne"}
+FIT_SOURCE = "KITTI object train"
+SCENES = ("parking-lot", "street")
 
 
 def real_statistics(root: Path = SHARED) -> dict[str, list[dict]]:
@@ -60,20 +82,35 @@ def sim_statistics(scene: str, scans: int, seed: int = 0, duration: float = 20.0
 ROWS = [("points", "points per scan", "{:,.0f}"), ("fill_ratio", "fill ratio 64x2048", "{:.3f}"),
         ("range_0_5", "range 0-5 m", "{:.3f}"), ("range_5_10", "range 5-10 m", "{:.3f}"),
         ("range_10_20", "range 10-20 m", "{:.3f}"), ("range_20_40", "range 20-40 m", "{:.3f}"),
-        ("range_40_200", "range > 40 m", "{:.3f}"), ("range_median", "median range [m]",
-                                                      "{:.1f}"),
-        ("intensity_mean", "intensity mean", "{:.3f}"), ("intensity_std", "intensity std",
-                                                          "{:.3f}"),
-        ("intensity_zero", "intensity = 0", "{:.3f}"), ("ring_top", "points/ring, top 8",
-                                                        "{:,.0f}"),
-        ("ring_mid", "points/ring, 8 middle", "{:,.0f}"), ("ring_bottom",
-                                                           "points/ring, bottom 8", "{:,.0f}")]
+        ("range_40_200", "range > 40 m", "{:.3f}"),
+        ("range_median", "median range [m]", "{:.1f}"),
+        ("intensity_mean", "intensity mean", "{:.3f}"),
+        ("intensity_std", "intensity std", "{:.3f}"),
+        ("intensity_zero", "intensity = 0", "{:.3f}"),
+        ("ring_top", "points/ring, top 8", "{:,.0f}"),
+        ("ring_mid", "points/ring, 8 middle", "{:,.0f}"),
+        ("ring_bottom", "points/ring, bottom 8", "{:,.0f}"),
+        ("ring_seam_above", "points/ring, 4 above the seam", "{:,.0f}"),
+        ("ring_seam_below", "points/ring, 4 below the seam", "{:,.0f}"),
+        ("ground_4_11", "ground intensity 4-11 m (lower block)", "{:.3f}"),
+        ("ground_12_20", "ground intensity 12-20 m (upper block)", "{:.3f}"),
+        ("seam_ratio", "ground intensity, 6 lasers above / below the seam", "{:.2f}"),
+        ("ground_20_30", "ground intensity 20-30 m", "{:.3f}"),
+        ("ground_30_40", "ground intensity 30-40 m", "{:.3f}"),
+        ("ground_zero_4_20", "ground intensity = 0, 4-20 m", "{:.3f}"),
+        ("ground_zero_20_30", "ground intensity = 0, 20-30 m", "{:.3f}"),
+        ("ground_zero_30_40", "ground intensity = 0, 30-40 m", "{:.3f}"),
+        ("ground_zero_40_60", "ground intensity = 0, 40-60 m", "{:.3f}"),
+        ("laser_spread_upper", "laser-to-laser spread of mean intensity, upper block",
+         "{:.3f}"),
+        ("laser_spread_lower", "laser-to-laser spread of mean intensity, lower block",
+         "{:.3f}")]
 
 
-def _with_rings(s: dict) -> dict:
+def _with_derived(s: dict) -> dict:
     r = s["ring_counts"]
-    return {**s, "ring_top": float(np.mean(r[:8])), "ring_mid": float(np.mean(r[28:36])),
-            "ring_bottom": float(np.mean(r[-8:]))}
+    return {**s, **derived_statistics(s), "ring_top": float(np.mean(r[:8])),
+            "ring_mid": float(np.mean(r[28:36])), "ring_bottom": float(np.mean(r[-8:]))}
 
 
 def markdown_table(columns: dict[str, dict], reference: str) -> str:
@@ -92,29 +129,137 @@ def markdown_table(columns: dict[str, dict], reference: str) -> str:
     return "\n".join(lines)
 
 
+def _styles(names: list[str]) -> dict[str, dict]:
+    real_colours = ["#000000", "#555555", "#999999"]
+    sim_colours = ["#d7301f", "#2166ac", "#1a9850"]
+    out, kr, ks = {}, 0, 0
+    for n in names:
+        if n.startswith("sim"):
+            out[n] = {"color": sim_colours[ks % 3], "ls": "-", "lw": 1.6}
+            ks += 1
+        else:
+            out[n] = {"color": real_colours[kr % 3], "ls": "--" if kr else "-", "lw": 1.6}
+            kr += 1
+    return out
+
+
+def plot_rings(columns: dict[str, dict], path: Path) -> Path:
+    """Per laser: mean intensity, share of zeros, points per scan, and the laser-to-laser
+    pattern (each laser's mean minus its neighbours' median), real vs simulated."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    style = _styles(list(columns))
+    fig, axes = plt.subplots(4, 1, figsize=(13, 13), sharex=True)
+    ring = np.arange(64)
+    for name, st in columns.items():
+        prof = ring_profile(st)
+        axes[0].plot(ring, prof["mean"], marker=".", label=name, **style[name])
+        axes[1].plot(ring, laser_deviation(st), marker=".", label=name, **style[name])
+        axes[2].plot(ring, prof["zero"], marker=".", label=name, **style[name])
+        axes[3].plot(ring, prof["count"], marker=".", label=name, **style[name])
+    titles = ["mean intensity per laser (all points)",
+              "laser-to-laser pattern: mean minus median of the 3 neighbours either side "
+              "(same block)", "share of intensity 0 per laser", "points per laser and scan"]
+    for ax, title in zip(axes, titles, strict=True):
+        ax.axvline(31.5, color="k", lw=0.8, ls=":")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[1].axhline(0.0, color="k", lw=0.6)
+    axes[0].text(31.7, axes[0].get_ylim()[1], " block seam", va="top", fontsize=8)
+    axes[0].legend(fontsize=8, ncol=2)
+    axes[3].set_xlabel("laser (ring, 0 = top beam; 0-31 upper block, 32-63 lower block)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_ground(columns: dict[str, dict], path: Path) -> Path:
+    """Ground intensity and share of zeros by horizontal range, real vs simulated."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    style = _styles(list(columns))
+    fig, axes = plt.subplots(3, 1, figsize=(11, 10), sharex=True)
+    for name, st in columns.items():
+        g = ground_profile(st)
+        ok = g["count"] >= 5  # bins with a handful of points per scan say little
+        axes[0].plot(g["range"][ok], g["mean"][ok], marker=".", label=name, **style[name])
+        axes[1].plot(g["range"][ok], g["zero"][ok], marker=".", label=name, **style[name])
+        axes[2].semilogy(g["range"], np.maximum(g["count"], 0.1), marker=".", label=name,
+                         **style[name])
+    axes[0].set_title("ground: mean intensity by range (zeros included)", fontsize=10)
+    axes[1].set_title("ground: share of intensity 0 by range", fontsize=10)
+    axes[2].set_title("ground points per scan by range (2 m bins)", fontsize=10)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.axvline(11.8, color="k", lw=0.8, ls=":")
+    axes[0].text(12.0, axes[0].get_ylim()[1], " upper block hits the ground beyond here",
+                 va="top", fontsize=8)
+    axes[0].legend(fontsize=8)
+    axes[2].set_xlabel("horizontal range [m]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _fmt(values: np.ndarray) -> str:
+    return "\n".join(textwrap.wrap(", ".join(f"{v:.3f}" for v in values), 88,
+                                   initial_indent="    ", subsequent_indent="    "))
+
+
+def print_fit(stats: dict) -> None:
+    """The per-laser response fitted on ``stats`` (pooled training scans), as Python."""
+    gain, offset = fit_laser_response(stats["ring_intensity_hist"])
+    block = fit_block_gain(stats, gain, offset)
+    print(f"KITTI_HDL64E_BLOCK_GAIN = {block:.3f}")
+    print(f"KITTI_HDL64E_GAIN = (\n{_fmt(gain)})")
+    print(f"KITTI_HDL64E_OFFSET = (\n{_fmt(offset)})")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description="simulated vs real KITTI scans")
     ap.add_argument("--scans", type=int, default=8, help="simulated scans per scene")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=REPO / "results" / "sim_vs_real",
+                    help="folder for the pictures")
+    ap.add_argument("--fit", action="store_true",
+                    help="print the per-laser response fitted on the training frames")
     args = ap.parse_args()
     real = real_statistics()
     if not real:
         print(f"no real scans under {SHARED}; nothing to compare")
         return 0
+    if args.fit:
+        if FIT_SOURCE not in real:
+            print(f"no training frames ({SOURCES[FIT_SOURCE]}) under {SHARED}")
+            return 1
+        print_fit(mean_statistics(real[FIT_SOURCE]))
+        print()
     columns: dict[str, dict] = {}
     for name, stats in real.items():
-        columns[f"{name} ({len(stats)})"] = _with_rings(mean_statistics(stats))
-    all_real = [s for stats in real.values() for s in stats]
-    columns[f"real, all scans ({len(all_real)})"] = _with_rings(mean_statistics(all_real))
+        tag = ", fit" if name == FIT_SOURCE else ""
+        columns[f"{name} ({len(stats)}{tag})"] = _with_derived(mean_statistics(stats))
     ref = "real (mean of sources)"
-    columns[ref] = _with_rings(reference_statistics(real))
+    columns[ref] = _with_derived(reference_statistics(real))
     worst = 0.0
-    for scene in ("parking-lot", "street"):
+    for scene in SCENES:
         stats = mean_statistics(sim_statistics(scene, args.scans, args.seed))
-        columns[f"sim {scene} ({args.scans})"] = _with_rings(stats)
+        columns[f"sim {scene} ({args.scans})"] = _with_derived(stats)
         worst = max(worst, max(agreement(stats, columns[ref]).values()))
     print(markdown_table(columns, ref))
     print(f"\nlargest factor on the compared statistics: {worst:.2f} (limit 1.5)")
+    args.out.mkdir(parents=True, exist_ok=True)
+    pictured = {k: v for k, v in columns.items() if k != ref}
+    for p in (plot_rings(pictured, args.out / "ring_intensity.png"),
+              plot_ground(pictured, args.out / "ground_intensity_by_range.png")):
+        print(f"wrote {p}")
     return 0 if worst <= 1.5 else 1
 
 

@@ -10,14 +10,20 @@ from dynmap.sim.lidar import simulate_scan
 from dynmap.sim.realism import (
     COMPARED,
     agreement,
+    derived_statistics,
+    ground_profile,
+    hist_quantile,
+    laser_deviation,
     mean_statistics,
     reference_statistics,
+    ring_profile,
     rings_from_order,
     scan_statistics,
 )
 from dynmap.sim.scenes import build_scene
 
 SOURCES = ("kitti_object/training/velodyne", "semantickitti/sequences/00/velodyne")
+TRAINING = "kitti_object_train/training/velodyne"
 
 
 def test_statistics_of_a_synthetic_full_scan():
@@ -38,6 +44,39 @@ def test_statistics_of_a_synthetic_full_scan():
     assert agreement({"a": 0.5}, {"a": 1.0}, ["a"])["a"] == 2.0
     half = scan_statistics(pts[::2], inten[::2], rows=rows, cols=cols)
     assert half["fill_ratio"] == 0.5
+    prof = ring_profile(s)
+    assert prof["count"].tolist() == [cols] * rows
+    np.testing.assert_allclose(prof["mean"], [inten[:cols].mean()] * rows)
+    assert s["ring_intensity_hist"].sum(axis=1).tolist() == [cols] * rows
+
+
+def test_ground_profile_and_pooling():
+    rng = np.random.default_rng(0)
+    r = rng.uniform(3.0, 50.0, 20_000)
+    a = rng.uniform(-np.pi, np.pi, len(r))
+    pts = np.column_stack([r * np.cos(a), r * np.sin(a), np.full(len(r), -1.73)])
+    order = np.argsort(np.mod(a, 2 * np.pi))  # one ring, in KITTI order
+    inten = np.where(r > 30.0, 0.0, 0.3)
+    s = scan_statistics(pts[order], inten[order], rows=1)
+    g = ground_profile(s)
+    assert g["count"].sum() == pytest.approx(np.sum((r >= 4) & (r < 50)), abs=len(r) * 0.03)
+    far = (g["range"] > 31) & (g["range"] < 49)
+    near = (g["range"] > 4) & (g["range"] < 29)
+    assert (g["zero"][far] == 1).all() and (g["zero"][near] == 0).all()
+    np.testing.assert_allclose(g["mean"][near], 0.3)
+    d = derived_statistics(mean_statistics([s, s]), block=1, width=1)
+    assert d["ground_zero_30_40"] == pytest.approx(1.0) and d["ground_4_11"] == pytest.approx(
+        0.3)
+
+
+def test_histogram_quantiles_match_numpy():
+    rng = np.random.default_rng(1)
+    v = np.round(np.clip(rng.gamma(3.0, 0.08, 50_000), 0, 1), 2)
+    h = np.bincount(np.round(v * 100).astype(int), minlength=101)
+    for q in (0.1, 0.5, 0.9):
+        # within a bin the quantile is interpolated: at most one 0.01 step from numpy's
+        assert hist_quantile(h, q) == pytest.approx(np.quantile(v, q), abs=0.01)
+    assert np.isnan(hist_quantile(np.zeros(101), 0.5))
 
 
 @pytest.mark.realdata
@@ -58,3 +97,25 @@ def test_simulated_scans_match_real_kitti_within_factor_1_5(shared_data):
         factors = agreement(sim, ref, COMPARED)
         bad = {k: round(v, 2) for k, v in factors.items() if v > 1.5}
         assert not bad, f"{scene}: statistics off by more than 1.5x: {bad}"
+
+
+@pytest.mark.realdata
+def test_simulated_lasers_match_the_real_training_scans(shared_data):
+    """The sensor model was fitted on the training frames' whole-scan statistics: the
+    simulated scans must show the same laser-to-laser pattern, the same step in the ground's
+    intensity at the block seam, and zeros on the far ground as the real ones do."""
+    files = sorted((shared_data / TRAINING).glob("*.bin"))
+    if not files:
+        pytest.skip("no real training scans found")
+    real = mean_statistics([scan_statistics(*read_bin(f)[:2]) for f in files])
+    world = build_scene("street", seed=0, duration=20.0)
+    sim = mean_statistics([scan_statistics(s.points, s.intensity) for s in
+                           (simulate_scan(world, t, index=int(t * 10), seed=0)
+                            for t in (2.0, 12.0))])
+    dr, ds = laser_deviation(real), laser_deviation(sim)
+    for blk in (slice(0, 32), slice(32, 64)):
+        assert np.corrcoef(dr[blk], ds[blk])[0, 1] > 0.8
+    a, b = derived_statistics(real), derived_statistics(sim)
+    assert b["seam_ratio"] == pytest.approx(a["seam_ratio"], rel=0.1)
+    for key in ("ground_zero_30_40", "ground_zero_40_60", "ground_4_11", "ground_12_20"):
+        assert agreement(b, a, [key])[key] < 1.5, key

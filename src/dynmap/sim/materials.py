@@ -10,8 +10,9 @@ angle theta (between the beam and the surface normal):
   (P below :data:`ZERO_POWER` times P_MIN) mostly report intensity 0, as on the real sensor.
 * reported intensity (KITTI "reflectance", 0..1), nearly range-compensated out to ~30 m:
   ``I = rho * (k + (1 - k) * cos(theta) ** e) * g(r) * (1 + rel_noise * N(0, 1))`` with
-  ``g(r) = 1 / (1 + (r / R_FALL) ** 4)``, set to 0 with probability p_zero (dark or specular
-  surfaces) and quantised to 0.01 like KITTI's files.
+  ``g(r) = 1 / (1 + (r / R_FALL) ** FALL_POWER)``, set to 0 with probability p_zero (dark
+  or specular surfaces), passed through the laser's own response
+  (:mod:`dynmap.sim.calibration`) and quantised to 0.01 like KITTI's files.
 
 A beam that hits a surface also gets no return with probability p_drop (glass, black rubber).
 The real ground reads almost the same at grazing incidence as at normal incidence, hence the
@@ -41,8 +42,8 @@ class Material:
         rel_noise: relative per-return intensity noise (speckle).
         p_zero: probability that a return reports intensity 0.
         p_drop: probability that a beam hitting the surface gives no return at all.
-        roughness: mean extra range [m] of an exponential penetration (foliage), 0 for
-            hard surfaces.
+        roughness: mean extra range [m] of an exponential penetration (foliage; cut at 2.5
+            means), 0 for hard surfaces.
     """
 
     name: str
@@ -108,6 +109,8 @@ def draw_rho(rng: np.random.Generator, name: str, lo: float = 0.01, hi: float = 
 
 #: Range fall-off scale of the reported intensity [m] (g(r) in the module docstring).
 R_FALL = 42.0
+#: How sharply the reported intensity falls beyond R_FALL.
+FALL_POWER = 4.0
 #: Detection threshold of the received-power proxy: 10 % reflectivity at 45 m (KITTI sees
 #: almost nothing beyond 80 m, less than the data sheet promises).
 P_MIN = 0.1 / 45.0 ** 2
