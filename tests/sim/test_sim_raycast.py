@@ -17,14 +17,28 @@ from dynmap.sim.raycast import (
     count_rays_through_boxes,
     hash_u01_reference,
 )
-from dynmap.sim.shapes import BOX, CYLINDER, ELLIPSOID, PrimitiveBuilder, PrimitiveSet
+from dynmap.sim.shapes import (
+    BOX,
+    CYLINDER,
+    ELLIPSOID,
+    GROUP,
+    TRIANGLE,
+    PrimitiveBuilder,
+    PrimitiveSet,
+)
 
 
 def random_scene(rng: np.random.Generator, n: int = 40, extent: float = 30.0,
-                 porosity: float = 0.0) -> PrimitiveSet:
+                 porosity: float = 0.0, kinds: int = 4, groups: bool = False) -> PrimitiveSet:
+    """Random boxes, cylinders, ellipsoids and triangles; with ``groups`` some runs of
+    primitives sit behind a GROUP box."""
     b = PrimitiveBuilder()
+    mark = 0
     for _ in range(n):
-        kind = rng.integers(3)
+        if groups and rng.random() < 0.25:
+            b.group_from(mark)
+            mark = len(b)
+        kind = rng.integers(kinds)
         x, y = rng.uniform(-extent, extent, 2)
         yaw = float(rng.uniform(-np.pi, np.pi))
         por = porosity if rng.random() < 0.5 else 0.0
@@ -36,10 +50,16 @@ def random_scene(rng: np.random.Generator, n: int = 40, extent: float = 30.0,
             z0 = float(rng.uniform(0, 1))
             b.add_cylinder(x, y, z0, z0 + float(rng.uniform(0.5, 8)), float(rng.uniform(0.05, 2)),
                            sem=80, material=0, rho=0.5, porosity=por)
-        else:
+        elif kind == ELLIPSOID:
             radii = tuple(rng.uniform(0.1, 3.0, 3))
             b.add_ellipsoid((x, y, float(rng.uniform(0, 5))), radii, yaw, sem=70, material=0,
                             rho=0.5, porosity=por)
+        else:
+            a = np.array([x, y, rng.uniform(0, 4)])
+            b.add_triangle(a, a + rng.uniform(-3, 3, 3), a + rng.uniform(-3, 3, 3), sem=10,
+                           material=0, rho=0.5, porosity=por)
+    if groups:
+        b.group_from(mark)
     return b.build()
 
 
@@ -69,8 +89,74 @@ def test_grid_kernel_matches_brute_force_on_random_scenes(seed):
         slow = cast_rays_reference(origins, dirs, prims, t_max=80.0)
         assert_same_hits(fast, slow)
     kinds_hit = {int(prims.kind[h]) for h in slow.hit if h >= 0}
-    assert kinds_hit == {BOX, CYLINDER, ELLIPSOID}  # the comparison exercised every kind
+    assert kinds_hit == {BOX, CYLINDER, ELLIPSOID, TRIANGLE}  # every kind was exercised
     assert (slow.hit == HIT_GROUND).any() and (slow.hit == HIT_NONE).any()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_groups_change_nothing_but_the_work(seed):
+    """Members of GROUP boxes are hit exactly as if they stood alone: against the brute
+    force reference (which ignores groups) and against the same scene without groups."""
+    rng = np.random.default_rng(seed)
+    prims = random_scene(rng, n=60, groups=True, porosity=0.4)
+    assert (prims.kind == GROUP).sum() >= 5 and prims.group_members().sum() > 20
+    origins, dirs = random_rays(rng, 600)
+    fast = cast_rays(origins, dirs, prims, t_max=80.0, seed=3)
+    assert_same_hits(fast, cast_rays_reference(origins, dirs, prims, t_max=80.0, seed=3))
+    assert not np.isin(fast.hit[fast.hit >= 0], np.nonzero(prims.kind == GROUP)[0]).any()
+    assert prims.group_members()[fast.hit[fast.hit >= 0]].any()
+    flat = prims.ungrouped()
+    index = np.nonzero(prims.kind != GROUP)[0]  # flat index -> grouped index
+    plain = cast_rays(origins, dirs, flat, t_max=80.0, seed=3)
+    # the porosity coin depends on the primitive index, so compare without porosity
+    solid = PrimitiveSet(prims.kind, prims.params, prims.sem, prims.inst, prims.material,
+                         prims.rho, np.zeros_like(prims.porosity), prims.actor)
+    a = cast_rays(origins, dirs, solid, t_max=80.0)
+    b = cast_rays(origins, dirs, PrimitiveSet(flat.kind, flat.params, flat.sem, flat.inst,
+                                              flat.material, flat.rho,
+                                              np.zeros_like(flat.porosity), flat.actor),
+                  t_max=80.0)
+    mapped = np.where(b.hit >= 0, index[np.maximum(b.hit, 0)], b.hit)
+    np.testing.assert_array_equal(a.hit, mapped)
+    np.testing.assert_allclose(a.t[np.isfinite(a.t)], b.t[np.isfinite(b.t)], atol=1e-9)
+    assert len(plain.t) == len(dirs)
+
+
+def test_a_box_of_twelve_triangles_is_the_box():
+    """Independent of the triangle formulas: a closed mesh of a box returns the box's own
+    distances and normals (a ray through an edge may find either face: normals compared
+    where the hit is away from the edges)."""
+    rng = np.random.default_rng(7)
+    c, h, yaw = np.array([2.0, -1.0, 1.5]), np.array([1.5, 0.8, 1.2]), 0.6
+    box = PrimitiveBuilder()
+    box.add_box(tuple(c), tuple(2 * h), yaw, sem=10, material=0, rho=0.5)
+    rot = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    v = corners * h @ rot.T + c
+    faces = []
+    for axis in range(3):
+        for side in (-1, 1):
+            quad = [i for i in range(8) if corners[i, axis] == side]  # 4 corners of a face
+            a, b_, c_, d = sorted(quad, key=lambda i: tuple(corners[i]))
+            faces += [(a, b_, d), (a, d, c_)]
+    mesh = PrimitiveBuilder()
+    mesh.add_mesh(v, np.array(faces), sem=10, material=0, rho=0.5)
+    mesh.group_from(0)
+    origins = c + rng.uniform(-8, 8, (2000, 3))
+    origins = origins[~_inside(BOX, box.build().params[0], origins)]
+    target = c + rng.uniform(-1.2, 1.2, (len(origins), 3)) * h
+    d = target - origins
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    a = cast_rays(origins, d, box.build(), ground_z=None)
+    b = cast_rays(origins, d, mesh.build(), ground_z=None)
+    np.testing.assert_array_equal(np.isfinite(a.t), np.isfinite(b.t))
+    fin = np.isfinite(a.t)
+    assert fin.mean() > 0.5
+    np.testing.assert_allclose(a.t[fin], b.t[fin], atol=1e-9)
+    p = origins[fin] + a.t[fin, None] * d[fin]
+    local = np.abs((p - c) @ rot) / h  # 1 on the face hit, < 1 on the other two axes
+    away = np.sort(local, axis=1)[:, 1] < 0.999
+    np.testing.assert_allclose(a.normal[fin][away], b.normal[fin][away], atol=1e-9)
 
 
 def test_porous_primitives_pass_rays_reproducibly():
@@ -126,7 +212,7 @@ def _inside(kind, q, p):
 def test_intersections_agree_with_ray_marching():
     """Independent of the formulas: march along the ray and find where it enters."""
     rng = np.random.default_rng(3)
-    prims = random_scene(rng, n=30, extent=6.0)
+    prims = random_scene(rng, n=30, extent=6.0, kinds=3)  # solids only
     step = 0.002
     checked = 0
     for p in range(len(prims)):

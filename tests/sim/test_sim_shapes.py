@@ -10,6 +10,9 @@ import pytest
 from dynmap.sim.shapes import (
     BOX,
     CYLINDER,
+    GROUP,
+    N_PARAMS,
+    TRIANGLE,
     GroundPatch,
     PrimitiveBuilder,
     PrimitiveSet,
@@ -101,7 +104,7 @@ def test_concat_labels_and_validation():
     with pytest.raises(ValueError, match="cylinder"):
         b.add_cylinder(0, 0, 1.0, 0.5, 0.2, sem=1, material=0, rho=0.5)
     with pytest.raises(ValueError, match="kind"):
-        PrimitiveSet(np.array([7], np.int8), np.zeros((1, 8)), np.zeros(1, np.uint16),
+        PrimitiveSet(np.array([7], np.int8), np.zeros((1, N_PARAMS)), np.zeros(1, np.uint16),
                      np.zeros(1, np.uint16), np.zeros(1, np.uint8), np.zeros(1, np.float32),
                      np.zeros(1, np.float32), np.zeros(1, np.int32))
 
@@ -123,3 +126,48 @@ def test_ground_lookup_matches_reference_and_later_patches_win():
     sem, _, rho = ground_properties(two, np.array([[0.0, 0.0], [1.5, 0.0], [3.0, 0.0]]),
                                     default)
     assert sem.tolist() == [60, 40, 72] and rho[0] == np.float32(0.6)
+
+
+def _triangle_corners(q):
+    return np.stack([q[0:3], q[0:3] + q[3:6], q[0:3] + q[6:9]])
+
+
+def test_triangles_move_rigidly_and_groups_cover_their_members():
+    rng = np.random.default_rng(2)
+    b = PrimitiveBuilder()
+    b.add_box((0.5, 0.0, 0.4), (1.0, 0.6, 0.8), 0.2, sem=10, material=0, rho=0.3)
+    for _ in range(6):
+        a = rng.uniform(-1, 1, 3) + [0, 0, 1]
+        b.add_triangle(a, a + rng.uniform(-0.5, 0.5, 3), a + rng.uniform(-0.5, 0.5, 3), sem=10,
+                       material=0, rho=0.3)
+    b.add_triangle((0, 0, 0), (1, 1, 1), (2, 2, 2), sem=10, material=0, rho=0.3)  # degenerate
+    assert len(b) == 7
+    local = b.build().as_group(sem=10)
+    assert local.kind[0] == GROUP and local.params[0, 8] == 7 and len(local) == 8
+    assert local.group_members().tolist() == [False] + [True] * 7
+    x, y, z, yaw = 5.0, -3.0, 0.13, -1.1
+    world = local.transformed(x, y, yaw, z)
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    for p in np.nonzero(local.kind == TRIANGLE)[0]:
+        want = _triangle_corners(local.params[p]) @ R.T + [x, y, z]
+        np.testing.assert_allclose(_triangle_corners(world.params[p]), want, atol=1e-12)
+    # the group's box (a BOX row) contains every member's sampled surface, after the move
+    box = world.params[0, :8]
+    members = world.ungrouped()
+    pts = [_triangle_corners(q) for q in members.params[members.kind == TRIANGLE]]
+    pts.append(_sample_surface(BOX, members.params[0], n=500))
+    pts = np.vstack(pts)
+    d = pts - box[:3]
+    u = np.column_stack([box[6] * d[:, 0] + box[7] * d[:, 1],
+                         -box[7] * d[:, 0] + box[6] * d[:, 1], d[:, 2]])
+    assert (np.abs(u) <= box[3:6] + 1e-9).all()
+    # bounds of triangles are those of their corners
+    xy, zb = world.xy_bounds(), world.z_bounds()
+    for p in np.nonzero(world.kind == TRIANGLE)[0]:
+        v = _triangle_corners(world.params[p])
+        np.testing.assert_allclose(xy[p], [*v[:, :2].min(0), *v[:, :2].max(0)])
+        np.testing.assert_allclose(zb[p], [v[:, 2].min(), v[:, 2].max()])
+    with pytest.raises(ValueError, match="group"):
+        PrimitiveSet(world.kind[:3], world.params[:3], world.sem[:3], world.inst[:3],
+                     world.material[:3], world.rho[:3], world.porosity[:3], world.actor[:3])

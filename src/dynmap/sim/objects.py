@@ -59,6 +59,15 @@ class ObjectModel:
             return self._cache["rigid"]
         return self.make_parts(phase)
 
+    def shape(self, phase: float = 0.0) -> PrimitiveSet:
+        """The parts behind one :data:`~dynmap.sim.shapes.GROUP` box, object frame: what
+        the ray caster should get (rays that miss the box cost one box test)."""
+        if not self.animated:
+            if "shape" not in self._cache:
+                self._cache["shape"] = self.parts().as_group(self.sem)
+            return self._cache["shape"]
+        return self.make_parts(phase).as_group(self.sem)
+
 
 # ----------------------------------------------------------------------------- vehicles
 

@@ -4,7 +4,9 @@ Acceleration: a uniform 2D grid over the xy plane; each cell lists the primitive
 footprint overlaps it and the highest point among them. A ray walks the cells it crosses in
 order (2D Amanatides & Woo traversal), tests the cell's primitives (each at most once per ray,
 by stamping) and stops as soon as its nearest hit lies before the next cell, when it rises
-above everything, or at the ground plane. Porous primitives (foliage, fences) let a ray pass
+above everything, or at the ground plane. Members of a :data:`~dynmap.sim.shapes.GROUP` are
+not in the grid: the group's box is, and a ray that meets the box is tested against every
+member. Porous primitives (foliage, fences) let a ray pass
 with their porosity as probability, decided by a hash of (seed, ray, primitive) so a scan is
 reproducible and independent of evaluation order.
 
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from dynmap.sim.shapes import BOX, CYLINDER, ELLIPSOID, PrimitiveSet
+from dynmap.sim.shapes import BOX, CYLINDER, ELLIPSOID, GROUP, TRIANGLE, PrimitiveSet
 
 HIT_NONE, HIT_GROUND = -1, -2
 _EPS = 1e-12
@@ -56,6 +58,9 @@ def _grid_kernel(bounds, zmax, x0, y0, cell, nx, ny):
     lo = np.empty((n, 2), dtype=np.int64)
     hi = np.empty((n, 2), dtype=np.int64)
     for p in range(n):
+        if bounds[p, 0] != bounds[p, 0]:  # NaN: not in the grid (a group member)
+            lo[p, 0], lo[p, 1], hi[p, 0], hi[p, 1] = 0, 0, -1, -1
+            continue
         ix0 = max(0, min(nx - 1, int(math.floor((bounds[p, 0] - x0) / cell))))
         iy0 = max(0, min(ny - 1, int(math.floor((bounds[p, 1] - y0) / cell))))
         ix1 = max(0, min(nx - 1, int(math.floor((bounds[p, 2] - x0) / cell))))
@@ -88,10 +93,17 @@ def build_grid(prims: PrimitiveSet, cell: float = 2.0, margin: float = 1.0) -> G
                     np.full(1, -np.inf), -np.inf)
     b = prims.xy_bounds()
     z = prims.z_bounds()[:, 1]
-    x0 = float(np.floor((b[:, 0].min() - margin) / cell) * cell)
-    y0 = float(np.floor((b[:, 1].min() - margin) / cell) * cell)
-    nx = int(np.ceil((b[:, 2].max() + margin - x0) / cell))
-    ny = int(np.ceil((b[:, 3].max() + margin - y0) / cell))
+    # group members are reached through their group: give them an empty footprint
+    members = prims.group_members()
+    b[members] = np.nan
+    z[members] = -np.inf
+    if members.all():
+        raise ValueError("every primitive is a group member")
+    b_top = b[~members]
+    x0 = float(np.floor((b_top[:, 0].min() - margin) / cell) * cell)
+    y0 = float(np.floor((b_top[:, 1].min() - margin) / cell) * cell)
+    nx = int(np.ceil((b_top[:, 2].max() + margin - x0) / cell))
+    ny = int(np.ceil((b_top[:, 3].max() + margin - y0) / cell))
     start, items, cell_zmax = _grid_kernel(b, z, x0, y0, float(cell), nx, ny)
     return Grid(x0, y0, float(cell), nx, ny, start, items, cell_zmax, float(z.max()))
 
@@ -187,6 +199,58 @@ def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, q, t_min):
 
 
 @njit(cache=True)
+def _hit_triangle(ox, oy, oz, dx, dy, dz, q, t_min):
+    """Distance and normal (facing the ray) of a ray hitting a triangle from either side
+    (Moller-Trumbore), inf if none."""
+    e1x, e1y, e1z, e2x, e2y, e2z = q[3], q[4], q[5], q[6], q[7], q[8]
+    px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    if abs(det) < 1e-14:  # the ray runs in the triangle's plane
+        return np.inf, 0.0, 0.0, 0.0
+    inv = 1.0 / det
+    tx, ty, tz = ox - q[0], oy - q[1], oz - q[2]
+    u = (tx * px + ty * py + tz * pz) * inv
+    if u < 0.0 or u > 1.0:
+        return np.inf, 0.0, 0.0, 0.0
+    qx, qy, qz = ty * e1z - tz * e1y, tz * e1x - tx * e1z, tx * e1y - ty * e1x
+    v = (dx * qx + dy * qy + dz * qz) * inv
+    if v < 0.0 or u + v > 1.0:
+        return np.inf, 0.0, 0.0, 0.0
+    t = (e2x * qx + e2y * qy + e2z * qz) * inv
+    if t <= t_min:
+        return np.inf, 0.0, 0.0, 0.0
+    nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if nx * dx + ny * dy + nz * dz > 0.0:
+        norm = -norm
+    return t, nx / norm, ny / norm, nz / norm
+
+
+@njit(cache=True)
+def _box_interval(ox, oy, oz, dx, dy, dz, q):
+    """(t_enter, t_leave) of a ray's line through a yawed box; t_enter > t_leave if it
+    misses (t may be negative: the box lies partly behind the origin)."""
+    c, s = q[6], q[7]
+    px, py, pz = ox - q[0], oy - q[1], oz - q[2]
+    lo = (c * px + s * py, -s * px + c * py, pz)
+    ld = (c * dx + s * dy, -s * dx + c * dy, dz)
+    t_near, t_far = -np.inf, np.inf
+    for a in range(3):
+        h = q[3 + a]
+        if abs(ld[a]) < _EPS:
+            if abs(lo[a]) > h:
+                return np.inf, -np.inf
+            continue
+        t1 = (-h - lo[a]) / ld[a]
+        t2 = (h - lo[a]) / ld[a]
+        if t1 > t2:
+            t1, t2 = t2, t1
+        t_near = max(t_near, t1)
+        t_far = min(t_far, t2)
+    return t_near, t_far
+
+
+@njit(cache=True)
 def _hit(kind, ox, oy, oz, dx, dy, dz, q, t_min):
     if kind == BOX:
         return _hit_box(ox, oy, oz, dx, dy, dz, q, t_min)
@@ -194,7 +258,9 @@ def _hit(kind, ox, oy, oz, dx, dy, dz, q, t_min):
         return _hit_cylinder(ox, oy, oz, dx, dy, dz, q, t_min)
     if kind == ELLIPSOID:
         return _hit_ellipsoid(ox, oy, oz, dx, dy, dz, q, t_min)
-    return np.inf, 0.0, 0.0, 0.0
+    if kind == TRIANGLE:
+        return _hit_triangle(ox, oy, oz, dx, dy, dz, q, t_min)
+    return np.inf, 0.0, 0.0, 0.0  # a GROUP is never hit itself
 
 
 @njit(cache=True)
@@ -291,11 +357,20 @@ def _cast_kernel(origins, dirs, t_min, t_max, ground_z, use_ground, kind, params
                         if stamp[p] == i:
                             continue
                         stamp[p] = i
-                        t, hx, hy, hz = _hit(kind[p], ox, oy, oz, dx, dy, dz, params[p], t_min)
-                        if t < best_t:
-                            if porosity[p] > 0.0 and _hash_u01(seed, i, p) < porosity[p]:
+                        if kind[p] == GROUP:
+                            ta, tb = _box_interval(ox, oy, oz, dx, dy, dz, params[p])
+                            if ta > tb or tb <= t_min or ta >= best_t:
                                 continue
-                            best_t, best, bnx, bny, bnz = t, p, hx, hy, hz
+                            first, last = p + 1, p + 1 + int(params[p, 8])
+                        else:
+                            first, last = p, p + 1
+                        for m in range(first, last):
+                            t, hx, hy, hz = _hit(kind[m], ox, oy, oz, dx, dy, dz, params[m],
+                                                 t_min)
+                            if t < best_t:
+                                if porosity[m] > 0.0 and _hash_u01(seed, i, m) < porosity[m]:
+                                    continue
+                                best_t, best, bnx, bny, bnz = t, m, hx, hy, hz
                 if best_t <= t_exit or t_exit >= t1:
                     break
                 if tnx < tny:
@@ -507,6 +582,20 @@ def _ref_hit(kind: int, o: np.ndarray, d: np.ndarray, q: np.ndarray, t_min: floa
             return math.inf, None
         g = rot.T @ ((u + t * v) / r)
         return t, g / np.linalg.norm(g)
+    if kind == TRIANGLE:
+        # o + t d = v0 + u e1 + v e2, solved as a 3x3 linear system
+        v0, e1, e2 = q[0:3], q[3:6], q[6:9]
+        m = np.column_stack([-d, e1, e2])
+        if abs(np.linalg.det(m)) < 1e-14:
+            return math.inf, None
+        t, u, v = np.linalg.solve(m, o - v0)
+        if u < 0 or v < 0 or u + v > 1 or t <= t_min:
+            return math.inf, None
+        n = np.cross(e1, e2)
+        n /= np.linalg.norm(n)
+        return t, (-n if n @ d > 0 else n)
+    if kind == GROUP:
+        return math.inf, None  # only its members can be hit
     raise ValueError(f"unknown primitive kind {kind}")
 
 

@@ -2,13 +2,22 @@
 
 A :class:`PrimitiveSet` is a struct of arrays, one entry per primitive:
 
-* ``kind`` (P,) int8: :data:`BOX`, :data:`CYLINDER` or :data:`ELLIPSOID`.
-* ``params`` (P, 8) float64, metres / unit yaw vector, meaning depends on ``kind``:
+* ``kind`` (P,) int8: :data:`BOX`, :data:`CYLINDER`, :data:`ELLIPSOID`, :data:`TRIANGLE` or
+  :data:`GROUP`.
+* ``params`` (P, :data:`N_PARAMS`) float64, metres / unit yaw vector, meaning depends on
+  ``kind`` (unused columns are 0):
 
   - BOX: ``cx, cy, cz, hx, hy, hz, cos(yaw), sin(yaw)`` (centre, half extents along the
     box's own x (length), y (width), z (height) axes, rotation about +z).
-  - CYLINDER (vertical): ``cx, cy, z0, z1, radius, 0, 0, 0``.
+  - CYLINDER (vertical): ``cx, cy, z0, z1, radius``.
   - ELLIPSOID: ``cx, cy, cz, a, b, c, cos(yaw), sin(yaw)`` (semi-axes along its own x, y, z).
+  - TRIANGLE (seen from both sides): ``v0x, v0y, v0z, e1x, e1y, e1z, e2x, e2y, e2z``, the
+    corners ``v0``, ``v0 + e1``, ``v0 + e2``. Meshes (curved car bodies) are triangles.
+  - GROUP: ``cx, cy, cz, hx, hy, hz, cos(yaw), sin(yaw), n``: a box around the next ``n``
+    primitives (its *members*), which a ray is only tested against when it meets the box.
+    A group is never hit itself; members are not groups. This keeps objects of hundreds
+    of parts (a car's mesh, a tree's leaf clusters) as cheap as one box for every ray
+    that passes them by.
 
 * ``sem`` (P,) uint16 SemanticKITTI class (the *static* id for movable objects; the moving
   id is chosen per scan from the object's motion), ``inst`` (P,) uint16 instance id (0 for
@@ -28,8 +37,13 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-BOX, CYLINDER, ELLIPSOID = 0, 1, 2
-KIND_NAMES = {BOX: "box", CYLINDER: "cylinder", ELLIPSOID: "ellipsoid"}
+BOX, CYLINDER, ELLIPSOID, TRIANGLE, GROUP = 0, 1, 2, 3, 4
+KIND_NAMES = {BOX: "box", CYLINDER: "cylinder", ELLIPSOID: "ellipsoid", TRIANGLE: "triangle",
+              GROUP: "group"}
+#: Columns of ``PrimitiveSet.params``.
+N_PARAMS = 12
+#: Kinds whose columns 6, 7 hold a yaw vector (cos, sin).
+_YAWED = (BOX, ELLIPSOID, GROUP)
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,24 +61,29 @@ class PrimitiveSet:
 
     def __post_init__(self) -> None:
         n = len(self.kind)
-        if self.params.shape != (n, 8):
-            raise ValueError(f"params must be ({n}, 8), got {self.params.shape}")
+        if self.params.shape != (n, N_PARAMS):
+            raise ValueError(f"params must be ({n}, {N_PARAMS}), got {self.params.shape}")
         for name in ("sem", "inst", "material", "rho", "porosity", "actor"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"{name} has {len(getattr(self, name))} entries for {n} "
                                  "primitives")
-        if n and (self.kind.min() < BOX or self.kind.max() > ELLIPSOID):
+        if n and (self.kind.min() < BOX or self.kind.max() > GROUP):
             raise ValueError(f"unknown primitive kind in {np.unique(self.kind).tolist()}")
+        for g in np.nonzero(self.kind == GROUP)[0]:
+            m = int(self.params[g, 8])
+            if m < 1 or g + m >= n or (self.kind[g + 1:g + 1 + m] == GROUP).any():
+                raise ValueError(f"group {g} must own 1 or more of the following primitives, "
+                                 f"none of them a group (has {m} of {n - g - 1})")
 
     def __len__(self) -> int:
         return len(self.kind)
 
     @staticmethod
     def empty() -> PrimitiveSet:
-        return PrimitiveSet(np.zeros(0, np.int8), np.zeros((0, 8)), np.zeros(0, np.uint16),
-                            np.zeros(0, np.uint16), np.zeros(0, np.uint8),
-                            np.zeros(0, np.float32), np.zeros(0, np.float32),
-                            np.zeros(0, np.int32))
+        return PrimitiveSet(np.zeros(0, np.int8), np.zeros((0, N_PARAMS)),
+                            np.zeros(0, np.uint16), np.zeros(0, np.uint16),
+                            np.zeros(0, np.uint8), np.zeros(0, np.float32),
+                            np.zeros(0, np.float32), np.zeros(0, np.int32))
 
     @staticmethod
     def concat(sets: list[PrimitiveSet]) -> PrimitiveSet:
@@ -84,17 +103,28 @@ class PrimitiveSet:
                             fill(self.inst, inst), self.material.copy(), self.rho.copy(),
                             self.porosity.copy(), fill(self.actor, actor))
 
-    def transformed(self, x: float, y: float, yaw: float) -> PrimitiveSet:
-        """Place an object-local set in the world: rotate by ``yaw`` about +z, then shift."""
+    def transformed(self, x: float, y: float, yaw: float, z: float = 0.0) -> PrimitiveSet:
+        """Place an object-local set in the world: rotate by ``yaw`` about +z, then shift by
+        (``x``, ``y``, ``z``)."""
         c, s = np.cos(yaw), np.sin(yaw)
         p = self.params.copy()
-        cx, cy = p[:, 0].copy(), p[:, 1].copy()
-        p[:, 0] = c * cx - s * cy + x
-        p[:, 1] = s * cx + c * cy + y
-        rot = self.kind != CYLINDER  # cylinders are vertical: only their axis moves
-        ca, sa = p[rot, 6].copy(), p[rot, 7].copy()
-        p[rot, 6] = c * ca - s * sa
-        p[rot, 7] = s * ca + c * sa
+
+        def rot(i: int, j: int, mask: np.ndarray) -> None:
+            a, b = p[mask, i].copy(), p[mask, j].copy()
+            p[mask, i] = c * a - s * b
+            p[mask, j] = s * a + c * b
+
+        everything = np.ones(len(self), dtype=bool)
+        rot(0, 1, everything)  # centres, axis points and first corners turn about the origin
+        p[:, 0] += x
+        p[:, 1] += y
+        p[:, 2] += z
+        cyl = self.kind == CYLINDER
+        p[cyl, 3] += z  # a cylinder's top
+        rot(6, 7, np.isin(self.kind, _YAWED))  # yaw vectors (cylinders are vertical)
+        tri = self.kind == TRIANGLE
+        rot(3, 4, tri)  # the triangles' edge vectors
+        rot(6, 7, tri)
         return PrimitiveSet(self.kind, p, self.sem, self.inst, self.material, self.rho,
                             self.porosity, self.actor)
 
@@ -103,7 +133,7 @@ class PrimitiveSet:
         p = self.params
         ex = np.empty(len(self))
         ey = np.empty(len(self))
-        box = self.kind == BOX
+        box = np.isin(self.kind, (BOX, GROUP))
         c, s = np.abs(p[:, 6]), np.abs(p[:, 7])
         ex[box] = c[box] * p[box, 3] + s[box] * p[box, 4]
         ey[box] = s[box] * p[box, 3] + c[box] * p[box, 4]
@@ -112,7 +142,13 @@ class PrimitiveSet:
         ell = self.kind == ELLIPSOID
         ex[ell] = np.hypot(c[ell] * p[ell, 3], s[ell] * p[ell, 4])
         ey[ell] = np.hypot(s[ell] * p[ell, 3], c[ell] * p[ell, 4])
-        return np.stack([p[:, 0] - ex, p[:, 1] - ey, p[:, 0] + ex, p[:, 1] + ey], axis=1)
+        out = np.stack([p[:, 0] - ex, p[:, 1] - ey, p[:, 0] + ex, p[:, 1] + ey], axis=1)
+        tri = self.kind == TRIANGLE
+        if tri.any():
+            v = _corners(p[tri])
+            out[tri] = np.column_stack([v[:, :, 0].min(1), v[:, :, 1].min(1),
+                                        v[:, :, 0].max(1), v[:, :, 1].max(1)])
+        return out
 
     def z_bounds(self) -> np.ndarray:
         """(P, 2) float64 ``zmin, zmax`` [m]."""
@@ -122,7 +158,49 @@ class PrimitiveSet:
         out[cyl, 0], out[cyl, 1] = p[cyl, 2], p[cyl, 3]
         out[~cyl, 0] = p[~cyl, 2] - p[~cyl, 5]
         out[~cyl, 1] = p[~cyl, 2] + p[~cyl, 5]
+        tri = self.kind == TRIANGLE
+        if tri.any():
+            v = _corners(p[tri])
+            out[tri, 0], out[tri, 1] = v[:, :, 2].min(1), v[:, :, 2].max(1)
         return out
+
+    def group_members(self) -> np.ndarray:
+        """(P,) bool: which primitives belong to a group (and are reached through it)."""
+        out = np.zeros(len(self), dtype=bool)
+        for g in np.nonzero(self.kind == GROUP)[0]:
+            out[g + 1:g + 1 + int(self.params[g, 8])] = True
+        return out
+
+    def as_group(self, sem: int = 0) -> PrimitiveSet:
+        """This set behind one :data:`GROUP` box (axis-aligned in the set's own frame, so
+        build it in the object frame and then place it). Groups inside are dissolved."""
+        inner = self.ungrouped()
+        if not len(inner):
+            return inner
+        xy, z = inner.xy_bounds(), inner.z_bounds()
+        lo = np.array([xy[:, 0].min(), xy[:, 1].min(), z[:, 0].min()])
+        hi = np.array([xy[:, 2].max(), xy[:, 3].max(), z[:, 1].max()])
+        q = np.zeros((1, N_PARAMS))
+        q[0, :3], q[0, 3:6] = (lo + hi) / 2, (hi - lo) / 2 + 1e-6  # cover the surfaces
+        q[0, 6], q[0, 8] = 1.0, len(inner)
+        head = {"kind": np.array([GROUP], np.int8), "params": q,
+                "sem": np.array([sem], np.uint16), "inst": inner.inst[:1],
+                "material": np.zeros(1, np.uint8), "rho": np.zeros(1, np.float32),
+                "porosity": np.zeros(1, np.float32), "actor": inner.actor[:1]}
+        return PrimitiveSet(*(np.concatenate([head[f], getattr(inner, f)]) for f in _FIELDS))
+
+    def ungrouped(self) -> PrimitiveSet:
+        """The set without its :data:`GROUP` entries (members kept)."""
+        keep = self.kind != GROUP
+        if keep.all():
+            return self
+        return PrimitiveSet(*(getattr(self, f)[keep] for f in _FIELDS))
+
+
+def _corners(q: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) corners of TRIANGLE parameter rows (T, N_PARAMS)."""
+    v0 = q[:, 0:3]
+    return np.stack([v0, v0 + q[:, 3:6], v0 + q[:, 6:9]], axis=1)
 
 
 _FIELDS = ("kind", "params", "sem", "inst", "material", "rho", "porosity", "actor")
@@ -133,6 +211,7 @@ class PrimitiveBuilder:
 
     Every ``add_*`` takes the SemanticKITTI class ``sem``, the material index and the
     reflectivity ``rho``; ``inst`` and ``actor`` are usually set later for whole objects.
+    :meth:`group_from` puts the primitives added since a mark behind one :data:`GROUP` box.
     """
 
     def __init__(self) -> None:
@@ -153,8 +232,9 @@ class PrimitiveBuilder:
             raise ValueError(f"reflectivity must lie in [0, 1], got {rho}")
         if not 0.0 <= porosity < 1.0:
             raise ValueError(f"porosity must lie in [0, 1), got {porosity}")
+        row = tuple(float(v) for v in params)
         self._kind.append(kind)
-        self._params.append(tuple(float(v) for v in params))
+        self._params.append(row + (0.0,) * (N_PARAMS - len(row)))
         self._sem.append(sem)
         self._mat.append(material)
         self._rho.append(rho)
@@ -185,8 +265,7 @@ class PrimitiveBuilder:
                      inst: int = 0) -> None:
         if radius <= 0 or z1 <= z0:
             raise ValueError(f"cylinder needs radius > 0 and z1 > z0, got {radius}, {z0}, {z1}")
-        self._add(CYLINDER, (cx, cy, z0, z1, radius, 0, 0, 0), sem, material, rho, porosity,
-                  inst)
+        self._add(CYLINDER, (cx, cy, z0, z1, radius), sem, material, rho, porosity, inst)
 
     def add_ellipsoid(self, center: tuple[float, float, float],
                       radii: tuple[float, float, float], yaw: float = 0.0, *, sem: int,
@@ -196,11 +275,55 @@ class PrimitiveBuilder:
         self._add(ELLIPSOID, (*center, *radii, np.cos(yaw), np.sin(yaw)), sem, material, rho,
                   porosity, inst)
 
+    def add_triangle(self, a, b, c, *, sem: int, material: int, rho: float,
+                     porosity: float = 0.0, inst: int = 0) -> None:
+        """Triangle with corners ``a``, ``b``, ``c`` (3 floats each) [m]; degenerate ones
+        (area below 1e-10 m^2) are skipped."""
+        a, b, c = (np.asarray(v, dtype=np.float64) for v in (a, b, c))
+        e1, e2 = b - a, c - a
+        if np.linalg.norm(np.cross(e1, e2)) < 2e-10:
+            return
+        self._add(TRIANGLE, (*a, *e1, *e2), sem, material, rho, porosity, inst)
+
+    def add_mesh(self, vertices: np.ndarray, faces: np.ndarray, *, sem: int,
+                 material: np.ndarray | int, rho: np.ndarray | float,
+                 porosity: float = 0.0, inst: int = 0) -> None:
+        """Triangles ``faces`` (F, 3) int indexing ``vertices`` (V, 3) [m], with one material
+        and reflectivity per face or one for all."""
+        faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        mat = np.broadcast_to(np.asarray(material), (len(faces),))
+        rh = np.broadcast_to(np.asarray(rho, dtype=np.float64), (len(faces),))
+        for f, m, r in zip(faces, mat, rh, strict=True):
+            self.add_triangle(vertices[f[0]], vertices[f[1]], vertices[f[2]], sem=sem,
+                              material=int(m), rho=float(r), porosity=porosity, inst=inst)
+
+    def group_from(self, start: int, pad: float = 1e-6) -> None:
+        """Put the primitives added since ``start`` (an earlier ``len(builder)``) behind one
+        axis-aligned :data:`GROUP` box; nothing happens for fewer than two."""
+        n = len(self) - start
+        if n < 2:
+            return
+        members = PrimitiveSet(np.array(self._kind[start:], np.int8),
+                               np.array(self._params[start:], np.float64),
+                               np.zeros(n, np.uint16), np.zeros(n, np.uint16),
+                               np.zeros(n, np.uint8), np.zeros(n, np.float32),
+                               np.zeros(n, np.float32), np.zeros(n, np.int32))
+        if (members.kind == GROUP).any():
+            raise ValueError("groups cannot be nested")
+        xy, z = members.xy_bounds(), members.z_bounds()
+        lo = np.array([xy[:, 0].min(), xy[:, 1].min(), z[:, 0].min()]) - pad
+        hi = np.array([xy[:, 2].max(), xy[:, 3].max(), z[:, 1].max()]) + pad
+        row = (*((lo + hi) / 2), *((hi - lo) / 2), 1.0, 0.0, float(n), 0.0, 0.0, 0.0)
+        for lst, v in ((self._kind, GROUP), (self._params, row), (self._sem, self._sem[start]),
+                       (self._mat, 0), (self._rho, 0.0), (self._por, 0.0),
+                       (self._inst, self._inst[start])):
+            lst.insert(start, v)
+
     def build(self) -> PrimitiveSet:
         n = len(self._kind)
         return PrimitiveSet(
             kind=np.array(self._kind, dtype=np.int8),
-            params=np.array(self._params, dtype=np.float64).reshape(n, 8),
+            params=np.array(self._params, dtype=np.float64).reshape(n, N_PARAMS),
             sem=np.array(self._sem, dtype=np.uint16),
             inst=np.array(self._inst, dtype=np.uint16),
             material=np.array(self._mat, dtype=np.uint8),

@@ -15,7 +15,7 @@ import numpy as np
 
 from dynmap.classes import SEMANTICKITTI_MOVING_OF
 from dynmap.sim.objects import ObjectModel
-from dynmap.sim.shapes import CYLINDER, GroundPatch, PrimitiveSet, ground_properties
+from dynmap.sim.shapes import CYLINDER, TRIANGLE, GroundPatch, PrimitiveSet, ground_properties
 from dynmap.sim.trajectory import Motion, pose_matrix
 
 #: Speed [m/s] above which an actor is labelled moving.
@@ -69,12 +69,8 @@ class Actor:
         phase = 0.0
         if self.model.animated:
             phase = 2.0 * math.pi * float(self.motion.distance(t)) / self.model.stride
-        parts = self.model.parts(phase).with_labels(inst=self.instance, actor=actor_index)
-        if self.z:
-            parts.params[:, 2] += self.z
-            cyl = parts.kind == CYLINDER
-            parts.params[cyl, 3] += self.z
-        return parts.transformed(x, y, yaw)
+        parts = self.model.shape(phase).with_labels(inst=self.instance, actor=actor_index)
+        return parts.transformed(x, y, yaw, self.z)
 
 
 @dataclass(frozen=True, eq=False)
@@ -228,13 +224,22 @@ def boxes_overlap_3d(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> bool:
 
 
 def primitive_boxes(prims: PrimitiveSet) -> np.ndarray:
-    """(P, 8) conservative BOX rows around every primitive (yawed for boxes/ellipsoids)."""
-    out = prims.params.copy()
+    """(P, 8) conservative BOX rows around every primitive (yawed for boxes, ellipsoids and
+    groups; axis-aligned for cylinders and triangles)."""
+    out = prims.params[:, :8].copy()
     cyl = prims.kind == CYLINDER
     z0, z1, r = out[cyl, 2].copy(), out[cyl, 3].copy(), out[cyl, 4].copy()
     out[cyl, 2], out[cyl, 5] = (z0 + z1) / 2, (z1 - z0) / 2
     out[cyl, 3] = out[cyl, 4] = r
     out[cyl, 6], out[cyl, 7] = 1.0, 0.0
+    tri = prims.kind == TRIANGLE
+    if tri.any():
+        xy, z = prims.xy_bounds()[tri], prims.z_bounds()[tri]
+        out[tri, 0], out[tri, 1] = (xy[:, 0] + xy[:, 2]) / 2, (xy[:, 1] + xy[:, 3]) / 2
+        out[tri, 2] = (z[:, 0] + z[:, 1]) / 2
+        out[tri, 3], out[tri, 4] = (xy[:, 2] - xy[:, 0]) / 2, (xy[:, 3] - xy[:, 1]) / 2
+        out[tri, 5] = (z[:, 1] - z[:, 0]) / 2
+        out[tri, 6], out[tri, 7] = 1.0, 0.0
     return out
 
 

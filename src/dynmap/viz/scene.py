@@ -25,7 +25,7 @@ from dynmap.sim.objects import (  # noqa: E402
     TRUNK,
     VEGETATION,
 )
-from dynmap.sim.shapes import BOX, CYLINDER, ELLIPSOID  # noqa: E402
+from dynmap.sim.shapes import BOX, CYLINDER, ELLIPSOID, TRIANGLE  # noqa: E402
 from dynmap.sim.world import World  # noqa: E402
 
 GROUND_COLOURS = {40: "#8c8c8c", 44: "#a9a9a9", 48: "#d8d2c4", 49: "#9a9a9a", 60: "#ffffff",
@@ -61,7 +61,7 @@ def plot_scene_top_view(world: World, sensor_poses: np.ndarray, times: np.ndarra
         ax.add_patch(Polygon(c, closed=True, color=GROUND_COLOURS.get(p.sem, "#bbbbbb"),
                              lw=0, zorder=0))
     st = world.static
-    order = np.argsort(st.params[:, 2] + st.params[:, 5] * (st.kind != CYLINDER), kind="stable")
+    order = np.argsort(st.z_bounds()[:, 1], kind="stable")
     for k in order:
         q, sem = st.params[k], int(st.sem[k])
         col = STATIC_COLOURS.get(sem, "#777777")
@@ -74,6 +74,10 @@ def plot_scene_top_view(world: World, sensor_poses: np.ndarray, times: np.ndarra
         elif st.kind[k] == CYLINDER:
             ax.add_patch(Ellipse((q[0], q[1]), 2 * max(q[4], 0.15), 2 * max(q[4], 0.15),
                                  color=col, zorder=4))
+        elif st.kind[k] == TRIANGLE:
+            v = np.array([q[0:2], q[0:2] + q[3:5], q[0:2] + q[6:8]])
+            ax.add_patch(Polygon(v, closed=True, color=col, lw=0, zorder=3,
+                                 alpha=0.85 if sem == VEGETATION else 1.0))
         elif st.kind[k] == ELLIPSOID:
             ax.add_patch(Ellipse((q[0], q[1]), 2 * q[3], 2 * q[4],
                                  angle=np.degrees(np.arctan2(q[7], q[6])), color=col,
