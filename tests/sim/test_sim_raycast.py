@@ -33,11 +33,14 @@ def random_scene(rng: np.random.Generator, n: int = 40, extent: float = 30.0,
     """Random boxes, cylinders, ellipsoids and triangles; with ``groups`` some runs of
     primitives sit behind a GROUP box."""
     b = PrimitiveBuilder()
-    mark = 0
+    mark = outer = 0
     for _ in range(n):
         if groups and rng.random() < 0.25:
-            b.group_from(mark)
+            b.group_from(mark)  # a group of the last few primitives
             mark = len(b)
+        if groups and rng.random() < 0.08:
+            b.group_from(outer)  # ... and around some groups and primitives, a second level
+            mark = outer = len(b)
         kind = rng.integers(kinds)
         x, y = rng.uniform(-extent, extent, 2)
         yaw = float(rng.uniform(-np.pi, np.pi))
@@ -100,6 +103,7 @@ def test_groups_change_nothing_but_the_work(seed):
     rng = np.random.default_rng(seed)
     prims = random_scene(rng, n=60, groups=True, porosity=0.4)
     assert (prims.kind == GROUP).sum() >= 5 and prims.group_members().sum() > 20
+    assert ((prims.kind == GROUP) & prims.group_members()).any()  # two levels
     origins, dirs = random_rays(rng, 600)
     fast = cast_rays(origins, dirs, prims, t_max=80.0, seed=3)
     assert_same_hits(fast, cast_rays_reference(origins, dirs, prims, t_max=80.0, seed=3))

@@ -80,6 +80,9 @@ MATERIALS: tuple[Material, ...] = (
     Material("bike_metal", 0.20, 0.05, ambient=0.3, exponent=2.0, rel_noise=0.4, p_zero=0.30),
     Material("fence", 0.30, 0.05, ambient=0.6, rel_noise=0.35, p_zero=0.05),
     Material("truck_body", 0.38, 0.10, ambient=0.45, exponent=1.5, rel_noise=0.3, p_zero=0.10),
+    Material("car_trim", 0.09, 0.03, ambient=0.5, exponent=1.5, rel_noise=0.4, p_zero=0.4,
+             p_drop=0.05),
+    Material("rim", 0.30, 0.08, ambient=0.4, exponent=2.0, rel_noise=0.4, p_zero=0.2),
 )
 
 MATERIAL_INDEX: dict[str, int] = {m.name: i for i, m in enumerate(MATERIALS)}

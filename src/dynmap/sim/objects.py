@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dynmap.sim import people as ppl
+from dynmap.sim import vehicles as vh
 from dynmap.sim.materials import draw_rho, material_id
 from dynmap.sim.shapes import PrimitiveBuilder, PrimitiveSet
 
@@ -72,214 +74,65 @@ class ObjectModel:
 # ----------------------------------------------------------------------------- vehicles
 
 
-def _wheels(b: PrimitiveBuilder, xs: list[float], half_track: float, radius: float,
-            thickness: float, rho: float) -> None:
-    for x in xs:
-        for side in (-1, 1):
-            b.add_ellipsoid((x, side * half_track, radius), (radius, thickness / 2, radius),
-                            sem=CAR, material=M("tyre"), rho=rho)
+CAR_STYLES = ("small", "sedan", "hatchback", "estate", "suv")
+CAR_STYLE_MIX = (0.22, 0.28, 0.24, 0.1, 0.16)
 
 
-def _plates_and_lights(b: PrimitiveBuilder, ln: float, w: float, z: float, rho_r: float,
-                       sem: int) -> None:
-    """Licence plates front and back, tail lights and headlights (retroreflective)."""
-    x_face = ln / 2 - 0.02
-    for sign in (-1, 1):
-        b.add_box((sign * (x_face + 0.005), 0.0, z), (0.01, 0.52, 0.12), 0.0, sem=sem,
-                  material=M("retroreflector"), rho=rho_r)
-        for side in (-1, 1):
-            b.add_box((sign * (x_face + 0.005), side * (w / 2 - 0.2), z + 0.1),
-                      (0.01, 0.22, 0.1), 0.0, sem=sem, material=M("retroreflector"),
-                      rho=rho_r * 0.8)
+def _later(rng: np.random.Generator, build: Callable[[np.random.Generator], PrimitiveSet]
+           ) -> Callable[[float], PrimitiveSet]:
+    """Parts built on first use from a seed drawn now: the caller's random stream moves on
+    by one draw whether or not the model is ever placed (scenes try many)."""
+    seed = int(rng.integers(1 << 62))
+    return lambda _phase: build(np.random.default_rng(seed))
 
 
 def car_model(rng: np.random.Generator, style: str | None = None) -> ObjectModel:
-    """A passenger car: body, glass cabin with a painted roof, four wheels, plates, lights.
-
-    ``style``: ``small``, ``sedan``, ``hatchback`` or ``suv`` (random when None).
-    """
-    style = style or str(rng.choice(["small", "sedan", "hatchback", "suv"], p=[.25, .35, .25,
-                                                                               .15]))
-    dims = {"small": ((3.4, 3.8), (1.6, 1.7), (1.40, 1.50)),
-            "sedan": ((4.3, 4.9), (1.75, 1.85), (1.40, 1.50)),
-            "hatchback": ((3.9, 4.4), (1.7, 1.8), (1.45, 1.55)),
-            "suv": ((4.4, 4.9), (1.8, 1.95), (1.65, 1.80))}[style]
-    ln, w, h = (float(rng.uniform(*r)) for r in dims)
-    # dark, mid and light paint
-    paint = float(np.clip(rng.choice([rng.uniform(0.1, 0.25), rng.uniform(0.25, 0.45),
-                                      rng.uniform(0.45, 0.65)], p=[0.3, 0.45, 0.25]), 0, 1))
-    tyre = draw_rho(rng, "tyre")
-    glass = draw_rho(rng, "car_glass")
-    retro = draw_rho(rng, "retroreflector")
-    rw = 0.30 + 0.06 * (h - 1.4) / 0.4
-    clear = 0.9 * rw if style != "suv" else 1.0 * rw
-    hb = clear + 0.40 * (h - clear) + 0.12
-    if style == "sedan":
-        cab_len, cab_x = 0.48 * ln, -0.04 * ln
-    elif style == "small":
-        cab_len, cab_x = 0.55 * ln, -0.08 * ln
-    else:  # hatchback and SUV: cabin reaches the rear
-        cab_len = 0.62 * ln
-        cab_x = (ln / 2 - 0.08) - cab_len / 2 - 0.05 * ln
-    wheelbase_x = ln / 2 - 0.75 - 0.1 * (ln - 3.4)
-
-    def make(_phase: float) -> PrimitiveSet:
-        b = PrimitiveBuilder()
-        b.add_box((0.0, 0.0, (clear + hb) / 2), (ln - 0.04, w - 0.06, hb - clear), 0.0,
-                  sem=CAR, material=M("car_paint"), rho=paint)
-        b.add_box((cab_x, 0.0, (hb + h - 0.05) / 2), (cab_len, w - 0.22, h - 0.05 - hb), 0.0,
-                  sem=CAR, material=M("car_glass"), rho=glass)
-        b.add_box((cab_x - 0.04 * ln, 0.0, h - 0.03), (cab_len - 0.25, w - 0.3, 0.06), 0.0,
-                  sem=CAR, material=M("car_paint"), rho=paint)
-        _wheels(b, [-wheelbase_x, wheelbase_x], w / 2 - 0.14, rw, 0.22, tyre)
-        _plates_and_lights(b, ln, w, clear + 0.5 * (hb - clear), retro, CAR)
-        return b.build()
-
-    return ObjectModel("car", CAR, "Car", (ln, w, h), make)
+    """A passenger car with a curved body (:mod:`dynmap.sim.vehicles`): ``style`` one of
+    :data:`CAR_STYLES` (random when None)."""
+    style = style or str(rng.choice(CAR_STYLES, p=CAR_STYLE_MIX))
+    ln, w, h = (float(rng.uniform(*r)) for r in vh.SIZES[style])
+    return ObjectModel("car", CAR, "Car", (ln, w, h),
+                       _later(rng, lambda r: vh.car_parts(r, style, ln, w, h)))
 
 
 def van_model(rng: np.random.Generator) -> ObjectModel:
-    """A van: tall box body, windscreen at the front, side windows, four wheels."""
-    ln, w, h = float(rng.uniform(4.8, 5.6)), float(rng.uniform(1.9, 2.05)), float(
-        rng.uniform(1.9, 2.5))
-    paint = float(np.clip(rng.normal(0.32, 0.1), 0.05, 0.5))
-    tyre, glass, retro = (draw_rho(rng, n) for n in ("tyre", "car_glass", "retroreflector"))
-    rw, clear = 0.34, 0.33
-    hb = 1.05
-
-    def make(_phase: float) -> PrimitiveSet:
-        b = PrimitiveBuilder()
-        b.add_box((0.0, 0.0, (clear + hb) / 2), (ln - 0.04, w - 0.06, hb - clear), 0.0,
-                  sem=CAR, material=M("car_paint"), rho=paint)
-        front = 1.1  # glazed cab at the front
-        b.add_box((ln / 2 - 0.15 - front / 2, 0.0, (hb + h - 0.02) / 2),
-                  (front, w - 0.12, h - 0.02 - hb), 0.0, sem=CAR, material=M("car_glass"),
-                  rho=glass)
-        rear_len = ln - 0.2 - front
-        b.add_box((-ln / 2 + 0.05 + rear_len / 2, 0.0, (hb + h) / 2), (rear_len, w - 0.08,
-                                                                       h - hb), 0.0,
-                  sem=CAR, material=M("car_paint"), rho=paint)
-        _wheels(b, [-(ln / 2 - 0.95), ln / 2 - 0.85], w / 2 - 0.14, rw, 0.22, tyre)
-        _plates_and_lights(b, ln, w, clear + 0.4 * (hb - clear), retro, CAR)
-        return b.build()
-
-    return ObjectModel("van", CAR, "Van", (ln, w, h), make)
+    """A van: tall body, short bonnet, steep windscreen, glass only in the cab."""
+    ln, w, h = (float(rng.uniform(*r)) for r in vh.SIZES["van"])
+    return ObjectModel("van", CAR, "Van", (ln, w, h),
+                       _later(rng, lambda r: vh.car_parts(r, "van", ln, w, h)))
 
 
 def truck_model(rng: np.random.Generator) -> ObjectModel:
-    """A box truck: cab with windscreen, chassis, cargo box, three axles."""
+    """A box truck: lofted cab with windscreen, chassis, cargo box, three axles."""
     ln, w, h = float(rng.uniform(6.5, 10.0)), float(rng.uniform(2.3, 2.5)), float(
         rng.uniform(2.9, 3.6))
-    paint = draw_rho(rng, "truck_body")
-    cargo = float(np.clip(rng.normal(0.45, 0.12), 0.1, 0.8))
-    tyre, glass, retro = (draw_rho(rng, n) for n in ("tyre", "car_glass", "retroreflector"))
-    rw = 0.48
-    cab = 2.1
-
-    def make(_phase: float) -> PrimitiveSet:
-        b = PrimitiveBuilder()
-        xf = ln / 2 - 0.02
-        b.add_box((xf - cab / 2, 0.0, 0.55 + (1.6 - 0.55) / 2), (cab, w - 0.1, 1.05), 0.0,
-                  sem=TRUCK, material=M("truck_body"), rho=paint)
-        top = min(h - 0.3, 2.75)
-        b.add_box((xf - cab / 2 - 0.05, 0.0, (1.6 + top) / 2), (cab - 0.1, w - 0.14, top - 1.6),
-                  0.0, sem=TRUCK, material=M("car_glass"), rho=glass)
-        b.add_box((xf - cab / 2 - 0.1, 0.0, top + 0.04), (cab - 0.3, w - 0.2, 0.08), 0.0,
-                  sem=TRUCK, material=M("truck_body"), rho=paint)
-        box_len = ln - cab - 0.25
-        b.add_box((-ln / 2 + 0.02 + box_len / 2, 0.0, (1.05 + h) / 2), (box_len, w - 0.02,
-                                                                        h - 1.05), 0.0,
-                  sem=TRUCK, material=M("truck_body"), rho=cargo)
-        b.add_box((0.0, 0.0, 0.8), (ln - 0.6, 1.0, 0.35), 0.0, sem=TRUCK,
-                  material=M("pole_metal"), rho=0.15)
-        _wheels(b, [xf - 1.1, -ln / 2 + 1.9, -ln / 2 + 0.85], w / 2 - 0.18, rw, 0.3, tyre)
-        _plates_and_lights(b, ln, w, 0.7, retro, TRUCK)
-        return b.build().with_labels(sem=TRUCK)
-
-    return ObjectModel("truck", TRUCK, "Truck", (ln, w, h), make)
+    return ObjectModel("truck", TRUCK, "Truck", (ln, w, h),
+                       _later(rng, lambda r: vh.truck_parts(r, ln, w, h)))
 
 
 # ----------------------------------------------------------------------------- people
 
 
 def pedestrian_model(rng: np.random.Generator, height: float | None = None) -> ObjectModel:
-    """A walking person: two legs, torso, two arms and a head; legs and arms swing with the
-    gait phase (amplitude 0 at phase 0 and pi: standing people use phase 0)."""
-    h = float(height if height is not None else np.clip(rng.normal(1.74, 0.09), 1.5, 1.98))
-    s = h / 1.75
-    cloth_low, cloth_up = draw_rho(rng, "fabric"), draw_rho(rng, "fabric")
-    skin = draw_rho(rng, "skin")
-    hair = float(np.clip(rng.normal(0.15, 0.05), 0.03, 0.4))
-    leg_len, torso_top = 0.47 * h, 0.80 * h
-    half_w = 0.19 * s
-    ln, w = 0.8, max(0.6, 2 * (half_w + 0.1) + 0.02)
-    swing = 0.2 * s
+    """A person (:mod:`dynmap.sim.people`: jointed limbs, adult or child, clothes, maybe a
+    backpack or bag). At gait phase 0 the person stands in one of a few poses (standing
+    people and walkers before they start); at any other phase they walk."""
+    body = ppl.random_body(rng, height)
+    s = body.height / 1.75
 
     def make(phase: float) -> PrimitiveSet:
-        a = swing * math.sin(phase)
-        b = PrimitiveBuilder()
-        for side, sign in ((-1, 1), (1, -1)):
-            b.add_box((sign * a, side * 0.09 * s, leg_len / 2), (0.14 * s, 0.13 * s, leg_len),
-                      0.0, sem=PERSON, material=M("fabric"), rho=cloth_low)
-            b.add_box((-0.6 * sign * a, side * (half_w + 0.05), (0.47 * h + torso_top) / 2),
-                      (0.09, 0.09, torso_top - 0.47 * h - 0.02), 0.0, sem=PERSON,
-                      material=M("fabric"), rho=cloth_up)
-        b.add_box((0.0, 0.0, (leg_len + torso_top) / 2), (0.24 * s, 2 * half_w,
-                                                          torso_top - leg_len), 0.0,
-                  sem=PERSON, material=M("fabric"), rho=cloth_up)
-        b.add_cylinder(0.0, 0.0, torso_top, h - 0.2 * s, 0.05 * s, sem=PERSON,
-                       material=M("skin"), rho=skin)
-        b.add_ellipsoid((0.01, 0.0, h - 0.115 * s), (0.1 * s, 0.085 * s, 0.115 * s),
-                        sem=PERSON, material=M("skin"), rho=skin)
-        b.add_ellipsoid((-0.02, 0.0, h - 0.08 * s), (0.09 * s, 0.08 * s, 0.08 * s),
-                        sem=PERSON, material=M("fabric"), rho=hair)
-        return b.build()
+        return ppl.pedestrian_parts(body, phase, walking=phase != 0.0)
 
-    return ObjectModel("pedestrian", PERSON, "Pedestrian", (ln, w, h), make, animated=True,
-                       stride=1.45 * s)
+    return ObjectModel("pedestrian", PERSON, "Pedestrian", ppl.pedestrian_box(body), make,
+                       animated=True, stride=1.45 * s)
 
 
 def cyclist_model(rng: np.random.Generator) -> ObjectModel:
-    """A person riding a bicycle: two thin wheels, frame, handlebar, seat, and a rider whose
-    legs pedal with the phase. The whole object is one SemanticKITTI bicyclist."""
-    h = float(np.clip(rng.normal(1.75, 0.06), 1.6, 1.9))
-    ln, w = 1.8, 0.62
-    metal = draw_rho(rng, "bike_metal")
-    tyre = draw_rho(rng, "tyre")
-    cloth_low, cloth_up = draw_rho(rng, "fabric"), draw_rho(rng, "fabric")
-    skin = draw_rho(rng, "skin")
-    rw = 0.34
-
-    def make(phase: float) -> PrimitiveSet:
-        b = PrimitiveBuilder()
-        for x in (-0.52, 0.52):
-            b.add_ellipsoid((x, 0.0, rw), (rw, 0.025, rw), sem=BICYCLIST, material=M("tyre"),
-                            rho=tyre)
-        b.add_box((0.0, 0.0, 0.62), (0.95, 0.04, 0.05), 0.0, sem=BICYCLIST,
-                  material=M("bike_metal"), rho=metal)
-        b.add_box((0.12, 0.0, 0.48), (0.55, 0.04, 0.05), 0.0, sem=BICYCLIST,
-                  material=M("bike_metal"), rho=metal)
-        b.add_box((-0.18, 0.0, 0.85), (0.25, 0.14, 0.06), 0.0, sem=BICYCLIST,
-                  material=M("fabric"), rho=0.1)
-        b.add_cylinder(0.45, 0.0, 0.6, 1.0, 0.02, sem=BICYCLIST, material=M("bike_metal"),
-                       rho=metal)
-        b.add_box((0.45, 0.0, 1.02), (0.05, 0.56, 0.04), 0.0, sem=BICYCLIST,
-                  material=M("bike_metal"), rho=metal)
-        # rider: legs pedal (vertical offsets), torso leans forward (offset box), arms reach
-        for side, sign in ((-1, 1), (1, -1)):
-            lift = 0.1 * math.sin(phase) * sign
-            b.add_box((-0.05 + 0.08 * sign * math.cos(phase), side * 0.11, 0.62 + lift / 2),
-                      (0.13, 0.12, 0.5 - abs(lift)), 0.0, sem=BICYCLIST,
-                      material=M("fabric"), rho=cloth_low)
-            b.add_box((0.25, side * 0.2, 1.2), (0.42, 0.08, 0.08), 0.0, sem=BICYCLIST,
-                      material=M("fabric"), rho=cloth_up)
-        b.add_box((-0.02, 0.0, 0.88 + (h - 0.3 - 0.88) / 2), (0.3, 0.36, h - 0.3 - 0.88), 0.0,
-                  sem=BICYCLIST, material=M("fabric"), rho=cloth_up)
-        b.add_ellipsoid((0.12, 0.0, h - 0.12), (0.11, 0.09, 0.12), sem=BICYCLIST,
-                        material=M("skin"), rho=skin)
-        return b.build()
-
-    return ObjectModel("cyclist", BICYCLIST, "Cyclist", (ln, w, h), make, animated=True,
+    """A person riding a bicycle whose legs follow the pedals with the phase. The whole
+    object is one SemanticKITTI bicyclist."""
+    body = ppl.random_body(rng, float(np.clip(rng.normal(1.75, 0.06), 1.6, 1.9)))
+    return ObjectModel("cyclist", BICYCLIST, "Cyclist", ppl.cyclist_box(body),
+                       lambda phase: ppl.cyclist_parts(body, phase), animated=True,
                        stride=2.2 * 2.0)
 
 

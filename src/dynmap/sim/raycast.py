@@ -111,34 +111,34 @@ def build_grid(prims: PrimitiveSet, cell: float = 2.0, margin: float = 1.0) -> G
 # ----------------------------------------------------------------------------- intersections
 
 
-@njit(cache=True)
-def _hit_box(ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _slab_entry(o, d, h, a, t_near, t_far, axis, sign):
+    """Clip (t_near, t_far) to slab ``a`` (|o + t d| <= h) and remember which slab the ray
+    entered last (its axis and the outward sign of that face)."""
+    if abs(d) < _EPS:
+        if abs(o) > h:
+            return np.inf, -np.inf, axis, sign
+        return t_near, t_far, axis, sign
+    t1 = (-h - o) / d
+    t2 = (h - o) / d
+    if t1 > t2:
+        t1, t2 = t2, t1
+    if t1 > t_near:
+        t_near, axis, sign = t1, a, (-1.0 if d > 0 else 1.0)
+    return t_near, min(t_far, t2), axis, sign
+
+
+@njit(cache=True, inline="always")
+def _hit_box(ox, oy, oz, dx, dy, dz, P, m, t_min):
     """Entry distance and outward normal of a ray hitting a yawed box, inf if none."""
-    c, s = q[6], q[7]
-    px, py, pz = ox - q[0], oy - q[1], oz - q[2]
-    lo = (c * px + s * py, -s * px + c * py, pz)
-    ld = (c * dx + s * dy, -s * dx + c * dy, dz)
-    t_near, t_far = -np.inf, np.inf
-    axis, sign = -1, 0.0
-    for a in range(3):
-        h = q[3 + a]
-        if abs(ld[a]) < _EPS:
-            if abs(lo[a]) > h:
-                return np.inf, 0.0, 0.0, 0.0
-            continue
-        t1 = (-h - lo[a]) / ld[a]
-        t2 = (h - lo[a]) / ld[a]
-        if t1 > t2:
-            t1, t2 = t2, t1
-        if t1 > t_near:
-            t_near = t1
-            axis = a
-            sign = -1.0 if ld[a] > 0 else 1.0
-        if t2 < t_far:
-            t_far = t2
-        if t_near > t_far:
-            return np.inf, 0.0, 0.0, 0.0
-    if t_near <= t_min or axis < 0:
+    c, s = P[m, 6], P[m, 7]
+    px, py, pz = ox - P[m, 0], oy - P[m, 1], oz - P[m, 2]
+    t_near, t_far, axis, sign = _slab_entry(c * px + s * py, c * dx + s * dy, P[m, 3], 0,
+                                            -np.inf, np.inf, -1, 0.0)
+    t_near, t_far, axis, sign = _slab_entry(-s * px + c * py, -s * dx + c * dy, P[m, 4], 1,
+                                            t_near, t_far, axis, sign)
+    t_near, t_far, axis, sign = _slab_entry(pz, dz, P[m, 5], 2, t_near, t_far, axis, sign)
+    if t_near > t_far or t_near <= t_min or axis < 0:
         return np.inf, 0.0, 0.0, 0.0
     if axis == 0:
         return t_near, sign * c, sign * s, 0.0
@@ -147,11 +147,11 @@ def _hit_box(ox, oy, oz, dx, dy, dz, q, t_min):
     return t_near, 0.0, 0.0, sign
 
 
-@njit(cache=True)
-def _hit_cylinder(ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _hit_cylinder(ox, oy, oz, dx, dy, dz, P, m, t_min):
     """Entry distance and normal of a ray hitting a vertical capped cylinder, inf if none."""
-    px, py = ox - q[0], oy - q[1]
-    z0, z1, r = q[2], q[3], q[4]
+    px, py = ox - P[m, 0], oy - P[m, 1]
+    z0, z1, r = P[m, 2], P[m, 3], P[m, 4]
     best, bnx, bny, bnz = np.inf, 0.0, 0.0, 0.0
     a = dx * dx + dy * dy
     if a > _EPS:
@@ -174,12 +174,12 @@ def _hit_cylinder(ox, oy, oz, dx, dy, dz, q, t_min):
     return best, bnx, bny, bnz
 
 
-@njit(cache=True)
-def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, m, t_min):
     """Entry distance and normal of a ray hitting a yawed ellipsoid, inf if none."""
-    c, s = q[6], q[7]
-    a, b, cz = q[3], q[4], q[5]
-    px, py, pz = ox - q[0], oy - q[1], oz - q[2]
+    c, s = P[m, 6], P[m, 7]
+    a, b, cz = P[m, 3], P[m, 4], P[m, 5]
+    px, py, pz = ox - P[m, 0], oy - P[m, 1], oz - P[m, 2]
     ux, uy, uz = (c * px + s * py) / a, (-s * px + c * py) / b, pz / cz
     vx, vy, vz = (c * dx + s * dy) / a, (-s * dx + c * dy) / b, dz / cz
     qa = vx * vx + vy * vy + vz * vz
@@ -198,17 +198,17 @@ def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, q, t_min):
     return t, wx / norm, wy / norm, gz / norm
 
 
-@njit(cache=True)
-def _hit_triangle(ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _hit_triangle(ox, oy, oz, dx, dy, dz, P, m, t_min):
     """Distance and normal (facing the ray) of a ray hitting a triangle from either side
     (Moller-Trumbore), inf if none."""
-    e1x, e1y, e1z, e2x, e2y, e2z = q[3], q[4], q[5], q[6], q[7], q[8]
+    e1x, e1y, e1z, e2x, e2y, e2z = P[m, 3], P[m, 4], P[m, 5], P[m, 6], P[m, 7], P[m, 8]
     px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
     det = e1x * px + e1y * py + e1z * pz
     if abs(det) < 1e-14:  # the ray runs in the triangle's plane
         return np.inf, 0.0, 0.0, 0.0
     inv = 1.0 / det
-    tx, ty, tz = ox - q[0], oy - q[1], oz - q[2]
+    tx, ty, tz = ox - P[m, 0], oy - P[m, 1], oz - P[m, 2]
     u = (tx * px + ty * py + tz * pz) * inv
     if u < 0.0 or u > 1.0:
         return np.inf, 0.0, 0.0, 0.0
@@ -226,40 +226,41 @@ def _hit_triangle(ox, oy, oz, dx, dy, dz, q, t_min):
     return t, nx / norm, ny / norm, nz / norm
 
 
-@njit(cache=True)
-def _box_interval(ox, oy, oz, dx, dy, dz, q):
+@njit(cache=True, inline="always")
+def _slab(o, d, h, t_near, t_far):
+    """Clip the interval (t_near, t_far) to one slab |o + t d| <= h of a box."""
+    if abs(d) < _EPS:
+        if abs(o) > h:
+            return np.inf, -np.inf
+        return t_near, t_far
+    t1 = (-h - o) / d
+    t2 = (h - o) / d
+    if t1 > t2:
+        t1, t2 = t2, t1
+    return max(t_near, t1), min(t_far, t2)
+
+
+@njit(cache=True, inline="always")
+def _box_interval(ox, oy, oz, dx, dy, dz, P, m):
     """(t_enter, t_leave) of a ray's line through a yawed box; t_enter > t_leave if it
     misses (t may be negative: the box lies partly behind the origin)."""
-    c, s = q[6], q[7]
-    px, py, pz = ox - q[0], oy - q[1], oz - q[2]
-    lo = (c * px + s * py, -s * px + c * py, pz)
-    ld = (c * dx + s * dy, -s * dx + c * dy, dz)
-    t_near, t_far = -np.inf, np.inf
-    for a in range(3):
-        h = q[3 + a]
-        if abs(ld[a]) < _EPS:
-            if abs(lo[a]) > h:
-                return np.inf, -np.inf
-            continue
-        t1 = (-h - lo[a]) / ld[a]
-        t2 = (h - lo[a]) / ld[a]
-        if t1 > t2:
-            t1, t2 = t2, t1
-        t_near = max(t_near, t1)
-        t_far = min(t_far, t2)
-    return t_near, t_far
+    c, s = P[m, 6], P[m, 7]
+    px, py, pz = ox - P[m, 0], oy - P[m, 1], oz - P[m, 2]
+    t_near, t_far = _slab(c * px + s * py, c * dx + s * dy, P[m, 3], -np.inf, np.inf)
+    t_near, t_far = _slab(-s * px + c * py, -s * dx + c * dy, P[m, 4], t_near, t_far)
+    return _slab(pz, dz, P[m, 5], t_near, t_far)
 
 
-@njit(cache=True)
-def _hit(kind, ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _hit(kind, ox, oy, oz, dx, dy, dz, P, m, t_min):
     if kind == BOX:
-        return _hit_box(ox, oy, oz, dx, dy, dz, q, t_min)
+        return _hit_box(ox, oy, oz, dx, dy, dz, P, m, t_min)
     if kind == CYLINDER:
-        return _hit_cylinder(ox, oy, oz, dx, dy, dz, q, t_min)
+        return _hit_cylinder(ox, oy, oz, dx, dy, dz, P, m, t_min)
     if kind == ELLIPSOID:
-        return _hit_ellipsoid(ox, oy, oz, dx, dy, dz, q, t_min)
+        return _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, m, t_min)
     if kind == TRIANGLE:
-        return _hit_triangle(ox, oy, oz, dx, dy, dz, q, t_min)
+        return _hit_triangle(ox, oy, oz, dx, dy, dz, P, m, t_min)
     return np.inf, 0.0, 0.0, 0.0  # a GROUP is never hit itself
 
 
@@ -290,6 +291,50 @@ def hash_u01_reference(seed: int, ray: int, prim: int) -> float:
 
 
 # ----------------------------------------------------------------------------- traversal
+
+
+@njit(cache=True, inline="always")
+def _test_one(m, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min, best_t, best,
+              bnx, bny, bnz):
+    """Test ray ``i`` against primitive ``m`` (not a group); keep the nearer hit."""
+    t, hx, hy, hz = _hit(kind[m], ox, oy, oz, dx, dy, dz, params, m, t_min)
+    if t < best_t and not (porosity[m] > 0.0 and _hash_u01(seed, i, m) < porosity[m]):
+        return t, m, hx, hy, hz
+    return best_t, best, bnx, bny, bnz
+
+
+@njit(cache=True, inline="always")
+def _meets_box(ox, oy, oz, dx, dy, dz, P, m, t_min, best_t):
+    ta, tb = _box_interval(ox, oy, oz, dx, dy, dz, P, m)
+    return not (ta > tb or tb <= t_min or ta >= best_t)
+
+
+@njit(cache=True, inline="always")
+def _test(p, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min, best_t, best,
+          bnx, bny, bnz):
+    """Test ray ``i`` against grid item ``p``: a primitive, or a group (two levels deep)
+    whose members are only tested when the ray meets its box before the best hit."""
+    if kind[p] != GROUP:
+        return _test_one(p, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min,
+                         best_t, best, bnx, bny, bnz)
+    if not _meets_box(ox, oy, oz, dx, dy, dz, params, p, t_min, best_t):
+        return best_t, best, bnx, bny, bnz
+    m, last = p + 1, p + 1 + int(params[p, 8])
+    while m < last:
+        if kind[m] == GROUP:
+            n_sub = int(params[m, 8])
+            if _meets_box(ox, oy, oz, dx, dy, dz, params, m, t_min, best_t):
+                for mm in range(m + 1, m + 1 + n_sub):
+                    best_t, best, bnx, bny, bnz = _test_one(
+                        mm, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min,
+                        best_t, best, bnx, bny, bnz)
+            m += 1 + n_sub
+        else:
+            best_t, best, bnx, bny, bnz = _test_one(
+                m, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min, best_t,
+                best, bnx, bny, bnz)
+            m += 1
+    return best_t, best, bnx, bny, bnz
 
 
 @njit(cache=True)
@@ -357,20 +402,9 @@ def _cast_kernel(origins, dirs, t_min, t_max, ground_z, use_ground, kind, params
                         if stamp[p] == i:
                             continue
                         stamp[p] = i
-                        if kind[p] == GROUP:
-                            ta, tb = _box_interval(ox, oy, oz, dx, dy, dz, params[p])
-                            if ta > tb or tb <= t_min or ta >= best_t:
-                                continue
-                            first, last = p + 1, p + 1 + int(params[p, 8])
-                        else:
-                            first, last = p, p + 1
-                        for m in range(first, last):
-                            t, hx, hy, hz = _hit(kind[m], ox, oy, oz, dx, dy, dz, params[m],
-                                                 t_min)
-                            if t < best_t:
-                                if porosity[m] > 0.0 and _hash_u01(seed, i, m) < porosity[m]:
-                                    continue
-                                best_t, best, bnx, bny, bnz = t, m, hx, hy, hz
+                        best_t, best, bnx, bny, bnz = _test(
+                            p, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min,
+                            best_t, best, bnx, bny, bnz)
                 if best_t <= t_exit or t_exit >= t1:
                     break
                 if tnx < tny:
@@ -472,7 +506,7 @@ def _box_ray_counts(origin, dirs, t_max, boxes, hit_range, grow, entered, seen, 
             dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
             if dx * ux + dy * uy + dz * uz < cos_cone:
                 continue
-            t, _, _, _ = _hit_box(origin[0], origin[1], origin[2], dx, dy, dz, q, 0.0)
+            t, _, _, _ = _hit_box(origin[0], origin[1], origin[2], dx, dy, dz, boxes, b, 0.0)
             r = hit_range[i]
             if t < t_max:
                 entered[b] += 1

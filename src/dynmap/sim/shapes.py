@@ -15,9 +15,10 @@ A :class:`PrimitiveSet` is a struct of arrays, one entry per primitive:
     corners ``v0``, ``v0 + e1``, ``v0 + e2``. Meshes (curved car bodies) are triangles.
   - GROUP: ``cx, cy, cz, hx, hy, hz, cos(yaw), sin(yaw), n``: a box around the next ``n``
     primitives (its *members*), which a ray is only tested against when it meets the box.
-    A group is never hit itself; members are not groups. This keeps objects of hundreds
-    of parts (a car's mesh, a tree's leaf clusters) as cheap as one box for every ray
-    that passes them by.
+    A group is never hit itself. A member may be a group itself (its own members counted
+    in ``n``), but no deeper: two levels, e.g. a car, and in it the patches of its body
+    mesh and its wheels. This keeps objects of hundreds of parts (a car's mesh, a tree's
+    leaf clusters) as cheap as one box for every ray that passes them by.
 
 * ``sem`` (P,) uint16 SemanticKITTI class (the *static* id for movable objects; the moving
   id is chosen per scan from the object's motion), ``inst`` (P,) uint16 instance id (0 for
@@ -69,11 +70,15 @@ class PrimitiveSet:
                                  "primitives")
         if n and (self.kind.min() < BOX or self.kind.max() > GROUP):
             raise ValueError(f"unknown primitive kind in {np.unique(self.kind).tolist()}")
+        depth = np.zeros(n, dtype=np.int64)
         for g in np.nonzero(self.kind == GROUP)[0]:
             m = int(self.params[g, 8])
-            if m < 1 or g + m >= n or (self.kind[g + 1:g + 1 + m] == GROUP).any():
-                raise ValueError(f"group {g} must own 1 or more of the following primitives, "
-                                 f"none of them a group (has {m} of {n - g - 1})")
+            if m < 1 or g + m >= n:
+                raise ValueError(f"group {g} must own 1 or more of the following primitives "
+                                 f"(has {m} of {n - g - 1})")
+            depth[g + 1:g + 1 + m] += 1
+        if (depth > 2).any() or (depth[self.kind == GROUP] > 1).any():
+            raise ValueError("groups nest at most two levels deep")
 
     def __len__(self) -> int:
         return len(self.kind)
@@ -173,8 +178,9 @@ class PrimitiveSet:
 
     def as_group(self, sem: int = 0) -> PrimitiveSet:
         """This set behind one :data:`GROUP` box (axis-aligned in the set's own frame, so
-        build it in the object frame and then place it). Groups inside are dissolved."""
-        inner = self.ungrouped()
+        build it in the object frame and then place it). Groups inside stay, one level
+        down (groups already two levels deep are flattened to one)."""
+        inner = self if not _nested(self) else self._flattened()
         if not len(inner):
             return inner
         xy, z = inner.xy_bounds(), inner.z_bounds()
@@ -189,12 +195,32 @@ class PrimitiveSet:
                 "porosity": np.zeros(1, np.float32), "actor": inner.actor[:1]}
         return PrimitiveSet(*(np.concatenate([head[f], getattr(inner, f)]) for f in _FIELDS))
 
+    def _flattened(self) -> PrimitiveSet:
+        """Without the groups that are members of other groups."""
+        inner_group = (self.kind == GROUP) & self.group_members()
+        out = self
+        for g in np.nonzero(inner_group)[0][::-1]:  # drop inner groups, fix the counts
+            keep = np.ones(len(out), dtype=bool)
+            keep[g] = False
+            params = out.params.copy()
+            for h in np.nonzero(out.kind == GROUP)[0]:
+                if h < g <= h + int(params[h, 8]):
+                    params[h, 8] -= 1
+            out = PrimitiveSet(*(params[keep] if f == "params" else getattr(out, f)[keep]
+                                 for f in _FIELDS))
+        return out
+
     def ungrouped(self) -> PrimitiveSet:
         """The set without its :data:`GROUP` entries (members kept)."""
         keep = self.kind != GROUP
         if keep.all():
             return self
         return PrimitiveSet(*(getattr(self, f)[keep] for f in _FIELDS))
+
+
+def _nested(prims: PrimitiveSet) -> bool:
+    """Whether some group of ``prims`` is a member of another."""
+    return bool(((prims.kind == GROUP) & prims.group_members()).any())
 
 
 def _corners(q: np.ndarray) -> np.ndarray:
@@ -287,15 +313,32 @@ class PrimitiveBuilder:
 
     def add_mesh(self, vertices: np.ndarray, faces: np.ndarray, *, sem: int,
                  material: np.ndarray | int, rho: np.ndarray | float,
-                 porosity: float = 0.0, inst: int = 0) -> None:
-        """Triangles ``faces`` (F, 3) int indexing ``vertices`` (V, 3) [m], with one material
-        and reflectivity per face or one for all."""
+                 porosity: np.ndarray | float = 0.0, inst: int = 0) -> None:
+        """Triangles ``faces`` (F, 3) int indexing ``vertices`` (V, 3) [m], with one
+        material, reflectivity and porosity per face or one for all; degenerate faces (area
+        below 1e-10 m^2) are skipped."""
         faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-        mat = np.broadcast_to(np.asarray(material), (len(faces),))
-        rh = np.broadcast_to(np.asarray(rho, dtype=np.float64), (len(faces),))
-        for f, m, r in zip(faces, mat, rh, strict=True):
-            self.add_triangle(vertices[f[0]], vertices[f[1]], vertices[f[2]], sem=sem,
-                              material=int(m), rho=float(r), porosity=porosity, inst=inst)
+        n = len(faces)
+        mat = np.broadcast_to(np.asarray(material, dtype=np.int64), (n,))
+        rh = np.broadcast_to(np.asarray(rho, dtype=np.float64), (n,))
+        por = np.broadcast_to(np.asarray(porosity, dtype=np.float64), (n,))
+        if n and (rh.min() < 0 or rh.max() > 1):
+            raise ValueError("reflectivity must lie in [0, 1]")
+        if n and (por.min() < 0 or por.max() >= 1):
+            raise ValueError("porosity must lie in [0, 1)")
+        v = np.asarray(vertices, dtype=np.float64)[faces]
+        e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        ok = np.linalg.norm(np.cross(e1, e2), axis=1) >= 2e-10
+        rows = np.zeros((int(ok.sum()), N_PARAMS))
+        rows[:, 0:3], rows[:, 3:6], rows[:, 6:9] = v[ok, 0], e1[ok], e2[ok]
+        k = len(rows)
+        self._kind.extend([TRIANGLE] * k)
+        self._params.extend(map(tuple, rows.tolist()))
+        self._sem.extend([sem] * k)
+        self._mat.extend(mat[ok].tolist())
+        self._rho.extend(rh[ok].tolist())
+        self._por.extend(por[ok].tolist())
+        self._inst.extend([inst] * k)
 
     def group_from(self, start: int, pad: float = 1e-6) -> None:
         """Put the primitives added since ``start`` (an earlier ``len(builder)``) behind one
@@ -308,8 +351,8 @@ class PrimitiveBuilder:
                                np.zeros(n, np.uint16), np.zeros(n, np.uint16),
                                np.zeros(n, np.uint8), np.zeros(n, np.float32),
                                np.zeros(n, np.float32), np.zeros(n, np.int32))
-        if (members.kind == GROUP).any():
-            raise ValueError("groups cannot be nested")
+        if _nested(members):
+            raise ValueError("groups nest at most two levels deep")
         xy, z = members.xy_bounds(), members.z_bounds()
         lo = np.array([xy[:, 0].min(), xy[:, 1].min(), z[:, 0].min()]) - pad
         hi = np.array([xy[:, 2].max(), xy[:, 3].max(), z[:, 1].max()]) + pad
