@@ -3,8 +3,9 @@ first, so compile time is not counted).
 
 Rows: the ray cast alone (HDL-64E, 131k rays), one full scan (scene at that instant, cast,
 noise, intensities, labels, KITTI order), KITTI label_2 boxes for it, the whole pipeline per
-scan (``simulate``: scan, labels, boxes, files), and the other sensor models. For scale, the
-brute-force Python reference caster is timed on 500 rays and extrapolated to a scan.
+scan (``simulate``: scan, labels, boxes, files), the scene build, and the other sensor
+models. For scale, the brute-force Python reference caster is timed on 20 rays and
+extrapolated to a scan.
 
     python benchmarks/bench_simulate.py [--scans 10] [--scene parking-lot]
 """
@@ -41,10 +42,13 @@ def main() -> None:
     ap.add_argument("--scene", default="parking-lot")
     args = ap.parse_args()
     n = args.scans
+    t0 = time.perf_counter()
     world = build_scene(args.scene, seed=0, duration=max(n, 20) / 10.0)
+    build = time.perf_counter() - t0
     simulate_scan(world, 0.0)  # warm up numba
     calib = kitti_like_calib()
-    rows: list[tuple[str, float, str]] = []
+    rows: list[tuple[str, float, str]] = [("scene build (once per recording)", build,
+                                            "seconds, not per scan")]
 
     dirs = beam_directions(HDL64E.elevations_rad,
                            HDL64E.azimuth_of_column(np.arange(HDL64E.cols))).reshape(-1, 3)
@@ -74,7 +78,7 @@ def main() -> None:
                      "mean incl. scene build, files"))
     pose = world.sensor_pose(0.0, HDL64E.mount_height)
     prims = world.primitives_at(0.0)
-    sub = dirs[:: len(dirs) // 500][:500] @ pose[:3, :3].T
+    sub = dirs[:: len(dirs) // 20][:20] @ pose[:3, :3].T
     t0 = time.perf_counter()
     cast_rays_reference(pose[:3, 3], sub, prims, t_max=HDL64E.max_range)
     per_ray = (time.perf_counter() - t0) / len(sub)

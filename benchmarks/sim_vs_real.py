@@ -17,8 +17,9 @@ intensity, share of zeros and points per laser, real vs simulated, and the laser
 pattern), ``ground_intensity_by_range.png`` (the ground's mean intensity and share of
 zeros by range).
 
-``--fit`` prints the per-laser response table of :mod:`dynmap.sim.calibration`, fitted on
-the training frames only.
+``--fit`` prints the per-laser response table of :mod:`dynmap.sim.calibration` and the
+ego vehicle's self-occlusion (``KITTI_EGO_MASK`` of :mod:`dynmap.sim.lidar`), fitted on the
+training frames only.
 
     python benchmarks/sim_vs_real.py [--scans 8] [--seed 0] [--out DIR] [--fit]
 """
@@ -34,12 +35,14 @@ from pathlib import Path
 import numpy as np
 
 from dynmap.io.kitti import read_bin
+from dynmap.sensors import HDL64E
 from dynmap.sim.lidar import simulate_scan
 from dynmap.sim.realism import (
     COMPARED,
     agreement,
     derived_statistics,
     fit_block_gain,
+    fit_ego_mask,
     fit_laser_response,
     ground_profile,
     laser_deviation,
@@ -221,6 +224,11 @@ def print_fit(stats: dict) -> None:
     print(f"KITTI_HDL64E_BLOCK_GAIN = {block:.3f}")
     print(f"KITTI_HDL64E_GAIN = (\n{_fmt(gain)})")
     print(f"KITTI_HDL64E_OFFSET = (\n{_fmt(offset)})")
+    blocks = fit_ego_mask(stats["filled"], HDL64E.elevations_deg)
+    lines = [f"EgoBlock({a:.2f}, {b:.2f}, {e0:.2f}, {e1:.2f})," for a, b, e0, e1 in blocks]
+    print("KITTI_EGO_MASK: tuple[EgoBlock, ...] = (\n" + "\n".join(
+        textwrap.wrap(" ".join(lines), 88, initial_indent="    ", subsequent_indent="    "))
+          + "\n)")
 
 
 def main() -> int:

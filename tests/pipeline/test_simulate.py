@@ -54,8 +54,8 @@ def test_layout_is_read_back(run):
         pts, inten, kept = read_bin(seq / "velodyne" / f"{i:06d}.bin")
         assert kept.all() and 100_000 < len(pts) < 131_072
         cls, inst = read_semantic_label(seq / "labels" / f"{i:06d}.label", len(pts))
-        assert set(np.unique(cls).tolist()) <= {10, 18, 30, 31, 40, 44, 48, 50, 51, 60, 70, 71,
-                                                72, 80, 81, 252, 253, 254, 258}
+        assert set(np.unique(cls).tolist()) <= {10, 18, 30, 31, 40, 44, 48, 50, 51, 52, 60, 70,
+                                                71, 72, 80, 81, 99, 252, 253, 254, 258}
         assert (inst[np.isin(cls, MOVABLE)] > 0).all() and (inst[~np.isin(cls, MOVABLE)] == 0
                                                             ).all()
         rays = np.load(seq / "rays" / f"{i:06d}.npz")

@@ -1,4 +1,5 @@
-"""Per-laser intensity response, its fit from whole scans, and the sensor's tilt."""
+"""Per-laser intensity response, the ego vehicle's self-occlusion, their fits from whole
+scans, and the sensor's tilt."""
 
 from __future__ import annotations
 
@@ -6,11 +7,24 @@ import numpy as np
 import pytest
 
 from dynmap.sensors import HDL64E, SensorModel
-from dynmap.sim.calibration import KITTI_HDL64E, LaserCalibration, calibration_for
-from dynmap.sim.lidar import LidarConfig, intensity_model, simulate_scan, tilt_matrix
+from dynmap.sim.calibration import (
+    KITTI_EGO_MASK,
+    KITTI_HDL64E,
+    EgoBlock,
+    LaserCalibration,
+    calibration_for,
+)
+from dynmap.sim.lidar import (
+    LidarConfig,
+    ego_blocked,
+    intensity_model,
+    simulate_scan,
+    tilt_matrix,
+)
 from dynmap.sim.materials import material_id
 from dynmap.sim.realism import (
     fit_block_gain,
+    fit_ego_mask,
     fit_laser_response,
     ground_mask,
     laser_deviation,
@@ -149,3 +163,24 @@ def test_sensor_tilt_tips_the_ground_and_stays_in_the_pose(street):
     assert cfg.tilt_at(0.5, 1) == cfg.tilt_at(0.5, 1)
     d = LidarConfig()
     assert d.tilt_at(0.0, 1) != d.tilt_at(0.0, 2)
+
+
+def test_ego_mask_fit_blocks_what_no_scan_saw():
+    """A coverage map with a known hole: the fitted blocks, applied through the sensor
+    model's beam directions, block exactly the hole's pixels (lone empty columns, gaps
+    between firings, stay open)."""
+    rows, cols = 8, 64
+    el = np.linspace(-10.0, -24.0, rows)
+    cover = np.ones((rows, cols))
+    cover[5:, 10:20] = 0.0  # a mast seen by the lower three lasers
+    cover[3:5, 40:46] = 0.0  # something seen by two lasers only
+    cover[6, 30] = 0.0  # a lone empty column
+    blocks = fit_ego_mask(cover, el, first_ring=2)
+    model = SensorModel("x", tuple(el), cols=cols)
+    mask = ego_blocked(model.elevations_rad, model.azimuth_of_column(np.arange(cols)),
+                       tuple(EgoBlock(*b) for b in blocks))
+    want = cover == 0.0
+    want[6, 30] = False
+    np.testing.assert_array_equal(mask, want)
+    assert len(blocks) == 2  # each hole one block from laser to laser
+    assert all(isinstance(b, EgoBlock) for b in KITTI_EGO_MASK) and len(KITTI_EGO_MASK) > 20

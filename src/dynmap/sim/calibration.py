@@ -1,4 +1,5 @@
-"""Per-laser intensity response of a multi-beam LiDAR, and the one fitted to KITTI's HDL-64E.
+"""What KITTI's HDL-64E does that a sensor model must copy: each laser's own intensity
+response, and the recording car's self-occlusion.
 
 Every laser of a real spinning LiDAR has its own gain and offset: on KITTI's HDL-64E the same
 asphalt reads 0.33 on one laser and 0.16 on the next (lasers 35, 36, 42 and 51, counted from
@@ -13,6 +14,8 @@ more zeros, as the real ones do.
 laser, the ground next to the seam; no labels) of the 18 KITTI object *training* frames
 (``python benchmarks/sim_vs_real.py --fit`` prints the table). The validation frames give
 the same pattern (correlation of the offsets 0.98-0.99) but were not used.
+:data:`KITTI_EGO_MASK` (the car's roof, mast and bonnet in the beams' way) was fitted on
+the same frames with :func:`dynmap.sim.realism.fit_ego_mask`.
 """
 
 from __future__ import annotations
@@ -98,3 +101,109 @@ def calibration_for(sensor: SensorModel) -> LaserCalibration | None:
     if sensor.name == "hdl64e" and sensor.rows == KITTI_HDL64E.rows:
         return KITTI_HDL64E
     return None
+
+
+@dataclass(frozen=True)
+class EgoBlock:
+    """Beams with azimuth in [az_min, az_max] [deg] and elevation between el_min and el_max
+    [deg] hit the ego vehicle (roof, antenna mast) and give no point."""
+
+    az_min: float
+    az_max: float
+    el_max: float
+    el_min: float = -90.0
+
+
+#: Self-occlusion of KITTI's recording car (rear roof, GPS mast on the right, bonnet, roof
+#: corners): azimuth runs that none of the 18 KITTI object training scans has a point in,
+#: laser by laser from laser 36 down, runs that continue from laser to laser merged
+#: (:func:`dynmap.sim.realism.fit_ego_mask`; printed by ``python benchmarks/sim_vs_real.py
+#: --fit``), on this sensor model's elevations.
+KITTI_EGO_MASK: tuple[EgoBlock, ...] = (
+    EgoBlock(158.03, 165.23, -13.72, -14.24), EgoBlock(-161.02, -153.81, -13.72,
+    -14.24), EgoBlock(154.69, 163.12, -14.24, -14.75), EgoBlock(-164.36, -155.92,
+    -14.24, -14.75), EgoBlock(156.62, 165.94, -14.75, -15.27), EgoBlock(-162.42,
+    -153.11, -14.75, -15.27), EgoBlock(154.34, 162.77, -15.27, -15.78),
+    EgoBlock(-164.36, -156.45, -15.27, -15.78), EgoBlock(158.55, 164.88, -15.78,
+    -16.30), EgoBlock(157.68, 158.38, -15.78, -16.30), EgoBlock(-160.84, -154.51,
+    -15.78, -16.30), EgoBlock(155.74, 161.19, -16.30, -16.82), EgoBlock(-72.77, -66.27,
+    -16.30, -16.82), EgoBlock(-162.95, -158.20, -16.30, -16.82), EgoBlock(159.79,
+    165.76, -16.82, -17.33), EgoBlock(-61.88, -58.71, -16.82, -17.33), EgoBlock(-72.07,
+    -62.58, -16.82, -17.33), EgoBlock(-161.19, -155.92, -16.82, -17.33),
+    EgoBlock(157.68, 163.30, -17.33, -17.85), EgoBlock(-80.51, -62.93, -17.33, -17.85),
+    EgoBlock(-164.00, -159.08, -17.33, -17.85), EgoBlock(160.84, 165.23, -17.85,
+    -18.36), EgoBlock(-65.21, -56.60, -17.85, -18.36), EgoBlock(-76.11, -65.57, -17.85,
+    -18.36), EgoBlock(-162.07, -157.50, -17.85, -18.36), EgoBlock(158.55, 162.77,
+    -18.36, -18.88), EgoBlock(-70.14, -61.70, -18.36, -18.88), EgoBlock(-83.14, -70.49,
+    -18.36, -18.88), EgoBlock(-164.18, -160.49, -18.36, -18.88), EgoBlock(178.42,
+    180.00, -18.88, -19.39), EgoBlock(172.79, 176.31, -18.88, -19.39), EgoBlock(171.04,
+    171.91, -18.88, -19.39), EgoBlock(160.31, 164.71, -18.88, -19.39), EgoBlock(-61.88,
+    -57.30, -18.88, -19.39), EgoBlock(-65.04, -62.05, -18.88, -19.39), EgoBlock(-78.75,
+    -65.74, -18.88, -19.39), EgoBlock(-161.89, -157.85, -18.88, -19.39),
+    EgoBlock(-173.14, -172.09, -18.88, -19.39), EgoBlock(-176.66, -175.43, -18.88,
+    -19.39), EgoBlock(-180.00, -177.19, -18.88, -19.39), EgoBlock(169.80, 180.00,
+    -19.39, -19.91), EgoBlock(161.89, 168.93, -19.39, -19.91), EgoBlock(157.32, 161.54,
+    -19.39, -19.91), EgoBlock(-83.50, -61.88, -19.39, -19.91), EgoBlock(-166.46,
+    -159.61, -19.39, -19.91), EgoBlock(-170.86, -169.28, -19.39, -19.91),
+    EgoBlock(-180.00, -171.91, -19.39, -19.91), EgoBlock(159.96, 180.00, -19.91,
+    -20.42), EgoBlock(-77.52, -55.20, -19.91, -20.42), EgoBlock(-164.71, -155.92,
+    -19.91, -20.42), EgoBlock(-180.00, -167.52, -19.91, -20.42), EgoBlock(156.97,
+    180.00, -20.42, -20.94), EgoBlock(127.44, 128.85, -20.42, -20.94), EgoBlock(-81.74,
+    -60.47, -20.42, -20.94), EgoBlock(-129.55, -128.85, -20.42, -20.94),
+    EgoBlock(-162.77, -158.03, -20.42, -20.94), EgoBlock(-180.00, -163.83, -20.42,
+    -20.94), EgoBlock(158.20, 180.00, -20.94, -21.45), EgoBlock(129.73, 135.53, -20.94,
+    -21.45), EgoBlock(-77.70, -56.25, -20.94, -21.45), EgoBlock(-128.85, -123.93,
+    -20.94, -21.45), EgoBlock(-180.00, -154.86, -20.94, -21.45), EgoBlock(154.51,
+    180.00, -21.45, -21.97), EgoBlock(125.33, 133.07, -21.45, -21.97), EgoBlock(1.58,
+    9.49, -21.45, -21.97), EgoBlock(-7.91, 0.35, -21.45, -21.97), EgoBlock(-9.84, -8.09,
+    -21.45, -21.97), EgoBlock(-81.74, -62.75, -21.45, -21.97), EgoBlock(-134.47,
+    -126.91, -21.45, -21.97), EgoBlock(-161.54, -156.09, -21.45, -21.97),
+    EgoBlock(-180.00, -164.00, -21.45, -21.97), EgoBlock(155.39, 180.00, -21.97,
+    -22.48), EgoBlock(129.90, 136.76, -21.97, -22.48), EgoBlock(9.84, 14.77, -21.97,
+    -22.48), EgoBlock(8.44, 9.14, -21.97, -22.48), EgoBlock(1.41, 8.09, -21.97, -22.48),
+    EgoBlock(-1.76, -0.70, -21.97, -22.48), EgoBlock(-4.57, -3.34, -21.97, -22.48),
+    EgoBlock(-13.54, -8.61, -21.97, -22.48), EgoBlock(-71.37, -57.13, -21.97, -22.48),
+    EgoBlock(-77.52, -72.07, -21.97, -22.48), EgoBlock(-124.10, -123.05, -21.97,
+    -22.48), EgoBlock(-131.66, -124.63, -21.97, -22.48), EgoBlock(-180.00, -152.58,
+    -21.97, -22.48), EgoBlock(152.23, 180.00, -22.48, -23.00), EgoBlock(124.45, 133.42,
+    -22.48, -23.00), EgoBlock(14.06, 15.47, -22.48, -23.00), EgoBlock(11.07, 13.89,
+    -22.48, -23.00), EgoBlock(7.38, 8.61, -22.48, -23.00), EgoBlock(-4.92, 6.33, -22.48,
+    -23.00), EgoBlock(-7.03, -5.45, -22.48, -23.00), EgoBlock(-10.37, -8.61, -22.48,
+    -23.00), EgoBlock(-15.64, -12.48, -22.48, -23.00), EgoBlock(-82.44, -66.62, -22.48,
+    -23.00), EgoBlock(-135.35, -126.21, -22.48, -23.00), EgoBlock(-161.19, -154.16,
+    -22.48, -23.00), EgoBlock(-180.00, -163.12, -22.48, -23.00), EgoBlock(154.34,
+    180.00, -23.00, -23.51), EgoBlock(135.53, 138.34, -23.00, -23.51), EgoBlock(129.20,
+    135.18, -23.00, -23.51), EgoBlock(15.47, 16.70, -23.00, -23.51), EgoBlock(13.36,
+    14.06, -23.00, -23.51), EgoBlock(-6.50, 11.07, -23.00, -23.51), EgoBlock(-16.17,
+    -8.96, -23.00, -23.51), EgoBlock(-28.12, -24.96, -23.00, -23.51), EgoBlock(-35.86,
+    -33.22, -23.00, -23.51), EgoBlock(-76.29, -62.58, -23.00, -23.51), EgoBlock(-123.05,
+    -121.82, -23.00, -23.51), EgoBlock(-130.78, -123.22, -23.00, -23.51),
+    EgoBlock(-180.00, -150.29, -23.00, -23.51), EgoBlock(150.47, 180.00, -23.51,
+    -24.03), EgoBlock(136.93, 139.57, -23.51, -24.03), EgoBlock(133.24, 134.30, -23.51,
+    -24.03), EgoBlock(132.01, 132.89, -23.51, -24.03), EgoBlock(127.27, 131.84, -23.51,
+    -24.03), EgoBlock(125.33, 126.04, -23.51, -24.03), EgoBlock(33.93, 36.91, -23.51,
+    -24.03), EgoBlock(25.66, 29.36, -23.51, -24.03), EgoBlock(-18.28, 18.46, -23.51,
+    -24.03), EgoBlock(-32.17, -28.12, -23.51, -24.03), EgoBlock(-39.38, -35.51, -23.51,
+    -24.03), EgoBlock(-72.07, -71.37, -23.51, -24.03), EgoBlock(-80.51, -72.60, -23.51,
+    -24.03), EgoBlock(-134.30, -127.09, -23.51, -24.03), EgoBlock(-140.62, -139.92,
+    -23.51, -24.03), EgoBlock(-180.00, -152.23, -23.51, -24.03), EgoBlock(152.23,
+    180.00, -24.03, -24.54), EgoBlock(139.92, 145.02, -24.03, -24.54), EgoBlock(134.12,
+    137.64, -24.03, -24.54), EgoBlock(132.19, 133.42, -24.03, -24.54), EgoBlock(130.08,
+    131.84, -24.03, -24.54), EgoBlock(35.33, 40.08, -24.03, -24.54), EgoBlock(28.48,
+    32.52, -24.03, -24.54), EgoBlock(-18.46, 20.39, -24.03, -24.54), EgoBlock(-29.71,
+    -25.31, -24.03, -24.54), EgoBlock(-33.40, -32.34, -24.03, -24.54), EgoBlock(-37.09,
+    -33.57, -24.03, -24.54), EgoBlock(-75.76, -68.20, -24.03, -24.54), EgoBlock(-127.09,
+    -124.63, -24.03, -24.54), EgoBlock(-131.13, -127.79, -24.03, -24.54),
+    EgoBlock(-138.16, -134.65, -24.03, -24.54), EgoBlock(-180.00, -148.36, -24.03,
+    -24.54), EgoBlock(148.36, 180.00, -24.54, -25.80), EgoBlock(144.84, 147.66, -24.54,
+    -25.80), EgoBlock(135.35, 142.03, -24.54, -25.80), EgoBlock(125.16, 134.65, -24.54,
+    -25.80), EgoBlock(31.64, 37.44, -24.54, -25.80), EgoBlock(25.31, 29.53, -24.54,
+    -25.80), EgoBlock(18.46, 20.21, -24.54, -25.80), EgoBlock(-17.05, 18.11, -24.54,
+    -25.80), EgoBlock(-20.04, -18.81, -24.54, -25.80), EgoBlock(-33.93, -28.48, -24.54,
+    -25.80), EgoBlock(-34.98, -34.28, -24.54, -25.80), EgoBlock(-39.55, -36.04, -24.54,
+    -25.80), EgoBlock(-81.04, -76.82, -24.54, -25.80), EgoBlock(-136.05, -126.21,
+    -24.54, -25.80), EgoBlock(-144.14, -137.99, -24.54, -25.80), EgoBlock(-180.00,
+    -150.47, -24.54, -25.80),
+)
+
+

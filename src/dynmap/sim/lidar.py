@@ -25,7 +25,7 @@ import numpy as np
 
 from dynmap.sensors import HDL64E, SensorModel
 from dynmap.sim import materials as mt
-from dynmap.sim.calibration import LaserCalibration, calibration_for
+from dynmap.sim.calibration import KITTI_EGO_MASK, EgoBlock, LaserCalibration, calibration_for
 from dynmap.sim.raycast import HIT_NONE, RayHits, build_grid, cast_rays
 from dynmap.sim.shapes import PrimitiveSet
 from dynmap.sim.world import World
@@ -34,27 +34,6 @@ PIXEL_RETURN, PIXEL_NO_HIT, PIXEL_DROPOUT, PIXEL_BLOCKED, PIXEL_TOO_CLOSE = 0, 1
 PIXEL_STATES = {PIXEL_RETURN: "return", PIXEL_NO_HIT: "no hit within max range (max-range beam)",
                 PIXEL_DROPOUT: "hit but no return (dropout)",
                 PIXEL_BLOCKED: "blocked by the ego vehicle", PIXEL_TOO_CLOSE: "below min range"}
-
-
-@dataclass(frozen=True)
-class EgoBlock:
-    """Beams with azimuth in [az_min, az_max] [deg] and elevation below el_max [deg] hit the
-    ego vehicle (roof, antenna mast) and give no point."""
-
-    az_min: float
-    az_max: float
-    el_max: float
-
-
-#: Self-occlusion of KITTI's recording car, read off the real scans' per-ring azimuth
-#: coverage (rear roof, GPS mast on the right, bonnet, roof corners).
-KITTI_EGO_MASK: tuple[EgoBlock, ...] = (
-    EgoBlock(160.0, 180.0, -18.9), EgoBlock(-180.0, -160.0, -18.9),
-    EgoBlock(150.0, 160.0, -21.0), EgoBlock(-160.0, -150.0, -21.0),
-    EgoBlock(-78.0, -63.0, -16.3),
-    EgoBlock(-22.0, 8.0, -21.5),
-    EgoBlock(128.0, 140.0, -21.0), EgoBlock(-140.0, -128.0, -21.0),
-)
 
 
 @dataclass(frozen=True)
@@ -202,7 +181,7 @@ def ego_blocked(elevations: np.ndarray, azimuths: np.ndarray,
     az = np.degrees(azimuths)[None, :]
     out = np.zeros((len(elevations), len(azimuths)), dtype=bool)
     for b in blocks:
-        out |= (az >= b.az_min) & (az <= b.az_max) & (el < b.el_max)
+        out |= (az >= b.az_min) & (az <= b.az_max) & (el < b.el_max) & (el > b.el_min)
     return out
 
 

@@ -44,6 +44,9 @@ class Material:
         p_drop: probability that a beam hitting the surface gives no return at all.
         roughness: mean extra range [m] of an exponential penetration (foliage; cut at 2.5
             means), 0 for hard surfaces.
+        texture: for ground surfaces, how strongly the reflectivity varies over the ground
+            (``rho * (1 + texture * noise)``, noise of standard deviation 0.25 on scales of
+            0.7-9 m: stains, wear, repairs; :func:`dynmap.sim.shapes.ground_texture`).
     """
 
     name: str
@@ -55,14 +58,19 @@ class Material:
     p_zero: float = 0.03
     p_drop: float = 0.0
     roughness: float = 0.0
+    texture: float = 0.0
 
 
 MATERIALS: tuple[Material, ...] = (
-    Material("asphalt", 0.27, 0.03, ambient=0.85, rel_noise=0.3, p_zero=0.04),
-    Material("lot_asphalt", 0.37, 0.03, ambient=0.85, rel_noise=0.25, p_zero=0.02),
-    Material("road_paint", 0.46, 0.06, ambient=0.85, rel_noise=0.2, p_zero=0.02),
-    Material("concrete", 0.39, 0.03, ambient=0.85, rel_noise=0.22, p_zero=0.015),
-    Material("grass", 0.37, 0.04, ambient=0.8, rel_noise=0.3, p_zero=0.04, roughness=0.03),
+    Material("asphalt", 0.27, 0.05, ambient=0.85, rel_noise=0.3, p_zero=0.04, texture=0.6),
+    Material("lot_asphalt", 0.37, 0.05, ambient=0.85, rel_noise=0.25, p_zero=0.02,
+             texture=0.6),
+    Material("road_paint", 0.46, 0.08, ambient=0.85, rel_noise=0.2, p_zero=0.02,
+             texture=0.35),
+    Material("concrete", 0.39, 0.04, ambient=0.85, rel_noise=0.22, p_zero=0.015,
+             texture=0.35),
+    Material("grass", 0.37, 0.04, ambient=0.8, rel_noise=0.3, p_zero=0.04, roughness=0.03,
+             texture=0.8),
     Material("plaster", 0.50, 0.10, ambient=0.6, rel_noise=0.25, p_zero=0.02),
     Material("window", 0.35, 0.06, ambient=0.5, exponent=2.0, rel_noise=0.5, p_zero=0.08,
              p_drop=0.1),
@@ -83,6 +91,14 @@ MATERIALS: tuple[Material, ...] = (
     Material("car_trim", 0.09, 0.03, ambient=0.5, exponent=1.5, rel_noise=0.4, p_zero=0.4,
              p_drop=0.05),
     Material("rim", 0.30, 0.08, ambient=0.4, exponent=2.0, rel_noise=0.4, p_zero=0.2),
+    Material("fresh_asphalt", 0.15, 0.03, ambient=0.85, rel_noise=0.35, p_zero=0.08,
+             texture=0.4),
+    Material("manhole", 0.25, 0.1, ambient=0.7, rel_noise=0.35, p_zero=0.05),
+    Material("wood", 0.35, 0.08, ambient=0.6, rel_noise=0.3, p_zero=0.05),
+    Material("plastic", 0.2, 0.08, ambient=0.5, exponent=1.5, rel_noise=0.35, p_zero=0.15),
+    Material("galvanised", 0.45, 0.08, ambient=0.4, exponent=2.0, rel_noise=0.35,
+             p_zero=0.1),
+    Material("brick", 0.33, 0.06, ambient=0.6, rel_noise=0.3, p_zero=0.03),
 )
 
 MATERIAL_INDEX: dict[str, int] = {m.name: i for i, m in enumerate(MATERIALS)}
@@ -100,7 +116,7 @@ def material_id(name: str) -> int:
 def material_table() -> dict[str, np.ndarray]:
     """Per-material parameters as (M,) float64 arrays keyed by field name (for vector use)."""
     fields = ("rho", "rho_spread", "ambient", "exponent", "rel_noise", "p_zero", "p_drop",
-              "roughness")
+              "roughness", "texture")
     return {f: np.array([getattr(m, f) for m in MATERIALS], dtype=np.float64) for f in fields}
 
 

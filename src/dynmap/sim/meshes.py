@@ -101,6 +101,39 @@ def ring_strip(center: tuple[float, float, float], radius: float, band: float,
     return np.vstack([outer, inner]), faces.astype(np.int64)
 
 
+def tube(p0, p1, r0: float, r1: float, sides: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """A tapered tube (frustum) from ``p0`` (radius ``r0``) to ``p1`` (radius ``r1``) [m],
+    its ends closed: vertices (2 sides + 2, 3), faces (4 sides, 3)."""
+    p0, p1 = np.asarray(p0, dtype=np.float64), np.asarray(p1, dtype=np.float64)
+    axis = p1 - p0
+    length = np.linalg.norm(axis)
+    if length < 1e-9:
+        raise ValueError("a tube needs two distinct end points")
+    axis /= length
+    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    ang = 2.0 * np.pi * np.arange(sides) / sides
+    ring = np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v
+    verts = np.vstack([p0 + r0 * ring, p1 + r1 * ring, p0[None], p1[None]])
+    i = np.arange(sides)
+    n = (i + 1) % sides
+    faces = np.vstack([np.stack([i, sides + i, sides + n], 1), np.stack([i, sides + n, n], 1),
+                       np.stack([np.full(sides, 2 * sides), n, i], 1),
+                       np.stack([np.full(sides, 2 * sides + 1), sides + i, sides + n], 1)])
+    return verts, faces.astype(np.int64)
+
+
+def add_tube(b: PrimitiveBuilder, p0, p1, r0: float, r1: float, *, sem: int, material: int,
+             rho: float, sides: int = 6) -> None:
+    """A tube behind its own group box."""
+    v, f = tube(p0, p1, r0, r1, sides)
+    start = len(b)
+    b.add_mesh(v, f, sem=sem, material=material, rho=rho)
+    b.group_from(start)
+
+
 def face_frames(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(F, 3) face centres and (F, 3) unit normals (right-hand order of the corners; zero
     for degenerate faces)."""

@@ -21,6 +21,12 @@ from dynmap.sim import people as ppl
 from dynmap.sim import vehicles as vh
 from dynmap.sim.materials import draw_rho, material_id
 from dynmap.sim.shapes import PrimitiveBuilder, PrimitiveSet
+from dynmap.sim.vegetation import (  # noqa: F401  (the scenes' one place for static things)
+    CROWN_CLEARANCE,
+    add_bush,
+    add_hedge,
+    add_tree,
+)
 
 # SemanticKITTI ids used here
 CAR, TRUCK, PERSON, BICYCLIST = 10, 18, 30, 31
@@ -177,54 +183,6 @@ def add_building(b: PrimitiveBuilder, rng: np.random.Generator, center: tuple[fl
                           rho=glass)
 
 
-#: Tree crowns start at least this high [m], above every movable object but trucks.
-CROWN_CLEARANCE = 2.6
-
-
-def add_tree(b: PrimitiveBuilder, rng: np.random.Generator, x: float, y: float,
-             height: float | None = None, max_crown: float = 4.0) -> None:
-    """A tree: trunk cylinder and one or two porous ellipsoid crowns whose lowest point is
-    at least :data:`CROWN_CLEARANCE` above the ground."""
-    h = float(height if height is not None else rng.uniform(5.5, 11.0))
-    h = max(h, CROWN_CLEARANCE + 2.0)
-    crown_r = min(float(rng.uniform(0.22, 0.35) * h), (h - CROWN_CLEARANCE) / 2, max_crown)
-    trunk_top = h - 1.6 * crown_r
-    b.add_cylinder(x, y, 0.0, max(trunk_top + 0.4 * crown_r, 1.2),
-                   float(rng.uniform(0.12, 0.3)), sem=TRUNK, material=M("bark"),
-                   rho=draw_rho(rng, "bark"))
-    leaf = draw_rho(rng, "foliage")
-    zc = h - crown_r
-    b.add_ellipsoid((x, y, zc), (crown_r, crown_r * rng.uniform(0.8, 1.0), crown_r),
-                    float(rng.uniform(0, np.pi)), sem=VEGETATION, material=M("foliage"),
-                    rho=leaf, porosity=0.3)
-    if rng.random() < 0.6:
-        r2 = crown_r * rng.uniform(0.5, 0.75)
-        ang = rng.uniform(0, 2 * np.pi)
-        b.add_ellipsoid((x + 0.6 * crown_r * np.cos(ang), y + 0.6 * crown_r * np.sin(ang),
-                         zc - 0.2 * crown_r), (r2, r2, r2 * 0.9), sem=VEGETATION,
-                        material=M("foliage"), rho=leaf, porosity=0.3)
-
-
-def add_hedge(b: PrimitiveBuilder, rng: np.random.Generator, x0: float, y0: float, x1: float,
-              y1: float, height: float = 1.3, thickness: float = 1.0) -> None:
-    """A hedge along the segment (x0, y0)-(x1, y1)."""
-    length = math.hypot(x1 - x0, y1 - y0)
-    yaw = math.atan2(y1 - y0, x1 - x0)
-    b.add_box(((x0 + x1) / 2, (y0 + y1) / 2, height / 2), (length, thickness, height), yaw,
-              sem=VEGETATION, material=M("foliage"), rho=draw_rho(rng, "foliage"),
-              porosity=0.1)
-
-
-def add_bush(b: PrimitiveBuilder, rng: np.random.Generator, x: float, y: float,
-             radius: float | None = None) -> None:
-    """A bush: a porous ellipsoid sitting on the ground."""
-    r = float(radius if radius is not None else rng.uniform(0.5, 1.4))
-    h = r * float(rng.uniform(0.7, 1.1))
-    b.add_ellipsoid((x, y, h * 0.9), (r, r * float(rng.uniform(0.7, 1.0)), h),
-                    float(rng.uniform(0, np.pi)), sem=VEGETATION, material=M("foliage"),
-                    rho=draw_rho(rng, "foliage"), porosity=0.15)
-
-
 def add_lamp_post(b: PrimitiveBuilder, rng: np.random.Generator, x: float, y: float,
                   height: float = 7.0, arm_yaw: float = 0.0) -> None:
     """A street light: a pole and a lamp head on an arm."""
@@ -235,6 +193,20 @@ def add_lamp_post(b: PrimitiveBuilder, rng: np.random.Generator, x: float, y: fl
               material=M("pole_metal"), rho=rho)
     b.add_box((x + 1.3 * c, y + 1.3 * s, height - 0.25), (0.6, 0.3, 0.2), arm_yaw, sem=POLE,
               material=M("pole_metal"), rho=rho)
+
+
+def add_traffic_light(b: PrimitiveBuilder, rng: np.random.Generator, x: float, y: float,
+                      facing_yaw: float) -> None:
+    """A traffic light: a pole and a signal head facing ``facing_yaw`` at 2.5-3.4 m."""
+    rho = draw_rho(rng, "pole_metal")
+    start = len(b)
+    b.add_cylinder(x, y, 0.0, 3.4, 0.07, sem=POLE, material=M("pole_metal"), rho=rho)
+    c, s = math.cos(facing_yaw), math.sin(facing_yaw)
+    b.add_box((x + 0.2 * c, y + 0.2 * s, 2.95), (0.25, 0.35, 0.9), facing_yaw,
+              sem=TRAFFIC_SIGN, material=M("plastic"), rho=draw_rho(rng, "plastic"))
+    b.add_box((x + 0.335 * c, y + 0.335 * s, 2.95), (0.02, 0.2, 0.7), facing_yaw,
+              sem=TRAFFIC_SIGN, material=M("retroreflector"), rho=0.5)
+    b.group_from(start)
 
 
 def add_sign(b: PrimitiveBuilder, rng: np.random.Generator, x: float, y: float,

@@ -78,6 +78,8 @@ def scan_statistics(points: np.ndarray, intensity: np.ndarray, rows: int = 64,
     ``intensity_std``, ``intensity_zero`` (share of exact zeros), ``height_median`` (median
     z [m], sensor frame), and as sums and counts (for pooling over scans):
 
+    * ``filled`` (rows, cols): 1 where a pixel holds a point (its mean over scans is the
+      coverage that shows the ego vehicle's self-occlusion, :func:`fit_ego_mask`);
     * per ring, (rows,): ``ring_counts`` points, ``ring_intensity_sum``, ``ring_zero_count``
       (intensity exactly 0), ``ring_intensity_hist`` (rows, 101) counts of intensity in
       0.01 steps; ``ground_ring_counts``, ``ground_ring_intensity_sum`` on the ground only;
@@ -116,6 +118,7 @@ def scan_statistics(points: np.ndarray, intensity: np.ndarray, rows: int = 64,
         "intensity_std": float(intensity.std()) if len(r) else 0.0,
         "intensity_zero": float(zero.mean()) if len(r) else 0.0,
         "height_median": float(np.median(points[:, 2])) if len(r) else 0.0,
+        "filled": filled.reshape(rows, cols).astype(np.float64),
         "ring_counts": per(ring, rows),
         "ring_intensity_sum": per(ring, rows, intensity),
         "ring_zero_count": per(ring[zero], rows),
@@ -316,3 +319,53 @@ def _finite(fn, values: np.ndarray) -> float:
     v = np.asarray(values, dtype=np.float64)
     v = v[np.isfinite(v)]
     return float(fn(v)) if len(v) else float("nan")
+
+
+def fit_ego_mask(coverage: np.ndarray, elevations_deg, first_ring: int = 36,
+                 threshold: float = 0.05, min_run: int = 4, slack: int = 2
+                 ) -> list[tuple[float, float, float, float]]:
+    """The ego vehicle's self-occlusion from the pixel coverage of many real scans.
+
+    A pixel of a laser at or below ``first_ring`` is blocked where fewer than ``threshold``
+    of the scans have a point there, in runs of at least ``min_run`` columns (lone empty
+    columns are gaps between firings). A run continues into the next laser down where that
+    laser has a run with both ends within ``slack`` columns (the block then covers both).
+
+    Args:
+        coverage: (H, W) share of scans with a point in each pixel (the mean of
+            ``filled`` of :func:`scan_statistics`).
+        elevations_deg: (H,) the sensor's beam elevations, top first [deg].
+
+    Returns:
+        ``(az_min, az_max, el_max, el_min)`` [deg] per block: beams in that azimuth range
+        with elevation in (el_min, el_max) (half-way to the lasers above and below) are
+        blocked.
+    """
+    cov = np.asarray(coverage, dtype=np.float64)
+    el = np.asarray(elevations_deg, dtype=np.float64)
+    rows, cols = cov.shape
+    step = 360.0 / cols
+    edge = np.concatenate([[el[0] + 1.0], 0.5 * (el[:-1] + el[1:]), [el[-1] - 1.0]])
+    open_runs: list[list[int]] = []  # [c0, c1, top ring, bottom ring]
+    done: list[list[int]] = []
+    for r in range(first_ring, rows):
+        idx = np.nonzero(cov[r] < threshold)[0]
+        runs = [(int(run[0]), int(run[-1])) for run in np.split(
+            idx, np.nonzero(np.diff(idx) > 1)[0] + 1) if len(run) >= min_run] if len(idx) \
+            else []
+        still = []
+        for c0, c1 in runs:
+            match = next((b for b in open_runs if abs(b[0] - c0) <= slack
+                          and abs(b[1] - c1) <= slack), None)
+            if match is None:
+                still.append([c0, c1, r, r])
+            else:
+                open_runs.remove(match)
+                still.append([min(match[0], c0), max(match[1], c1), match[2], r])
+        done += open_runs
+        open_runs = still
+    done += open_runs
+    # column c spans azimuths 180 - (c + 1) step .. 180 - c step
+    return [(round(180.0 - (c1 + 1) * step, 2), round(180.0 - c0 * step, 2),
+             round(float(edge[top]), 2), round(float(edge[bottom + 1]), 2))
+            for c0, c1, top, bottom in sorted(done, key=lambda b: (b[2], b[0]))]

@@ -15,7 +15,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from dynmap.sim import clutter as cl
 from dynmap.sim import objects as ob
+from dynmap.sim import roads as ro
 from dynmap.sim.materials import draw_rho, material_id
 from dynmap.sim.objects import ObjectModel
 from dynmap.sim.shapes import GroundPatch, PrimitiveBuilder, PrimitiveSet
@@ -47,6 +49,7 @@ class SceneBuilder:
                  ego: Motion | None = None, margin: float = 0.25, static_margin: float = 0.05,
                  mount_height: float = 1.73) -> None:
         self.name = name
+        self.seed = int(seed)
         self.rng = np.random.default_rng([seed, sum(map(ord, name))])
         self.duration = float(duration)
         self.times = np.arange(max(1, int(round(duration * rate_hz)))) / rate_hz
@@ -75,8 +78,9 @@ class SceneBuilder:
 
     def freeze_static(self) -> None:
         self._static = self.b.build()
-        self._sboxes = primitive_boxes(self._static)
-        self._sbounds = self._static.xy_bounds()
+        solid = self._static.ungrouped()  # group boxes are not surfaces: people walk under trees
+        self._sboxes = primitive_boxes(solid)
+        self._sbounds = solid.xy_bounds()
         self._stop = self._sboxes[:, 2] + self._sboxes[:, 5]
         if self.ego is not None:
             ex, ey, eyaw = self.ego.pose(self.times)
@@ -142,7 +146,8 @@ class SceneBuilder:
             self.freeze_static()
         raised = np.array(self.raised, dtype=np.float64).reshape(-1, 5)
         return World(self.name, self._static, tuple(self.patches), ground_default,
-                     tuple(self.actors), self.ego, self.duration, raised)
+                     tuple(self.actors), self.ego, self.duration, raised,
+                     texture_seed=self.seed * 7919 + sum(map(ord, self.name)))
 
 
 def _dashed_line(sb: SceneBuilder, x0: float, x1: float, y: float, dash: float = 3.0,
@@ -156,9 +161,10 @@ def _dashed_line(sb: SceneBuilder, x0: float, x1: float, y: float, dash: float =
 def _buildings_along(sb: SceneBuilder, x0: float, x1: float, y_front: float, side: int,
                      depth: tuple[float, float], height: tuple[float, float],
                      gap: tuple[float, float] = (0.0, 8.0), length: tuple[float, float] = (12,
-                                                                                          32)
-                     ) -> None:
-    """A row of buildings whose facades lie on y = y_front, extending away on ``side``."""
+                                                                                          32),
+                     keep_out: list[tuple[float, float]] | None = None) -> None:
+    """A row of buildings whose facades lie on y = y_front, extending away on ``side``,
+    none across the ``keep_out`` x intervals."""
     rng = sb.rng
     x = x0 + rng.uniform(0, gap[1])
     while x < x1:
@@ -166,6 +172,9 @@ def _buildings_along(sb: SceneBuilder, x0: float, x1: float, y_front: float, sid
         d = float(rng.uniform(*depth))
         h = float(rng.uniform(*height))
         yc = y_front + side * d / 2
+        if keep_out and not _outside(x, x + ln, keep_out):
+            x += 4.0
+            continue
         ob.add_building(sb.b, rng, (x + ln / 2, yc), (ln, d), h)
         x += ln + float(rng.choice([0.0, rng.uniform(*gap)], p=[0.35, 0.65]))
 
@@ -216,8 +225,10 @@ def build_parking_lot(seed: int = 0, duration: float = 20.0, rate_hz: float = 10
     sb = SceneBuilder("parking-lot", seed, duration, rate_hz, ego=parking_lot_ego(ego_speed))
     rng = sb.rng
     x0, y0, x1, y1 = LOT
-    # ground: lot asphalt, stall lines, access road with its markings
-    sb.patch(ob.PARKING, "lot_asphalt", ((x0 + x1) / 2, (y0 + y1) / 2), (x1 - x0, y1 - y0))
+    # ground: lot asphalt (worn, repaired), stall lines, access road with its markings
+    sb.patch(ob.PARKING, "lot_asphalt", ((x0 + x1) / 2, (y0 + y1) / 2), (x1 - x0, y1 - y0),
+             rho=ro.asphalt_rho(rng) + 0.1)  # the lot's asphalt is paler than the road's
+    sb.patches.extend(ro.surface_wear(rng, x0, x1, y0, y1, sem=ob.PARKING, per_100m2=0.3))
     for row, (ya, yb) in ROWS.items():
         for k in range(N_STALLS + 1):
             sb.patch(ob.LANE_MARKING, "road_paint", (k * STALL_W, (ya + yb) / 2),
@@ -226,8 +237,10 @@ def build_parking_lot(seed: int = 0, duration: float = 20.0, rate_hz: float = 10
             yl = ya if row == "N" else yb
             sb.patch(ob.LANE_MARKING, "road_paint", (N_STALLS * STALL_W / 2, yl),
                      (N_STALLS * STALL_W, 0.1))
-    sb.patch(ob.ROAD, "asphalt", (-50.0, 0.0), (82.0, 7.0))
+    sb.patch(ob.ROAD, "asphalt", (-50.0, 0.0), (82.0, 7.0), rho=ro.asphalt_rho(rng))
+    sb.patches.extend(ro.surface_wear(rng, -90.0, -10.0, -3.5, 3.5))
     _dashed_line(sb, -90.0, -11.0, 0.0)
+    sb.patches.extend(ro.zebra_crossing(rng, (-20.0, 0.0), 0.0, 7.0))
     # raised sidewalks around the lot (gap for the access road) and along the road
     sw = 3.0
     sb.sidewalk(x0 - sw, y0 - sw, x1 + sw, y0)
@@ -237,6 +250,12 @@ def build_parking_lot(seed: int = 0, duration: float = 20.0, rate_hz: float = 10
     sb.sidewalk(x0 - sw, 3.5, x0, y1)
     sb.sidewalk(-90.0, 3.5, x0 - sw, 6.0)
     sb.sidewalk(-90.0, -6.0, x0 - sw, -3.5)
+    for ya, yb in ((x0 - sw, x1 + sw), ):  # kerb stones where the sidewalks meet the lot
+        ro.add_kerb(sb.b, rng, ya, y0, yb, y0, SIDEWALK_HEIGHT)
+        ro.add_kerb(sb.b, rng, ya, y1, yb, y1, SIDEWALK_HEIGHT)
+    ro.add_kerb(sb.b, rng, x1, y0, x1, y1, SIDEWALK_HEIGHT)
+    for side in (-1, 1):
+        ro.add_kerb(sb.b, rng, -90.0, side * 3.5, x0, side * 3.5, SIDEWALK_HEIGHT)
     # the island between the double rows: kerbed strip, low hedge with gaps, light poles
     yi = 0.5 * (ISLAND[0] + ISLAND[1])
     sb.sidewalk(0.0, ISLAND[0], N_STALLS * STALL_W, ISLAND[1])
@@ -280,6 +299,24 @@ def build_parking_lot(seed: int = 0, duration: float = 20.0, rate_hz: float = 10
         x, y = float(rng.uniform(-20, 85)), float(rng.choice([-1, 1]) * rng.uniform(0, 1))
         y = float(rng.uniform(-24.0, -17.0)) if y < 0 else float(rng.uniform(32.0, 37.0))
         ob.add_tree(sb.b, rng, x, y)
+    # street furniture on the sidewalks (clear of the walkers' lines), bollards at the
+    # entrance, a guard rail and poles along the access road, low walls before buildings
+    for y_c, yaw in ((y1 + 2.55, -math.pi / 2), (y0 - 2.6, math.pi / 2)):
+        for x in np.arange(x0 + rng.uniform(0, 6), x1, float(rng.uniform(7, 12))):
+            if rng.random() < 0.7:
+                cl.add_clutter(sb.b, rng, float(x), y_c, yaw, str(rng.choice(
+                    ["wheelie_bin", "litter_bin", "bollard", "bench", "cabinet",
+                     "bike_stand"])))
+    for side in (-1, 1):
+        for k in range(int(rng.integers(2, 5))):
+            cl.add_bollard(sb.b, rng, x0 - 0.6 - 1.2 * k, side * 4.1)
+    cl.add_guard_rail(sb.b, rng, -85.0, -6.3, float(rng.uniform(-50, -30)), -6.3)
+    for x in np.arange(-84.0, -20.0, float(rng.uniform(25, 40))):
+        cl.add_utility_pole(sb.b, rng, float(x), 6.3)
+    for xa_ in np.arange(-8.0, 70.0, 20.0):
+        if rng.random() < 0.4:
+            cl.add_low_wall(sb.b, rng, float(xa_), y1 + sw + 5.0, float(xa_) + float(
+                rng.uniform(6, 15)), y1 + sw + 5.0)
     # buildings: north, south and east bands, two blocks to the west
     _buildings_along(sb, -40.0, 100.0, y1 + sw + 6.0, 1, (12, 25), (8, 20))
     _buildings_along(sb, -40.0, 100.0, y0 - sw - 12.0, -1, (12, 25), (8, 18))
@@ -398,66 +435,204 @@ EGO_LANE_Y = -1.75
 ROAD_HALF, BIKE_EDGE, PARK_EDGE, WALK_EDGE, FACADE = 3.5, 5.3, 7.6, 11.6, 11.8
 
 
-def _street_frontage(sb: SceneBuilder, x0: float, x1: float, side: int) -> None:
+#: Half width of a cross street's road [m] (a parking strip and a lane each way) and of
+#: its sidewalks' outer edge.
+CROSS_HALF, CROSS_WALK = 4.0, 6.5
+
+
+def _outside(x0: float, x1: float, keep_out: list[tuple[float, float]]) -> bool:
+    """Whether the interval x0..x1 misses every keep-out interval."""
+    return all(x1 < a or x0 > b for a, b in keep_out)
+
+
+def _street_frontage(sb: SceneBuilder, x0: float, x1: float, side: int,
+                     keep_out: list[tuple[float, float]]) -> None:
     """Buildings along one side of the street: some right at the sidewalk, some set back
-    behind front gardens with hedges and bushes; side streets now and then."""
+    behind front gardens (a hedge, a low wall or a fence at the sidewalk; bushes, bins,
+    planters inside); gaps now and then; none across the cross streets."""
     rng = sb.rng
     x = x0
     while x < x1:
         ln = float(rng.uniform(12, 30))
+        if not _outside(x, x + ln, keep_out):
+            x += 4.0
+            continue
         setback = 0.0 if rng.random() < 0.45 else float(rng.uniform(3.0, 9.0))
         depth, height = float(rng.uniform(12, 22)), float(rng.uniform(8, 22))
         y_front = side * (FACADE + setback)
         ob.add_building(sb.b, rng, (x + ln / 2, y_front + side * depth / 2), (ln, depth), height)
         if setback > 0:
-            if rng.random() < 0.7:
-                ob.add_hedge(sb.b, rng, x + 0.5, side * (WALK_EDGE + 0.6), x + ln - 0.5,
-                             side * (WALK_EDGE + 0.6), height=float(rng.uniform(0.8, 1.7)),
+            y_edge = side * (WALK_EDGE + 0.6)
+            edge = rng.choice(4, p=[0.55, 0.2, 0.15, 0.1])
+            if edge == 0:
+                ob.add_hedge(sb.b, rng, x + 0.5, y_edge, x + ln - 0.5, y_edge,
+                             height=float(rng.uniform(0.8, 1.7)),
                              thickness=float(rng.uniform(0.6, 1.0)))
+            elif edge == 1:
+                cl.add_low_wall(sb.b, rng, x + 0.3, y_edge, x + ln - 0.3, y_edge)
+            elif edge == 2:
+                ob.add_fence(sb.b, rng, x + 0.3, y_edge, x + ln - 0.3, y_edge,
+                             height=float(rng.uniform(0.9, 1.6)), porosity=0.5)
             for _ in range(int(rng.integers(1, 4))):
                 ob.add_bush(sb.b, rng, float(x + rng.uniform(1.5, ln - 1.5)),
                             side * float(WALK_EDGE + 1.5 + rng.uniform(0.0, setback - 1.0)))
+            if setback > 3.5 and rng.random() < 0.5:  # bins in the front garden
+                xb_ = float(x + rng.uniform(1.0, ln - 3.0))
+                for k in range(int(rng.integers(1, 4))):
+                    cl.add_wheelie_bin(sb.b, rng, xb_ + 0.75 * k, side * (WALK_EDGE + 1.4),
+                                       -side * math.pi / 2)
         x += ln + float(rng.choice([rng.uniform(1.0, 5.0), rng.uniform(8.0, 16.0)],
                                    p=[0.7, 0.3]))
+
+
+def _sidewalk_clutter(sb: SceneBuilder, x0: float, x1: float, side: int,
+                      taken: list[float]) -> None:
+    """Street furniture between the kerb and the trees (bollards, bins, benches, cabinets,
+    bicycle stands, poles), clear of the trees, lamps and signs at ``taken`` x [m]."""
+    rng = sb.rng
+    x = x0 + float(rng.uniform(0, 8))
+    taken_arr = np.asarray(taken) if taken else np.zeros(1) + 1e9
+    while x < x1:
+        if np.abs(taken_arr - x).min() > 1.6:
+            if rng.random() < 0.25:  # bollards come in rows
+                for k in range(int(rng.integers(2, 6))):
+                    cl.add_bollard(sb.b, rng, x + 1.5 * k, side * (PARK_EDGE + 0.45))
+                x += 9.0
+                continue
+            y = side * (PARK_EDGE + float(rng.uniform(0.75, 0.95)))
+            cl.add_clutter(sb.b, rng, x, y, -side * math.pi / 2)  # its front to the road
+        x += float(rng.uniform(6.0, 16.0))
+
+
+def _cross_street(sb: SceneBuilder, xc: float, side: int, reach: float = 80.0) -> None:
+    """The static part of a cross street at x = ``xc`` leaving the main street to ``side``:
+    road with its own surface, centre line, sidewalks with kerbs, trees, a traffic light and
+    a stop line at the junction."""
+    rng = sb.rng
+    y0, y1 = side * WALK_EDGE, side * (WALK_EDGE + reach)
+    ym = (y0 + y1) / 2
+    sb.patch(ob.ROAD, "asphalt", (xc, ym), (2 * CROSS_HALF, reach), rho=ro.asphalt_rho(rng))
+    for k in np.arange(2.0, reach - 3.0, 9.0):
+        sb.patch(ob.LANE_MARKING, "road_paint", (xc, y0 + side * (k + 1.5)), (0.12, 3.0))
+    sb.patches.append(ro.stop_line(rng, (xc + side * CROSS_HALF / 2, y0 + side * 1.5),
+                                   math.pi / 2, CROSS_HALF))
+    sb.patches.extend(ro.surface_wear(rng, xc - CROSS_HALF, xc + CROSS_HALF, min(y0, y1),
+                                      max(y0, y1)))
+    for sx in (-1, 1):
+        xa_, xb_ = xc + sx * CROSS_HALF, xc + sx * CROSS_WALK
+        sb.sidewalk(min(xa_, xb_), min(y0, y1), max(xa_, xb_), max(y0, y1))
+        ro.add_kerb(sb.b, rng, xa_, min(y0, y1), xa_, max(y0, y1), SIDEWALK_HEIGHT)
+        for y in np.arange(WALK_EDGE + 6.0, WALK_EDGE + reach - 2.0, float(rng.uniform(9, 14))):
+            if rng.random() < 0.7:
+                ob.add_tree(sb.b, rng, xc + sx * (CROSS_HALF + 1.4), side * float(y),
+                            float(rng.uniform(6.0, 10.0)), max_crown=2.0)
+    ob.add_traffic_light(sb.b, rng, xc - side * (CROSS_HALF + 0.5), side * (WALK_EDGE + 0.6),
+                         -side * math.pi / 2)
+
+
+def _cross_traffic(sb: SceneBuilder, xc: float, side: int, reach: float = 80.0) -> None:
+    """Cars parked along a cross street (from 15 m to its far end: many 20-60 m from the
+    sensor), and a few driving in or out (stopping at the line before the junction)."""
+    rng = sb.rng
+    for sx in (-1, 1):
+        y = WALK_EDGE + 4.0
+        while y < WALK_EDGE + reach - 6.0:
+            model = ob.vehicle_model(rng, mix=(0.85, 0.15, 0.0))
+            ln = model.size[0]
+            if rng.random() < 0.7:
+                yaw = (math.pi / 2 if sx > 0 else -math.pi / 2) + math.radians(
+                    rng.uniform(-3, 3))
+                sb.add_actor(model, Stationary(xc + sx * 3.0, side * (y + ln / 2), yaw),
+                             "parked", name=f"parked {model.category} (cross street)")
+                y += ln + float(rng.uniform(0.8, 2.5))
+            else:
+                y += float(rng.uniform(3.0, 8.0))
+    y_stop = side * (WALK_EDGE + 3.5)
+    y_far = side * (WALK_EDGE + reach + 40.0)
+    for k in range(int(rng.integers(1, 4))):
+        model = ob.vehicle_model(rng, mix=(0.8, 0.15, 0.05))
+        inbound = rng.random() < 0.5
+        lane = xc + (side if inbound else -side) * 1.0  # keep right
+        if inbound:  # towards the junction, stopping at the line
+            path = Path.through([(lane, y_far), (lane, y_stop + side * model.size[0] / 2)])
+        else:  # leaving the junction
+            path = Path.through([(lane, y_stop + side * 6.0), (lane, y_far)])
+        speed = float(rng.uniform(5, 9))
+        sb.add_scheduled(model, lambda t0, p=path, v=speed: PathMotion(p, v, t_start=t0,
+                                                                       accel=2.0),
+                         "moving", [0.0, 2.0, 5.0, 9.0, 14.0],
+                         name=f"{model.category} on a cross street {k}")
 
 
 def build_street(seed: int = 0, duration: float = 20.0, rate_hz: float = 10.0,
                  ego_speed: float = 8.0) -> World:
     """A straight urban street: two lanes, bike lanes, parking lanes with parked cars and
-    vans, raised sidewalks with trees, street lights and signs, rows of buildings on both
-    sides, traffic in both directions, cyclists and pedestrians."""
+    vans, raised sidewalks with kerbs, trees, street lights, signs and street furniture,
+    zebra crossings, worn and repaired asphalt, rows of buildings and front gardens on both
+    sides, cross streets with parked cars and traffic (objects 20-60 m away), traffic in
+    both directions, cyclists and pedestrians."""
     length = ego_speed * duration
     xa, xb = -80.0, length + 130.0
     ego = Cruise(Path.through([(0.0, EGO_LANE_Y), (xb + 200.0, EGO_LANE_Y)]), ego_speed)
     sb = SceneBuilder("street", seed, duration, rate_hz, ego=ego)
     rng = sb.rng
     xm, lx = (xa + xb) / 2, xb - xa
-    sb.patch(ob.ROAD, "asphalt", (xm, 0.0), (lx, 2 * BIKE_EDGE))
+    sb.patch(ob.ROAD, "asphalt", (xm, 0.0), (lx, 2 * BIKE_EDGE), rho=ro.asphalt_rho(rng))
     for side in (-1, 1):
         sb.patch(ob.PARKING, "lot_asphalt", (xm, side * (BIKE_EDGE + PARK_EDGE) / 2),
-                 (lx, PARK_EDGE - BIKE_EDGE))
+                 (lx, PARK_EDGE - BIKE_EDGE), rho=ro.asphalt_rho(rng) + 0.05)
+    sb.patches.extend(ro.surface_wear(rng, xa, xb, -PARK_EDGE, PARK_EDGE))
+    for side in (-1, 1):
         for y in (ROAD_HALF, BIKE_EDGE - 0.1):
             sb.patch(ob.LANE_MARKING, "road_paint", (xm, side * y), (lx, 0.12))
+        sb.patches.append(ro.gutter(rng, xa, xb, side * (PARK_EDGE - 0.15)))
     _dashed_line(sb, xa, xb, 0.0)
+    # cross streets: one side or both, every 110-170 m
+    crossings: list[tuple[float, tuple[int, ...]]] = []
+    x = float(rng.uniform(40.0, 80.0))
+    while x < xb - 20.0:
+        sides = (-1, 1) if rng.random() < 0.5 else (int(rng.choice([-1, 1])),)
+        crossings.append((x, sides))
+        x += float(rng.uniform(110.0, 170.0))
+    for xc, _ in crossings:  # a zebra crossing just before each junction
+        sb.patches.extend(ro.zebra_crossing(rng, (xc - CROSS_WALK - 3.0, 0.0), 0.0,
+                                            2 * BIKE_EDGE))
     sb.sidewalk(xa, PARK_EDGE, xb, WALK_EDGE)
     sb.sidewalk(xa, -WALK_EDGE, xb, -PARK_EDGE)
     for side in (-1, 1):
+        ro.add_kerb(sb.b, rng, xa, side * (PARK_EDGE + 0.09), xb, side * (PARK_EDGE + 0.09),
+                    SIDEWALK_HEIGHT)
+    for xc, sides in crossings:
+        for side in sides:
+            _cross_street(sb, xc, side)
+    for side in (-1, 1):
+        keep_out = [(xc - CROSS_WALK - 1.0, xc + CROSS_WALK + 1.0) for xc, sides in crossings
+                    if side in sides]
+        taken: list[float] = []
         x = xa + rng.uniform(0, 10)
         while x < xb:
             if rng.random() < 0.75:
                 ob.add_tree(sb.b, rng, float(x), side * (PARK_EDGE + 1.6),
                             float(rng.uniform(6.0, 10.0)), max_crown=2.0)
+                taken.append(float(x))
             x += float(rng.uniform(9.0, 15.0))
         for x in np.arange(xa + rng.uniform(0, 20), xb, 28.0):
             ob.add_lamp_post(sb.b, rng, float(x), side * (PARK_EDGE + 0.4), height=7.5,
                              arm_yaw=-side * math.pi / 2)
+            taken.append(float(x))
         for x in np.arange(xa + rng.uniform(0, 60), xb, 70.0):
             ob.add_sign(sb.b, rng, float(x), side * (PARK_EDGE + 0.35),
                         0.0 if side < 0 else math.pi)
-        _street_frontage(sb, xa - 20, xb + 20, side)
-        _buildings_along(sb, xa - 20, xb + 20, side * 40.0, side, (15, 30), (10, 30))
+            taken.append(float(x))
+        _sidewalk_clutter(sb, xa, xb, side, taken)
+        _street_frontage(sb, xa - 20, xb + 20, side, keep_out)
+        _buildings_along(sb, xa - 20, xb + 20, side * 40.0, side, (15, 30), (10, 30),
+                         keep_out=[(a - 3.0, b + 3.0) for a, b in keep_out])
     sb.freeze_static()
 
+    for xc, sides in crossings:
+        for side in sides:
+            _cross_traffic(sb, xc, side)
     # parked cars and vans on both parking lanes, facing the traffic direction
     y_park = (BIKE_EDGE + PARK_EDGE) / 2
     for side in (-1, 1):
@@ -465,7 +640,9 @@ def build_street(seed: int = 0, duration: float = 20.0, rate_hz: float = 10.0,
         while x < xb - 6:
             model = ob.vehicle_model(rng, mix=(0.82, 0.18, 0.0))
             ln = model.size[0]
-            if rng.random() < 0.65:
+            at_junction = any(abs(x + ln / 2 - xc) < CROSS_WALK + 2.0 + ln / 2
+                              for xc, sides in crossings if side in sides)
+            if rng.random() < 0.65 and not at_junction:
                 yaw = 0.0 if side < 0 else math.pi
                 pose = (x + ln / 2, side * (y_park + rng.uniform(-0.1, 0.1)),
                         yaw + math.radians(rng.uniform(-2, 2)))
@@ -541,6 +718,15 @@ def build_demo(seed: int = 0, duration: float = 0.1, rate_hz: float = 10.0) -> W
     ob.add_tree(sb.b, rng, -9.0, -10.5, 7.0)
     ob.add_lamp_post(sb.b, rng, 6.0, -9.6, 7.0, math.pi / 2)
     ob.add_sign(sb.b, rng, 22.0, -9.5, math.pi)
+    for side in (-1, 1):
+        ro.add_kerb(sb.b, rng, -25.0, side * 9.0, 35.0, side * 9.0, SIDEWALK_HEIGHT)
+    ob.add_hedge(sb.b, rng, -20.0, 11.2, -10.0, 11.2, height=1.2, thickness=0.8)
+    ob.add_bush(sb.b, rng, 28.0, 10.8)
+    cl.add_bench(sb.b, rng, -4.0, -10.6, math.pi / 2)
+    cl.add_wheelie_bin(sb.b, rng, 18.0, 11.1, -math.pi / 2)
+    for k in range(3):
+        cl.add_bollard(sb.b, rng, 30.0 + 1.5 * k, -9.5)
+    sb.patches.extend(ro.surface_wear(rng, -25.0, 35.0, -9.0, 9.0))
     sb.freeze_static()
     for x, y, yaw in ((8.0, 5.6, 0.0), (14.5, 5.5, 0.05), (-6.0, 5.7, math.pi),
                       (10.0, -5.8, math.pi), (25.0, -5.5, 0.0), (-12.0, -5.6, 0.0)):

@@ -70,15 +70,17 @@ class PrimitiveSet:
                                  "primitives")
         if n and (self.kind.min() < BOX or self.kind.max() > GROUP):
             raise ValueError(f"unknown primitive kind in {np.unique(self.kind).tolist()}")
-        depth = np.zeros(n, dtype=np.int64)
-        for g in np.nonzero(self.kind == GROUP)[0]:
-            m = int(self.params[g, 8])
-            if m < 1 or g + m >= n:
+        groups = np.nonzero(self.kind == GROUP)[0]
+        if len(groups):
+            m = self.params[groups, 8].astype(np.int64)
+            bad = (m < 1) | (groups + m >= n)
+            if bad.any():
+                g = int(groups[bad][0])
                 raise ValueError(f"group {g} must own 1 or more of the following primitives "
-                                 f"(has {m} of {n - g - 1})")
-            depth[g + 1:g + 1 + m] += 1
-        if (depth > 2).any() or (depth[self.kind == GROUP] > 1).any():
-            raise ValueError("groups nest at most two levels deep")
+                                 f"(has {int(self.params[g, 8])} of {n - g - 1})")
+            depth = _member_depth(n, groups, m)
+            if (depth > 2).any() or (depth[groups] > 1).any():
+                raise ValueError("groups nest at most two levels deep")
 
     def __len__(self) -> int:
         return len(self.kind)
@@ -171,10 +173,9 @@ class PrimitiveSet:
 
     def group_members(self) -> np.ndarray:
         """(P,) bool: which primitives belong to a group (and are reached through it)."""
-        out = np.zeros(len(self), dtype=bool)
-        for g in np.nonzero(self.kind == GROUP)[0]:
-            out[g + 1:g + 1 + int(self.params[g, 8])] = True
-        return out
+        groups = np.nonzero(self.kind == GROUP)[0]
+        return _member_depth(len(self), groups,
+                             self.params[groups, 8].astype(np.int64)) > 0
 
     def as_group(self, sem: int = 0) -> PrimitiveSet:
         """This set behind one :data:`GROUP` box (axis-aligned in the set's own frame, so
@@ -216,6 +217,15 @@ class PrimitiveSet:
         if keep.all():
             return self
         return PrimitiveSet(*(getattr(self, f)[keep] for f in _FIELDS))
+
+
+def _member_depth(n: int, groups: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """(n,) int64: in how many groups (starting at ``groups``, owning ``count`` primitives
+    each) every primitive is a member."""
+    diff = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(diff, groups + 1, 1)
+    np.add.at(diff, np.minimum(groups + 1 + count, n), -1)
+    return np.cumsum(diff[:n])
 
 
 def _nested(prims: PrimitiveSet) -> bool:
@@ -407,11 +417,41 @@ class GroundPatch:
         return (np.abs(u) <= self.size[0] / 2) & (np.abs(v) <= self.size[1] / 2)
 
 
+#: Cell edge [m] of the grid that finds the ground patches under a point.
+_PATCH_CELL = 4.0
+
+
 @njit(cache=True)
-def _ground_kernel(xy, rects, out_idx):
+def _patch_grid_kernel(bounds, x0, y0, cell, nx, ny):
+    counts = np.zeros(nx * ny + 1, dtype=np.int64)
+    for k in range(bounds.shape[0]):
+        for iy in range(int((bounds[k, 1] - y0) // cell), int((bounds[k, 3] - y0) // cell) + 1):
+            for ix in range(int((bounds[k, 0] - x0) // cell),
+                            int((bounds[k, 2] - x0) // cell) + 1):
+                counts[iy * nx + ix + 1] += 1
+    start = np.cumsum(counts)
+    fill = start[:-1].copy()
+    items = np.empty(start[-1], dtype=np.int64)
+    for k in range(bounds.shape[0]):  # in patch order, so a cell lists later patches last
+        for iy in range(int((bounds[k, 1] - y0) // cell), int((bounds[k, 3] - y0) // cell) + 1):
+            for ix in range(int((bounds[k, 0] - x0) // cell),
+                            int((bounds[k, 2] - x0) // cell) + 1):
+                c = iy * nx + ix
+                items[fill[c]] = k
+                fill[c] += 1
+    return start, items
+
+
+@njit(cache=True)
+def _ground_kernel(xy, rects, x0, y0, cell, nx, ny, start, items, out_idx):
     for i in range(xy.shape[0]):
         x, y = xy[i, 0], xy[i, 1]
-        for k in range(rects.shape[0] - 1, -1, -1):  # the last patch containing it wins
+        ix, iy = int((x - x0) // cell), int((y - y0) // cell)
+        if ix < 0 or iy < 0 or ix >= nx or iy >= ny:
+            continue
+        c = iy * nx + ix
+        for j in range(start[c + 1] - 1, start[c] - 1, -1):  # the last patch containing it
+            k = items[j]
             dx, dy = x - rects[k, 0], y - rects[k, 1]
             u = rects[k, 4] * dx + rects[k, 5] * dy
             v = -rects[k, 5] * dx + rects[k, 4] * dy
@@ -432,7 +472,17 @@ def ground_properties(patches: list[GroundPatch] | tuple[GroundPatch, ...], xy: 
                        np.sin(p.yaw)) for p in patches], dtype=np.float64).reshape(-1, 6)
     idx = np.full(len(xy), -1, dtype=np.int64)
     if len(rects) and len(xy):
-        _ground_kernel(xy, rects, idx)
+        ex = np.abs(rects[:, 4]) * rects[:, 2] + np.abs(rects[:, 5]) * rects[:, 3]
+        ey = np.abs(rects[:, 5]) * rects[:, 2] + np.abs(rects[:, 4]) * rects[:, 3]
+        bounds = np.column_stack([rects[:, 0] - ex, rects[:, 1] - ey, rects[:, 0] + ex,
+                                  rects[:, 1] + ey])
+        cell = _PATCH_CELL
+        x0 = float(np.floor(bounds[:, 0].min() / cell) * cell) - cell
+        y0 = float(np.floor(bounds[:, 1].min() / cell) * cell) - cell
+        nx = int((bounds[:, 2].max() - x0) // cell) + 2
+        ny = int((bounds[:, 3].max() - y0) // cell) + 2
+        start, items = _patch_grid_kernel(bounds, x0, y0, cell, nx, ny)
+        _ground_kernel(xy, rects, x0, y0, cell, nx, ny, start, items, idx)
     table = list(patches) + [default]  # index -1 picks the default
     sem = np.array([p.sem for p in table], dtype=np.uint16)[idx]
     mat = np.array([p.material for p in table], dtype=np.uint8)[idx]
@@ -452,3 +502,77 @@ def ground_properties_reference(patches, xy: np.ndarray, default: GroundPatch) -
         mat[m] = p.material
         rho[m] = p.rho
     return sem, mat, rho
+
+
+@njit(cache=True, inline="always")
+def _lattice(ix, iy, seed):
+    """Uniform [-1, 1) value at lattice point (ix, iy) from a hash of (seed, ix, iy)."""
+    h = (np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15)
+         + np.uint64(ix & 0xFFFFFFFF) * np.uint64(0xBF58476D1CE4E5B9)
+         + np.uint64(iy & 0xFFFFFFFF) * np.uint64(0x94D049BB133111EB))
+    h ^= h >> np.uint64(31)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(29)
+    return float(h >> np.uint64(11)) * (2.0 / 9007199254740992.0) - 1.0
+
+
+@njit(cache=True)
+def _noise_kernel(xy, seed, scales, weights, out):
+    for i in range(xy.shape[0]):
+        acc = 0.0
+        for o in range(scales.shape[0]):
+            fx, fy = xy[i, 0] / scales[o], xy[i, 1] / scales[o]
+            ix, iy = int(np.floor(fx)), int(np.floor(fy))
+            tx, ty = fx - ix, fy - iy
+            sx, sy = tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty)
+            s_o = seed + np.uint64(o)
+            a = _lattice(ix, iy, s_o) + sx * (_lattice(ix + 1, iy, s_o) - _lattice(ix, iy, s_o))
+            b = _lattice(ix, iy + 1, s_o) + sx * (_lattice(ix + 1, iy + 1, s_o)
+                                                  - _lattice(ix, iy + 1, s_o))
+            acc += weights[o] * (a + sy * (b - a))
+        out[i] = acc
+
+
+#: Scales [m] and weights of the ground texture's octaves (stains, wear, patches of repair).
+TEXTURE_SCALES = (0.7, 2.5, 9.0)
+TEXTURE_WEIGHTS = (0.3, 0.4, 0.5)
+
+
+def ground_texture(xy: np.ndarray, seed: int) -> np.ndarray:
+    """(N,) float64 smooth value noise at (N, 2) world points [m], mean 0, within about
+    [-1, 1]: fixed in the world (every scan sees the same stains), different per ``seed``."""
+    xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+    out = np.empty(len(xy))
+    _noise_kernel(xy, np.uint64(seed % (1 << 63)), np.asarray(TEXTURE_SCALES),
+                  np.asarray(TEXTURE_WEIGHTS) / np.sum(TEXTURE_WEIGHTS), out)
+    return out
+
+
+def ground_texture_reference(xy: np.ndarray, seed: int) -> np.ndarray:
+    """Plain-Python twin of :func:`ground_texture`."""
+    m = (1 << 64) - 1
+
+    def lattice(ix: int, iy: int, s: int) -> float:
+        h = (s * 0x9E3779B97F4A7C15 + (ix & 0xFFFFFFFF) * 0xBF58476D1CE4E5B9
+             + (iy & 0xFFFFFFFF) * 0x94D049BB133111EB) & m
+        h ^= h >> 31
+        h = (h * 0xBF58476D1CE4E5B9) & m
+        h ^= h >> 29
+        return (h >> 11) * (2.0 / 9007199254740992.0) - 1.0
+
+    weights = np.asarray(TEXTURE_WEIGHTS) / np.sum(TEXTURE_WEIGHTS)
+    out = []
+    for x, y in np.asarray(xy, dtype=np.float64).reshape(-1, 2):
+        acc = 0.0
+        for o, (scale, w) in enumerate(zip(TEXTURE_SCALES, weights, strict=True)):
+            fx, fy = x / scale, y / scale
+            ix, iy = int(np.floor(fx)), int(np.floor(fy))
+            tx, ty = fx - ix, fy - iy
+            sx, sy = tx * tx * (3 - 2 * tx), ty * ty * (3 - 2 * ty)
+            s_o = (seed % (1 << 63)) + o
+            a = lattice(ix, iy, s_o) + sx * (lattice(ix + 1, iy, s_o) - lattice(ix, iy, s_o))
+            b = lattice(ix, iy + 1, s_o) + sx * (lattice(ix + 1, iy + 1, s_o)
+                                                 - lattice(ix, iy + 1, s_o))
+            acc += w * (a + sy * (b - a))
+        out.append(acc)
+    return np.array(out)

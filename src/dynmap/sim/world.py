@@ -14,8 +14,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynmap.classes import SEMANTICKITTI_MOVING_OF
+from dynmap.sim.materials import material_table
 from dynmap.sim.objects import ObjectModel
-from dynmap.sim.shapes import CYLINDER, TRIANGLE, GroundPatch, PrimitiveSet, ground_properties
+from dynmap.sim.shapes import (
+    CYLINDER,
+    TRIANGLE,
+    GroundPatch,
+    PrimitiveSet,
+    ground_properties,
+    ground_texture,
+)
 from dynmap.sim.trajectory import Motion, pose_matrix
 
 #: Speed [m/s] above which an actor is labelled moving.
@@ -87,6 +95,7 @@ class World:
             mount height).
         duration: recording length [s].
         raised: (K, 5) raised ground areas ``x0, y0, x1, y1, height`` (sidewalks) [m].
+        texture_seed: seed of the ground's reflectivity texture (stains, wear).
     """
 
     name: str
@@ -97,6 +106,7 @@ class World:
     ego: Motion
     duration: float
     raised: np.ndarray
+    texture_seed: int = 0
 
     def __post_init__(self) -> None:
         ids = [a.instance for a in self.actors]
@@ -124,8 +134,14 @@ class World:
         return pose_matrix(x, y, mount_height, yaw)
 
     def ground_labels(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Class, material, reflectivity of the ground plane at (N, 2) scene points."""
-        return ground_properties(self.ground, xy, self.ground_default)
+        """Class, material, reflectivity of the ground plane at (N, 2) scene points (the
+        reflectivity with the surface's texture, see :func:`ground_texture`)."""
+        sem, mat, rho = ground_properties(self.ground, xy, self.ground_default)
+        amp = material_table()["texture"][mat]
+        if (amp > 0).any():
+            rho = np.clip(rho * (1.0 + amp * ground_texture(xy, self.texture_seed)), 0.01,
+                          1.0).astype(np.float32)
+        return sem, mat, rho
 
     def surface_properties(self, hit: np.ndarray, prims: PrimitiveSet, moving: np.ndarray,
                            hit_xy: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -272,8 +288,9 @@ def find_overlaps(world: World, times: np.ndarray, margin: float = 0.0,
     """
     found: list[tuple[str, str, float]] = []
     times = np.asarray(times, dtype=np.float64)
-    sboxes = primitive_boxes(world.static)
-    sbounds = world.static.xy_bounds()
+    solid = world.static.ungrouped()  # group boxes are not surfaces
+    sboxes = primitive_boxes(solid)
+    sbounds = solid.xy_bounds()
     tops = sboxes[:, 2] + sboxes[:, 5]
     ego_l, ego_w = EGO_FOOTPRINT
     ex, ey, eyaw = (np.asarray(v, dtype=np.float64) for v in world.ego.pose(times))
