@@ -135,6 +135,8 @@ def test_labels_agree_with_geometry_street(street, t):
     scan = simulate_scan(street, t, index=int(t * 10), seed=1, sensor=HDL64E_1024)
     _labels_agree_with_boxes(street, scan)
     assert (scan.labels >= 252).any() and np.isin(scan.labels, [10]).any()
+    far = np.linalg.norm(scan.points, axis=1) > 30.0
+    assert (np.isin(scan.labels, MOVABLE) & far).sum() > 20  # objects beyond 30 m are seen
 
 
 def test_same_seed_same_scan_other_seed_other_noise(lot):

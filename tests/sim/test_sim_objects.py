@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from dynmap.classes import SEMANTICKITTI_MOVABLE, kitti_type_is_movable
+from dynmap.sensors import HDL64E
 from dynmap.sim import objects as ob
+from dynmap.sim.camera import points_in_box
+from dynmap.sim.lidar import (
+    PIXEL_DROPOUT,
+    PIXEL_NO_HIT,
+    beam_directions,
+    measure_hits,
+    tilt_matrix,
+)
 from dynmap.sim.materials import material_id
+from dynmap.sim.raycast import cast_rays
 from dynmap.sim.shapes import GROUP, TRIANGLE
 from dynmap.sim.world import primitive_boxes
 
@@ -95,3 +107,80 @@ def test_trees_keep_their_crowns_above_people():
     crowns = prims.sem == ob.VEGETATION
     zmin = prims.z_bounds()[crowns, 0]
     assert zmin.min() >= ob.CROWN_CLEARANCE - 1e-9
+
+
+def _rays_towards(rng, target, n=3000, spread=2.5):
+    origin = np.array([0.0, 0.0, 0.0])
+    pts = target + rng.uniform(-spread, spread, (n, 3))
+    d = pts - origin
+    return origin, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("category", ob.OBJECT_CLASSES)
+def test_object_shape_is_placed_as_the_world_places_it(category):
+    """A shape placed by a yaw-only pose hits what the world's placement (primitives turned
+    and shifted) hits; with pitch and roll, what the rays turned into the object's frame
+    hit; every hit lies in the object's box and carries its labels."""
+    rng = np.random.default_rng(4)
+    yaw = 0.7
+    pose = np.eye(4)
+    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    pose[:3, 3] = [9.0, -3.0, -1.73]
+    model, shape = ob.object_shape(category, pose, np.random.default_rng(7), phase=0.9,
+                                   instance=12)
+    assert set(shape.prims.sem.tolist()) == {model.sem} and set(
+        shape.prims.inst.tolist()) == {12}
+    assert model.sem in SEMANTICKITTI_MOVABLE
+    o, d = _rays_towards(rng, pose[:3, 3] + [0, 0, model.size[2] / 2],
+                         spread=0.6 * max(model.size))
+    a = shape.cast(o, d)
+    world = model.shape(0.9).transformed(9.0, -3.0, yaw, -1.73)
+    b = cast_rays(o, d, world, ground_z=None)
+    np.testing.assert_array_equal(a.hit, b.hit)
+    fin = np.isfinite(a.t)
+    assert fin.sum() > 100
+    np.testing.assert_allclose(a.t[fin], b.t[fin], atol=1e-9)
+    np.testing.assert_allclose(a.normal[fin], b.normal[fin], atol=1e-9)
+    pts = o + a.t[fin, None] * d[fin]
+    box = ob.object_box(model, pose)
+    assert points_in_box(pts, box, grow=1e-6).all()
+    # pitch and roll: the same as casting the rays turned into the object's frame
+    tilted = pose @ tilt_matrix(0.2, -0.1)
+    _, shape2 = ob.object_shape(category, tilted, np.random.default_rng(7), phase=0.9)
+    c = shape2.cast(o, d)
+    R, t = tilted[:3, :3], tilted[:3, 3]
+    local = cast_rays(-t @ R, d @ R, model.shape(0.9), ground_z=None)
+    np.testing.assert_array_equal(c.hit, local.hit)
+    fin = np.isfinite(c.t)
+    np.testing.assert_allclose(c.t[fin], local.t[fin], atol=1e-9)
+    np.testing.assert_allclose(c.normal[fin], local.normal[fin] @ R.T, atol=1e-9)
+    assert (np.einsum("ij,ij->i", c.normal[fin], d[fin]) <= 1e-9).all()  # facing the ray
+    with pytest.raises(ValueError, match="rigid"):
+        ob.object_shape(category, 2 * np.eye(4), rng)
+
+
+def test_measured_hits_are_what_the_sensor_reports():
+    pose = np.eye(4)
+    pose[:3, 3] = [12.0, 1.0, -1.73]
+    model, shape = ob.object_shape("car", pose, np.random.default_rng(0))
+    el = HDL64E.elevations_rad
+    az = HDL64E.azimuth_of_column(np.arange(900, 1150))
+    d = beam_directions(el, az).reshape(-1, 3)
+    ring = np.repeat(np.arange(64), len(az))
+    hits = shape.cast(np.zeros(3), d)
+    got, sem, inst = measure_hits(hits, d, shape.prims, ring, np.random.default_rng(3))
+    again, _, _ = measure_hits(hits, d, shape.prims, ring, np.random.default_rng(3))
+    np.testing.assert_array_equal(got.intensity, again.intensity)
+    np.testing.assert_array_equal(got.state, again.state)
+    miss = hits.hit < 0
+    assert miss.any() and (got.state[miss] == PIXEL_NO_HIT).all() and (sem[miss] == 0).all()
+    ok = got.ok
+    assert ok.sum() > 300 and (sem[ok] == model.sem).all() and (inst[ok] == 1).all()
+    # range noise of 2 cm (6 sigma), except the glass's own dropouts and pass-throughs
+    assert np.abs(got.range[ok] - hits.t[ok]).max() < 0.12
+    assert np.isnan(got.range[~ok]).all() and (got.intensity[~ok] == 0).all()
+    assert (got.state[~miss & ~ok] == PIXEL_DROPOUT).any()  # dark tyres, glass
+    with pytest.raises(ValueError, match="dirs"):
+        measure_hits(hits, d[:5], shape.prims, ring, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="unknown object class"):
+        ob.make_object("tram", np.random.default_rng(0))

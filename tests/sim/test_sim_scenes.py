@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dynmap.classes import SEMANTICKITTI_MOVABLE
+from dynmap.sim.materials import material_id
 from dynmap.sim.scenes import SCENES, build_scene
 from dynmap.sim.world import find_overlaps
 
@@ -59,3 +61,24 @@ def test_street_has_traffic_both_ways_and_parked_cars(worlds):
 def test_unknown_scene():
     with pytest.raises(ValueError, match="parking-lot"):
         build_scene("moon")
+
+
+def test_street_has_far_objects_furniture_and_marked_roads(worlds):
+    w = worlds["street"]
+    ex, ey, _ = (float(v) for v in w.ego.pose(0.0))
+    d = np.hypot(w.boxes_at(0.0)[:, 0] - ex, w.boxes_at(0.0)[:, 1] - ey)
+    assert ((d > 30) & (d < 60)).sum() >= 8  # objects 30-60 m away, not just close
+    cross = [a for a in w.actors if "cross street" in a.name]
+    assert len(cross) >= 5
+    classes = set(w.static.sem.tolist())
+    assert {50, 51, 52, 70, 71, 80, 81, 99} <= classes  # walls, furniture, poles, signs
+    assert not np.isin(w.static.sem, list(SEMANTICKITTI_MOVABLE)).any()
+    stripes = [p for p in w.ground if p.sem == 60 and p.size == (3.0, 0.5)]
+    assert len(stripes) >= 5  # a zebra crossing
+    assert len({round(p.rho, 3) for p in w.ground if p.sem == 40}) > 5  # repairs, wear
+
+
+def test_parking_lot_has_furniture_and_worn_asphalt(worlds):
+    w = worlds["parking-lot"]
+    assert {51, 52, 80, 99} <= set(w.static.sem.tolist())
+    assert sum(p.material == material_id("fresh_asphalt") for p in w.ground) >= 3

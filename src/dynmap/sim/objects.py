@@ -3,7 +3,12 @@
 Movable objects are :class:`ObjectModel` s described in their own frame: origin at the bottom
 centre of their bounding box, x forward (length), y to the left (width), z up. Every part lies
 inside the box ``[-l/2, l/2] x [-w/2, w/2] x [0, h]``, so the box is an exact label. People
-and cyclists are animated: their parts depend on a gait phase [rad].
+and cyclists are animated: their parts depend on a gait phase [rad]. Shapes come from
+:mod:`dynmap.sim.vehicles` (curved car bodies) and :mod:`dynmap.sim.people`.
+
+To put an object into another scan: ``model, shape = object_shape("car", pose, rng)``, then
+``hits = shape.cast(origins, dirs)`` and ``returns, sem, inst = measure_hits(hits, dirs,
+shape.prims, ring, rng)`` (:func:`dynmap.sim.lidar.measure_hits`).
 
 Static structures (buildings, trees, poles, signs, hedges, fences, raised sidewalks) are added
 straight into a :class:`~dynmap.sim.shapes.PrimitiveBuilder` in world coordinates.
@@ -20,6 +25,7 @@ import numpy as np
 from dynmap.sim import people as ppl
 from dynmap.sim import vehicles as vh
 from dynmap.sim.materials import draw_rho, material_id
+from dynmap.sim.raycast import PlacedShape
 from dynmap.sim.shapes import PrimitiveBuilder, PrimitiveSet
 from dynmap.sim.vegetation import (  # noqa: F401  (the scenes' one place for static things)
     CROWN_CLEARANCE,
@@ -140,6 +146,60 @@ def cyclist_model(rng: np.random.Generator) -> ObjectModel:
     return ObjectModel("cyclist", BICYCLIST, "Cyclist", ppl.cyclist_box(body),
                        lambda phase: ppl.cyclist_parts(body, phase), animated=True,
                        stride=2.2 * 2.0)
+
+
+#: Movable object classes :func:`make_object` builds.
+OBJECT_CLASSES = ("car", "van", "truck", "pedestrian", "cyclist")
+
+
+def make_object(category: str, rng: np.random.Generator, **kwargs) -> ObjectModel:
+    """A random movable object of ``category`` (one of :data:`OBJECT_CLASSES`); keyword
+    arguments go to its builder (``style`` for cars, ``height`` for pedestrians)."""
+    builders = {"car": car_model, "van": van_model, "truck": truck_model,
+                "pedestrian": pedestrian_model, "cyclist": cyclist_model}
+    if category not in builders:
+        raise ValueError(f"unknown object class {category!r}; known: "
+                         + ", ".join(OBJECT_CLASSES))
+    return builders[category](rng, **kwargs)
+
+
+def object_shape(category: str, pose: np.ndarray, rng: np.random.Generator, *,
+                 phase: float = 0.0, instance: int = 1, **kwargs
+                 ) -> tuple[ObjectModel, PlacedShape]:
+    """A random object of ``category`` at ``pose``, ready for the ray caster.
+
+    This is how objects are put into other scans (real ones included): cast the scan's
+    beams with ``shape.cast(origins, dirs)`` (:class:`~dynmap.sim.raycast.PlacedShape`) and
+    turn the hits into what the sensor reports with :func:`dynmap.sim.lidar.measure_hits`.
+
+    Args:
+        category: one of :data:`OBJECT_CLASSES`.
+        pose: (4, 4) rigid transform from the object's frame (origin at the bottom centre
+            of its bounding box, x forward, z up) to the rays' frame, e.g. the sensor's.
+        rng: draws the object (the same generator state gives the same object).
+        phase: gait or pedal phase [rad] of people and cyclists (0: a person stands).
+        instance: instance id written into every primitive.
+
+    Returns:
+        the :class:`ObjectModel` (``size`` (l, w, h) [m], ``kitti_type``, ``sem``: the
+        SemanticKITTI class, static id) and the placed shape (its primitives labelled with
+        ``model.sem`` and ``instance``; the bounding box is ``model.size`` about the origin
+        of the object's frame, see :func:`object_box`).
+    """
+    model = make_object(category, rng, **kwargs)
+    prims = model.shape(phase).with_labels(inst=instance)
+    return model, PlacedShape.at(prims, pose)
+
+
+def object_box(model: ObjectModel, pose: np.ndarray) -> np.ndarray:
+    """(8,) BOX row ``cx, cy, cz, l/2, w/2, h/2, cos yaw, sin yaw`` of the object's bounding
+    box in the pose's target frame (yaw from the pose's x axis; a label box, like KITTI's,
+    keeps no pitch or roll)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    ln, w, h = model.size
+    c = pose[:3, :3] @ np.array([0.0, 0.0, h / 2]) + pose[:3, 3]
+    yaw = math.atan2(pose[1, 0], pose[0, 0])
+    return np.array([c[0], c[1], c[2], ln / 2, w / 2, h / 2, math.cos(yaw), math.sin(yaw)])
 
 
 def vehicle_model(rng: np.random.Generator, mix: tuple[float, float, float] = (0.8, 0.15, 0.05)

@@ -656,3 +656,44 @@ def cast_rays_reference(origins: np.ndarray, dirs: np.ndarray, prims: PrimitiveS
         if best != HIT_NONE:
             out_t[i], out_hit[i], out_n[i] = best_t, best, best_n
     return RayHits(out_t, out_hit, out_n)
+
+
+# ----------------------------------------------------------------------------- posed shapes
+
+
+@dataclass(frozen=True, eq=False)
+class PlacedShape:
+    """A shape at any rigid pose: its primitives stay in their own frame, rays are turned
+    into it (so pitch and roll work too, which primitives placed by yaw cannot do).
+
+    Attributes:
+        prims: the shape's primitives in its own frame (for an object of
+            :mod:`dynmap.sim.objects`: origin at the bottom centre of its box, x forward).
+        pose: (4, 4) float64 rigid transform from the shape's frame to the frame the rays
+            are given in (e.g. object -> sensor).
+        grid: acceleration grid over ``prims`` (built once).
+    """
+
+    prims: PrimitiveSet
+    pose: np.ndarray
+    grid: Grid
+
+    @staticmethod
+    def at(prims: PrimitiveSet, pose: np.ndarray) -> PlacedShape:
+        """Place ``prims`` at ``pose`` ((4, 4) rigid transform; checked)."""
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3),
+                                                   atol=1e-6) \
+                or not np.allclose(pose[3], [0, 0, 0, 1]) or np.linalg.det(pose[:3, :3]) < 0:
+            raise ValueError("pose must be a (4, 4) rigid transform (rotation and translation)")
+        return PlacedShape(prims, pose, build_grid(prims, cell=1.0))
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, *, t_max: float = 200.0,
+             t_min: float = 1e-6, seed: int = 0) -> RayHits:
+        """First hit of every ray with the shape (no ground), rays and normals in the pose's
+        target frame; ``hit`` indexes ``prims``, distances are the same in both frames."""
+        origins, dirs = _check_rays(origins, dirs)
+        R, t = self.pose[:3, :3], self.pose[:3, 3]
+        local = cast_rays((origins - t) @ R, dirs @ R, self.prims, grid=self.grid,
+                          t_max=t_max, t_min=t_min, ground_z=None, seed=seed)
+        return RayHits(local.t, local.hit, local.normal @ R.T)
