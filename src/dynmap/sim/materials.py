@@ -18,8 +18,9 @@ A beam that hits a surface also gets no return with probability p_drop (glass, b
 The real ground reads almost the same at grazing incidence as at normal incidence, hence the
 large ambient share k of rough surfaces. The constants were set against per-class and
 per-range statistics of real SemanticKITTI scans (road ~0.21, sidewalk ~0.30, building ~0.43,
-vegetation ~0.33, car ~0.15 with ~45 % zeros, lane marking ~0.39; flat to ~30 m, then
-falling, ground mostly 0 beyond ~35 m).
+vegetation ~0.33, car ~0.15 with ~45 % zeros; flat to ~30 m, then falling, ground mostly 0
+beyond ~35 m); lane markings read 0.45-0.65 on the KITTI object training scans (the top
+percent of the ground's intensities 5-15 m away).
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ MATERIALS: tuple[Material, ...] = (
     Material("asphalt", 0.27, 0.05, ambient=0.85, rel_noise=0.3, p_zero=0.04, texture=0.6),
     Material("lot_asphalt", 0.37, 0.05, ambient=0.85, rel_noise=0.25, p_zero=0.02,
              texture=0.6),
-    Material("road_paint", 0.46, 0.08, ambient=0.85, rel_noise=0.2, p_zero=0.02,
+    Material("road_paint", 0.58, 0.08, ambient=0.85, rel_noise=0.2, p_zero=0.02,
              texture=0.35),
     Material("concrete", 0.39, 0.04, ambient=0.85, rel_noise=0.22, p_zero=0.015,
              texture=0.35),
