@@ -1,9 +1,9 @@
 """Write the packaged demo scan, ``src/dynmap/data/demo_scan.bin``.
 
 One simulated Velodyne HDL-64E scan (KITTI .bin: float32 x, y, z, reflectance, KITTI point
-order) of a small courtyard: ground, road and sidewalks, four buildings, parked cars, vans and
-a truck, two pedestrians, a cyclist, trees, a street light and a sign. Deterministic: running
-it again gives the same bytes.
+order) of a small courtyard: ground, road and sidewalks with kerbs, four buildings, parked
+cars, vans and a truck, two pedestrians, a cyclist, trees, a hedge, a bush, a bench, a bin,
+bollards, a street light and a sign. Deterministic: running it again gives the same bytes.
 
     python scripts/make_demo_scan.py            # writes src/dynmap/data/demo_scan.bin
     python scripts/make_demo_scan.py --out X    # somewhere else

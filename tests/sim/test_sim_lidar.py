@@ -7,6 +7,7 @@ import pytest
 
 from dynmap.classes import SEMANTICKITTI_MOVABLE, SEMANTICKITTI_MOVING_OF
 from dynmap.sensors import HDL32E, HDL64E, OS1_128, VLP16, SensorModel
+from dynmap.sim.calibration import KITTI_HDL64E_ELEVATIONS
 from dynmap.sim.camera import boxes_to_sensor
 from dynmap.sim.lidar import (
     PIXEL_BLOCKED,
@@ -66,10 +67,12 @@ def test_full_scan_is_kitti_like(full_scan):
     r = np.linalg.norm(s.points, axis=1)
     np.testing.assert_allclose(r, s.pixel_range[s.ring, s.column], rtol=1e-5)
     # the projection conventions find every point's beam: column from azimuth, row from
-    # elevation (SensorModel's row boundaries)
+    # elevation (the row boundaries of a SensorModel with the simulated lasers' elevations,
+    # KITTI's measured ones for the HDL-64E)
     np.testing.assert_array_equal(columns_from_azimuth(s.points, HDL64E.cols), s.column)
     el = np.arctan2(s.points[:, 2], np.hypot(s.points[:, 0], s.points[:, 1]))
-    bounds = HDL64E.row_boundaries_rad()
+    np.testing.assert_allclose(np.degrees(s.elevations), KITTI_HDL64E_ELEVATIONS)
+    bounds = SensorModel("sim", tuple(np.degrees(s.elevations))).row_boundaries_rad()
     row = np.searchsorted(-bounds, -el) - 1
     np.testing.assert_array_equal(row, s.ring)
     assert r.min() >= HDL64E.min_range and r.max() <= HDL64E.max_range

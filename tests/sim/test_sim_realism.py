@@ -22,8 +22,9 @@ from dynmap.sim.realism import (
 )
 from dynmap.sim.scenes import build_scene
 
-SOURCES = ("kitti_object/training/velodyne", "semantickitti/sequences/00/velodyne")
 TRAINING = "kitti_object_train/training/velodyne"
+#: The real sources, as in benchmarks/sim_vs_real.py (each counts once in the reference).
+SOURCES = (TRAINING, "kitti_object/training/velodyne", "semantickitti/sequences/00/velodyne")
 
 
 def test_statistics_of_a_synthetic_full_scan():
@@ -93,7 +94,7 @@ def test_simulated_scans_match_real_kitti_within_factor_1_5(shared_data):
         world = build_scene(scene, seed=0, duration=20.0)
         sim = mean_statistics([scan_statistics(s.points, s.intensity) for s in
                                (simulate_scan(world, t, index=int(t * 10), seed=0)
-                                for t in (2.0, 12.0))])
+                                for t in (2.0, 8.0, 14.0))])
         factors = agreement(sim, ref, COMPARED)
         bad = {k: round(v, 2) for k, v in factors.items() if v > 1.5}
         assert not bad, f"{scene}: statistics off by more than 1.5x: {bad}"

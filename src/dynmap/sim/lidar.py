@@ -25,7 +25,13 @@ import numpy as np
 
 from dynmap.sensors import HDL64E, SensorModel
 from dynmap.sim import materials as mt
-from dynmap.sim.calibration import KITTI_EGO_MASK, EgoBlock, LaserCalibration, calibration_for
+from dynmap.sim.calibration import (
+    KITTI_EGO_MASK,
+    EgoBlock,
+    LaserCalibration,
+    calibration_for,
+    elevations_for,
+)
 from dynmap.sim.raycast import HIT_NONE, RayHits, build_grid, cast_rays
 from dynmap.sim.shapes import PrimitiveSet
 from dynmap.sim.world import World
@@ -53,6 +59,9 @@ class LidarConfig:
             measured table, :func:`dynmap.sim.calibration.calibration_for`; KITTI's for the
             HDL-64E), a :class:`~dynmap.sim.calibration.LaserCalibration`, or None (all
             lasers alike).
+        beam_elevations: ``"measured"`` (the sensor's lasers where real scans put them,
+            :func:`dynmap.sim.calibration.elevations_for`, else its nominal table), or
+            None (always the nominal table of the :class:`~dynmap.sensors.SensorModel`).
         tilt_deg: mean (pitch, roll) of the sensor against the ground [deg]; pitch > 0 tips
             its x axis down, roll > 0 its y axis (left) up. On KITTI's 18 object training
             scans the ground plane fitted in the sensor frame rises 0.5 deg ahead and falls
@@ -70,6 +79,7 @@ class LidarConfig:
     ego_mask: tuple[EgoBlock, ...] = KITTI_EGO_MASK
     intensity_step: float = 0.01
     laser_response: str | LaserCalibration | None = "measured"
+    beam_elevations: str | None = "measured"
     tilt_deg: tuple[float, float] = (0.5, 0.45)
     tilt_spread_deg: tuple[float, float] = (0.4, 0.65)
     sway_deg: float = 0.15
@@ -80,6 +90,9 @@ class LidarConfig:
                              f"{self.azimuth_jitter}")
         if self.range_noise < 0 or not 0 <= self.dropout < 1:
             raise ValueError("range_noise must be >= 0 and dropout in [0, 1)")
+        if self.beam_elevations not in ("measured", None):
+            raise ValueError(f"beam_elevations must be 'measured' or None, got "
+                             f"{self.beam_elevations!r}")
         if isinstance(self.laser_response, str) and self.laser_response != "measured":
             raise ValueError(f"laser_response must be 'measured', a LaserCalibration or None, "
                              f"got {self.laser_response!r}")
@@ -94,6 +107,11 @@ class LidarConfig:
         phase = rng.uniform(0.0, 2.0 * np.pi, 2)
         ang = base + self.sway_deg * np.sin(2.0 * np.pi * t / period + phase)
         return float(np.radians(ang[0])), float(np.radians(ang[1]))
+
+    def elevations_rad(self, sensor: SensorModel) -> np.ndarray:
+        """(H,) float64 beam elevations [rad] to simulate ``sensor`` with."""
+        measured = elevations_for(sensor) if self.beam_elevations == "measured" else None
+        return sensor.elevations_rad if measured is None else np.radians(np.asarray(measured))
 
     def response_for(self, sensor: SensorModel) -> LaserCalibration | None:
         """The laser response to use with ``sensor`` (checked against its beam count)."""
@@ -358,7 +376,7 @@ def simulate_scan(world: World, t: float, *, index: int = 0, seed: int = 0,
     cfg = config or LidarConfig()
     rng = np.random.default_rng([int(seed), 7919, int(index)])
     H, W = sensor.rows, sensor.cols
-    el = sensor.elevations_rad
+    el = cfg.elevations_rad(sensor)
     jitter = rng.uniform(-cfg.azimuth_jitter, cfg.azimuth_jitter, W)
     col_az = sensor.azimuth_of_column(np.arange(W) + jitter)
     dirs = beam_directions(el, col_az)

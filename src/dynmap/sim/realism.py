@@ -80,7 +80,8 @@ def scan_statistics(points: np.ndarray, intensity: np.ndarray, rows: int = 64,
 
     * ``filled`` (rows, cols): 1 where a pixel holds a point (its mean over scans is the
       coverage that shows the ego vehicle's self-occlusion, :func:`fit_ego_mask`);
-    * per ring, (rows,): ``ring_counts`` points, ``ring_intensity_sum``, ``ring_zero_count``
+    * per ring, (rows,): ``ring_counts`` points, ``ring_elevation_median`` [deg] (where its
+      points lie: the laser's elevation), ``ring_intensity_sum``, ``ring_zero_count``
       (intensity exactly 0), ``ring_intensity_hist`` (rows, 101) counts of intensity in
       0.01 steps; ``ground_ring_counts``, ``ground_ring_intensity_sum`` on the ground only;
     * per ground range bin (:data:`GROUND_BINS`, horizontal range), (B,):
@@ -120,6 +121,9 @@ def scan_statistics(points: np.ndarray, intensity: np.ndarray, rows: int = 64,
         "height_median": float(np.median(points[:, 2])) if len(r) else 0.0,
         "filled": filled.reshape(rows, cols).astype(np.float64),
         "ring_counts": per(ring, rows),
+        "ring_elevation_median": _ring_medians(
+            np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1]))), ring,
+            rows),
         "ring_intensity_sum": per(ring, rows, intensity),
         "ring_zero_count": per(ring[zero], rows),
         "ring_intensity_hist": ring_hist.astype(np.float64),
@@ -132,6 +136,15 @@ def scan_statistics(points: np.ndarray, intensity: np.ndarray, rows: int = 64,
     for (a, b), h in zip(zip(RANGE_BINS[:-1], RANGE_BINS[1:], strict=True), hist, strict=True):
         out[f"range_{int(a)}_{int(b)}"] = float(h)
     return out
+
+
+def _ring_medians(values: np.ndarray, ring: np.ndarray, rows: int) -> np.ndarray:
+    """(rows,) median of ``values`` per ring (NaN for an empty ring)."""
+    order = np.argsort(ring, kind="stable")
+    bounds = np.searchsorted(ring[order], np.arange(rows + 1))
+    v = values[order]
+    return np.array([np.median(v[a:b]) if b > a else np.nan
+                     for a, b in zip(bounds[:-1], bounds[1:], strict=True)])
 
 
 def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:

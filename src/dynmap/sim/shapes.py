@@ -138,8 +138,8 @@ class PrimitiveSet:
     def xy_bounds(self) -> np.ndarray:
         """(P, 4) float64 axis-aligned footprint ``xmin, ymin, xmax, ymax`` [m]."""
         p = self.params
-        ex = np.empty(len(self))
-        ey = np.empty(len(self))
+        ex = np.zeros(len(self))
+        ey = np.zeros(len(self))
         box = np.isin(self.kind, (BOX, GROUP))
         c, s = np.abs(p[:, 6]), np.abs(p[:, 7])
         ex[box] = c[box] * p[box, 3] + s[box] * p[box, 4]

@@ -9,7 +9,7 @@ parameters, in the scene frame. An actor counts as *moving* at time t when its s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from dynmap.sim.shapes import (
     ground_properties,
     ground_texture,
 )
-from dynmap.sim.trajectory import Motion, pose_matrix
+from dynmap.sim.trajectory import Motion, Stationary, pose_matrix
 
 #: Speed [m/s] above which an actor is labelled moving.
 MOVING_SPEED = 0.1
@@ -55,6 +55,7 @@ class Actor:
     role: str
     z: float = 0.0
     name: str = ""
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def state(self, t: float) -> tuple[float, float, float, float]:
         """(x, y, yaw, speed) at time ``t`` [s]."""
@@ -72,13 +73,21 @@ class Actor:
                          math.sin(yaw)])
 
     def parts_at(self, t: float, actor_index: int) -> PrimitiveSet:
-        """The actor's primitives placed in the scene at time ``t``."""
+        """The actor's primitives placed in the scene at time ``t`` (kept for objects that
+        neither move nor change shape: most of a scene's cars)."""
+        rigid = isinstance(self.motion, Stationary) and not self.model.animated
+        key = ("placed", actor_index)
+        if rigid and key in self._cache:
+            return self._cache[key]
         x, y, yaw = (float(v) for v in self.motion.pose(t))
         phase = 0.0
         if self.model.animated:
             phase = 2.0 * math.pi * float(self.motion.distance(t)) / self.model.stride
         parts = self.model.shape(phase).with_labels(inst=self.instance, actor=actor_index)
-        return parts.transformed(x, y, yaw, self.z)
+        placed = parts.transformed(x, y, yaw, self.z)
+        if rigid:
+            self._cache[key] = placed
+        return placed
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,6 +116,7 @@ class World:
     duration: float
     raised: np.ndarray
     texture_seed: int = 0
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         ids = [a.instance for a in self.actors]
@@ -114,9 +124,17 @@ class World:
             raise ValueError("actor instance ids must be unique and >= 1")
 
     def primitives_at(self, t: float) -> PrimitiveSet:
-        """Static world plus every actor placed at time ``t`` (actor index = position)."""
-        return PrimitiveSet.concat([self.static] + [a.parts_at(t, k)
-                                                    for k, a in enumerate(self.actors)])
+        """Static world plus every actor placed at time ``t`` (``actor`` = the actor's
+        position in :attr:`actors`): the static world and the actors that never move or
+        change shape first (assembled once), then the others."""
+        rigid = [isinstance(a.motion, Stationary) and not a.model.animated
+                 for a in self.actors]
+        if "fixed" not in self._cache:
+            self._cache["fixed"] = PrimitiveSet.concat(
+                [self.static] + [a.parts_at(0.0, k) for k, a in enumerate(self.actors)
+                                 if rigid[k]])
+        return PrimitiveSet.concat([self._cache["fixed"]] + [
+            a.parts_at(t, k) for k, a in enumerate(self.actors) if not rigid[k]])
 
     def boxes_at(self, t: float) -> np.ndarray:
         """(A, 8) float64 actor bounding boxes (BOX parameters) at time ``t``, scene frame."""
