@@ -7,7 +7,8 @@ SemanticKITTI ``sequences/00``, where present), simulates scans of the ``parking
 64 x 2048 range image, range histogram, intensity mean, spread and share of zeros, per-ring
 counts, the ground's intensity (and its share of zeros) by range band, the ground's
 intensity ratio across the seam of the two laser blocks, the laser-to-laser spread of the
-mean intensity, and points per laser next to the seam. The last columns are the factor
+mean intensity and its correlation with the training scans' pattern, and points per laser
+next to the seam. The last columns are the factor
 between each simulated figure and the real reference, the mean over the sources of their
 means (1.00 = equal; the realism test asks for <= 1.5 on points, fill ratio, range
 histogram, intensity mean and spread).
@@ -107,7 +108,9 @@ ROWS = [("points", "points per scan", "{:,.0f}"), ("fill_ratio", "fill ratio 64x
         ("laser_spread_upper", "laser-to-laser spread of mean intensity, upper block",
          "{:.3f}"),
         ("laser_spread_lower", "laser-to-laser spread of mean intensity, lower block",
-         "{:.3f}")]
+         "{:.3f}"),
+        ("laser_corr", "laser-to-laser pattern, correlation with the training scans'",
+         "{:.2f}")]
 
 
 def _with_derived(s: dict) -> dict:
@@ -261,6 +264,10 @@ def main() -> int:
         stats = mean_statistics(sim_statistics(scene, args.scans, args.seed))
         columns[f"sim {scene} ({args.scans})"] = _with_derived(stats)
         worst = max(worst, max(agreement(stats, columns[ref]).values()))
+    fit_col = next((n for n in columns if n.startswith(FIT_SOURCE)), ref)
+    pattern = laser_deviation(columns[fit_col])
+    for st in columns.values():
+        st["laser_corr"] = float(np.corrcoef(laser_deviation(st), pattern)[0, 1])
     print(markdown_table(columns, ref))
     print(f"\nlargest factor on the compared statistics: {worst:.2f} (limit 1.5)")
     args.out.mkdir(parents=True, exist_ok=True)

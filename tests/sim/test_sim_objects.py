@@ -184,3 +184,16 @@ def test_measured_hits_are_what_the_sensor_reports():
         measure_hits(hits, d[:5], shape.prims, ring, np.random.default_rng(0))
     with pytest.raises(ValueError, match="unknown object class"):
         ob.make_object("tram", np.random.default_rng(0))
+
+
+def test_readme_object_insertion_example_runs(capsys):
+    """The README's example of casting a simulated object into a scan runs as written."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    match = re.search(r"<!-- sim-objects-example -->\s*```python\n(.*?)```", text, re.S)
+    assert match, "README has no <!-- sim-objects-example --> python block"
+    exec(compile(match.group(1), "README.md", "exec"), {"__name__": "__readme__"})
+    out = capsys.readouterr().out
+    assert "Pedestrian" in out and int(out.split(":")[1].split()[0]) > 50
