@@ -189,3 +189,19 @@ def test_kitti_column_order():
     az8 = SensorModel("x", (0.0,), cols=8).azimuth_of_column(np.arange(8))
     # columns 3..0 look from just left of ahead round to the back, 7..4 from the back to ahead
     assert kitti_column_order(az8).tolist() == [3, 2, 1, 0, 7, 6, 5, 4]
+
+
+def test_two_builds_of_a_street_give_the_same_scan():
+    """Seeded end to end: two worlds built from the same seed (lazily built car meshes,
+    leaf clusters, furniture, road wear, cached placements) give the same scan, bytes and
+    labels; another seed gives another world."""
+    a = simulate_scan(build_scene("street", seed=4, duration=3.0), 2.0, index=20, seed=4,
+                      sensor=HDL64E_1024)
+    world = build_scene("street", seed=4, duration=3.0)
+    world.primitives_at(0.0)  # fill the caches first: the result must not depend on it
+    b = simulate_scan(world, 2.0, index=20, seed=4, sensor=HDL64E_1024)
+    for f in ("points", "intensity", "labels", "instances", "pixel_state", "pose"):
+        assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), f
+    c = simulate_scan(build_scene("street", seed=5, duration=3.0), 2.0, index=20, seed=4,
+                      sensor=HDL64E_1024)
+    assert a.points.shape != c.points.shape or not np.array_equal(a.points, c.points)
