@@ -3,6 +3,7 @@ counts, seeding, real training frames, scans without free ground, the training h
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -75,7 +76,12 @@ def bank_obj():
 def test_synthetic_object_hides_exactly_the_points_behind_it():
     pts, inten, ring, labels = scene(room=20.0)
     ins = ScanInserter(pts, inten, ring, labels, HDL64E, CFG, np.random.default_rng(0))
-    model = van_model(np.random.default_rng(5))
+    van = van_model(np.random.default_rng(5))
+    # solid glass: porous parts pass a seeded random share of the beams, which the oracle
+    # below could only reproduce with the insertion's own seed
+    model = dataclasses.replace(van, make_parts=lambda phase: dataclasses.replace(
+        van.make_parts(phase), porosity=np.zeros_like(van.make_parts(phase).porosity)),
+        _cache={})
     placed = ins.synthetic("van", place=(12.0, 0.5), yaw=0.3, model=model)
     assert placed is not None and placed.box.base_z == pytest.approx(-1.73, abs=0.03)
     res = ins.result()
