@@ -13,6 +13,7 @@ from dynmap.projection import (
     back_project,
     estimate_elevation_table,
     project_scan,
+    ring_problem,
     rings_from_scan_order,
 )
 from dynmap.sensors import HDL64E, SensorModel
@@ -290,6 +291,32 @@ def test_rings_from_scan_order_with_a_missing_beam():
     np.testing.assert_array_equal(ring, truth[keep])
     table = estimate_elevation_table(pts[keep], ring, 64)
     np.testing.assert_allclose(table[1:], HDL64E.elevations_deg[1:], atol=1e-3)
+
+
+def test_ring_problem_flags_cropped_scans_and_accepts_full_ones():
+    pts, truth = _kitti_ordered_scan(HDL64E, per_ring=200)
+    assert ring_problem(pts, rings_from_scan_order(pts, HDL64E), HDL64E) is None
+    front = np.abs(np.arctan2(pts[:, 1], pts[:, 0])) < np.radians(45)  # a camera crop
+    ring = rings_from_scan_order(pts[front], HDL64E)
+    assert len(np.unique(ring)) == 1  # the crop never wraps: one "beam"
+    assert "cropped" in ring_problem(pts[front], ring, HDL64E)
+    assert ring_problem(pts[front], truth[front], HDL64E) is None  # true beams pass
+    shuffled = truth.copy()
+    np.random.default_rng(0).shuffle(shuffled)
+    assert "fall" in ring_problem(pts, shuffled, HDL64E)
+    assert ring_problem(pts[:0], truth[:0], HDL64E) is None
+
+
+def test_ring_problem_on_real_full_and_cropped_scans(shared_data):
+    from dynmap.io.readers import open_dataset
+
+    full = open_dataset(shared_data / "kitti_object" / "training", "kitti-object")[0]
+    assert ring_problem(full.points, rings_from_scan_order(full.points), HDL64E) is None
+    az = np.degrees(np.arctan2(full.points[:, 1], full.points[:, 0]))
+    crop = full.points[np.abs(az) < 40]  # cropped here, in the scan's own order
+    assert ring_problem(crop, rings_from_scan_order(crop), HDL64E) is not None
+    fov = open_dataset(shared_data / "kitti_object_fovcrop" / "training", "kitti-object")[0]
+    assert ring_problem(fov.points, rings_from_scan_order(fov.points), HDL64E) is not None
 
 
 def test_crop_pad_roundtrip_and_point_indices():

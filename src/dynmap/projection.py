@@ -460,6 +460,37 @@ def rings_from_scan_order(points: np.ndarray, sensor: SensorModel = HDL64E,
     return row_of_run[runs].astype(np.int16)
 
 
+def ring_problem(points: np.ndarray, ring: np.ndarray, sensor: SensorModel = HDL64E,
+                 min_points: int = 16) -> str | None:
+    """Why recovered beam indices are implausible for ``sensor``, or None when they look right.
+
+    A scan cropped to the camera's view (KITTI ``velodyne_reduced`` style) never sweeps the
+    full circle, so :func:`rings_from_scan_order` finds one beam (every point on row 0). The
+    checks: at least half of the sensor's beams hold ``min_points`` points, and the beams'
+    median elevations fall from the top beam down (at least 90 % of neighbouring pairs).
+
+    Args:
+        points: (N, 3) float32 sensor frame [m].
+        ring: (N,) beam index per point (0 = top beam).
+    """
+    points = _check_points(points)
+    ring = np.asarray(ring)
+    if len(points) == 0:
+        return None
+    counts = np.bincount(ring.astype(np.int64), minlength=sensor.rows)
+    used = np.flatnonzero(counts >= min_points)
+    if len(used) < sensor.rows // 2:
+        return (f"only {len(used)} of the sensor's {sensor.rows} beams hold points (a scan "
+                "cropped to part of the circle has no beam order)")
+    elev = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    med = np.array([np.median(elev[ring == r]) for r in used])
+    falling = np.mean(np.diff(med) < 0)
+    if falling < 0.9:
+        return (f"beam elevations do not fall from the top beam down ({falling:.0%} of "
+                "neighbouring beams in order)")
+    return None
+
+
 def estimate_elevation_table(points: np.ndarray, ring: np.ndarray, rows: int) -> np.ndarray:
     """(rows,) float64 median elevation [deg] of each beam of an ordered scan.
 

@@ -19,6 +19,7 @@ from dynmap.model.training import (
     ScanSet,
     TrainConfig,
     Trainer,
+    TrainingScans,
     masked_cross_entropy,
     parse_class_weights,
 )
@@ -130,7 +131,7 @@ def test_scan_images_split_between_processes_and_workers(seq):
     train, _ = _sets(seq, train=(0, 1, 2, 3), val=())
     cfg = _cfg().sample_config(use_rings=True)
     parts = [ScanImages(train, cfg, 0, None, None, rank=r, world=3) for r in range(3)]
-    orders = [p.scan_order() for p in parts]
+    orders = [[k for _, k, _ in p.scan_order()] for p in parts]
     assert all(len(o) == 2 for o in orders)  # 4 scans padded to 6 for 3 processes
     assert set(sum(orders, [])) == {0, 1, 2, 3}
     data = ScanImages(train, cfg, 0, None, None, shuffle_buffer=5)
@@ -175,3 +176,54 @@ def test_class_weights_parsing():
         TrainConfig(class_weights="heavy")
     with pytest.raises(ValueError):
         TrainConfig(channels=["range", "colour"])
+
+
+def _mixed(seq, share=0.5):
+    r = open_dataset(seq, "semantickitti", sensor=VLP16)
+    main = ScanSet(r, point_labels, VLP16, "semantic", True, [0, 1], name="main")
+    other = ScanSet(r, point_labels, VLP16, "semantic", True, [1, 2, 3], name="other")
+    return TrainingScans([main, other], [None, share])
+
+
+def test_mixed_sources_walk_through_the_mixed_source_before_repeating(seq):
+    mix = _mixed(seq, share=1.0)  # 2 main scans per epoch -> 2 of the other's 3 per epoch
+    assert mix.per_epoch() == [2, 2] and len(mix) == 4
+    drawn = []
+    for epoch in range(6):
+        items = mix.epoch_items(seed=5, epoch=epoch)
+        assert [k for j, k, _ in items if j == 0] == [0, 1]  # the main set: all, every epoch
+        drawn += [k for j, k, _ in items if j == 1]
+    # 12 draws from 3 scans: every cycle of 3 holds each scan once
+    for c in range(4):
+        assert sorted(drawn[3 * c:3 * c + 3]) == [0, 1, 2]
+    assert mix.epoch_items(5, 3) == mix.epoch_items(5, 3)
+    assert mix.epoch_items(5, 3) != mix.epoch_items(6, 3)
+    big = _mixed(seq, share=3.0)  # 6 draws per epoch from 3 scans: each twice, told apart
+    items = [(k, o) for j, k, o in big.epoch_items(0, 0) if j == 1]
+    assert sorted(items) == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    with pytest.raises(ValueError, match="every scan"):
+        TrainingScans(mix.sources, [0.5, None])
+    with pytest.raises(ValueError, match="> 0"):
+        TrainingScans(mix.sources, [None, 0.0])
+
+
+def test_mixed_training_sees_every_source_with_its_own_images(seq):
+    mix = _mixed(seq, share=0.5)  # 2 main + 1 other per epoch
+    cfg = _cfg(epochs=1)
+    data = ScanImages(mix, cfg.sample_config(use_rings=True), 0, None, None, shuffle_buffer=0)
+    per = cfg.sample_config(use_rings=True).images_per_scan
+    assert len([y for _, y in data]) == 3 * per
+    order = data.scan_order()
+    assert sorted((j, k) for j, k, _ in order)[:2] == [(0, 0), (0, 1)]
+    # the main source's images are seeded as without mixing: the same tensors
+    single = ScanImages(mix.main, cfg.sample_config(use_rings=True), 0, None, None,
+                        shuffle_buffer=0)
+    a = {float(x.sum()) for x, _ in single}
+    b = {float(x.sum()) for x, _ in data}
+    assert a <= b and len(b) > len(a)
+    t = Trainer(cfg, mix)
+    t.fit()
+    assert t.history[0]["images"] == 3 * per
+    sources = t.meta()["training_sources"]
+    assert [s["name"] for s in sources] == ["main", "other"]
+    assert [s["per_epoch"] for s in sources] == [2, 1]

@@ -21,6 +21,27 @@ _TRAINING_KEYS = {
 _MAY_CHANGE_ON_RESUME = {"device", "workers", "threads"}
 
 
+def _mix_sources(values: list[str] | None) -> list[dict]:
+    """``PATH`` or ``PATH:RATIO`` items → MixSource dicts (format detected from the folder)."""
+    from dynmap.io.readers import detect_format
+
+    out = []
+    for item in values or []:
+        path, ratio = item, None
+        head, sep, tail = item.rpartition(":")
+        if sep and head:
+            try:
+                path, ratio = head, float(tail)
+            except ValueError:
+                path, ratio = item, None
+        fmt = detect_format(path)
+        if fmt not in ("kitti-object", "semantickitti"):
+            fail(f"--mix {item}: training needs labelled data (kitti-object or semantickitti), "
+                 f"the folder looks like {fmt!r}")
+        out.append({"data": path, "format": fmt, "ratio": ratio})
+    return out
+
+
 def _model_args(values: list[str] | None) -> dict | None:
     """``KEY=VALUE`` pairs (VALUE in YAML: 3, [8,8,16,16], true) → dict."""
     if not values:
@@ -57,6 +78,11 @@ def train(
     model_arg: list[str] = typer.Option(None, "--model-arg", help="Extra network argument "
                                         "KEY=VALUE, repeatable, e.g. --model-arg "
                                         "widths=[8,16,32,64] for a smaller light net."),
+    mix: list[str] = typer.Option(None, "--mix", help="Another labelled dataset to mix into "
+                                  "the training, as PATH (every scan every epoch) or "
+                                  "PATH:RATIO (RATIO × as many scans per epoch as the main "
+                                  "data has, e.g. sim/train:0.5 for the synthetic world beside "
+                                  "real KITTI labels); repeatable. Format detected per folder."),
     val_data: Path = typer.Option(None, help="Separate validation folder (same format). "
                                   "Default: hold out the last --val-split of --data."),
     val_split: float = typer.Option(None, help="Share of the scans (the last ones, so "
@@ -138,7 +164,7 @@ def train(
                    train_list=None if train_list is None else str(train_list),
                    val_list=None if val_list is None else str(val_list), max_scans=max_scans,
                    max_val_scans=max_val_scans, sensor=sensor, ordered=ordered,
-                   box_grow=box_grow)
+                   box_grow=box_grow, mix=_mix_sources(mix) or None)
         training = {k: v for k, v in given.items() if v is not None}
         run = {k: v for k, v in run.items() if v is not None}
         if resume:

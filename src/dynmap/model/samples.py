@@ -67,6 +67,7 @@ from dynmap.projection import (
     RangeImage,
     estimate_elevation_table,
     project_scan,
+    ring_problem,
     rings_from_scan_order,
 )
 from dynmap.sensors import SensorModel
@@ -234,14 +235,18 @@ def view_for(kind: str, training: bool) -> str:
 
 
 def scan_rings(points: np.ndarray, sensor: SensorModel, ring: np.ndarray | None = None,
-               ordered: bool = False) -> np.ndarray | None:
+               ordered: bool = False, verify: bool = False) -> np.ndarray | None:
     """Beam index per point for the ordered path: ``ring`` if given, else recovered from the
     KITTI point order when ``ordered`` (:func:`dynmap.projection.rings_from_scan_order`);
-    None = the unordered path."""
+    None = the unordered path. With ``verify``, recovered beams that fail
+    :func:`dynmap.projection.ring_problem` (e.g. a camera-cropped scan) give None too."""
     if ring is not None:
         return np.asarray(ring)
     if ordered and len(points):
-        return rings_from_scan_order(points, sensor)
+        rings = rings_from_scan_order(points, sensor)
+        if verify and ring_problem(points, rings, sensor) is not None:
+            return None
+        return rings
     return None
 
 

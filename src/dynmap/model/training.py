@@ -166,6 +166,10 @@ class ScanSet:
         kind: ``"boxes"`` (camera view) or ``"semantic"`` (360°).
         ordered: the scans are in KITTI beam order (the ordered path applies).
         indices: which of ``frames`` belong to the set (default all).
+        verify_rings: beams recovered from the point order that look wrong (a scan cropped
+            to the camera's view) fall back to the unordered path
+            (:func:`dynmap.projection.ring_problem`).
+        name: how the set is called in logs and checkpoints (e.g. its folder).
     """
 
     frames: Sequence
@@ -174,6 +178,8 @@ class ScanSet:
     kind: str
     ordered: bool = False
     indices: list[int] | None = None
+    verify_rings: bool = True
+    name: str = ""
 
     def __post_init__(self) -> None:
         if self.indices is None:
@@ -189,9 +195,81 @@ class ScanSet:
         labels (N,) uint8."""
         frame = self.frames[self.indices[k]]
         labels = np.asarray(self.labeler(frame), dtype=np.uint8)
-        ring = scan_rings(frame.points, self.sensor, frame.ring, self.ordered) \
-            if use_rings else None
+        ring = scan_rings(frame.points, self.sensor, frame.ring, self.ordered,
+                          self.verify_rings) if use_rings else None
         return frame.points, frame.intensity, ring, labels
+
+
+@dataclass
+class TrainingScans:
+    """The training scans of a run: one or more :class:`ScanSet` sources mixed per epoch.
+
+    A source with share ``None`` contributes every scan to every epoch (the real labelled
+    data, usually); a source with share ``r`` contributes ``round(r · n)`` scans per epoch,
+    where ``n`` is the number of scans of the every-epoch sources, walking through the
+    source in seeded random order across the epochs (so a large synthetic set is seen
+    evenly, a little each epoch, and every scan before any repeats). Each source keeps its
+    own labels and view (camera window for boxes, random windows for 360° labels).
+
+    Attributes:
+        sources: the scan sets; the first one's sensor, kind and ordering describe the model.
+        shares: per source, None or the ratio above (> 0).
+    """
+
+    sources: list[ScanSet]
+    shares: list[float | None]
+
+    def __post_init__(self) -> None:
+        if not self.sources or len(self.sources) != len(self.shares):
+            raise ValueError("need one share (None or a ratio) per training source")
+        if self.shares[0] is not None:
+            raise ValueError("the first training source contributes every scan (share None)")
+        for src, share in zip(self.sources, self.shares, strict=True):
+            if share is not None and not share > 0:
+                raise ValueError(f"a mixing ratio must be > 0, got {share}")
+            if len(src) == 0:
+                raise ValueError(f"training source {src.name or '?'} holds no scans")
+
+    @classmethod
+    def single(cls, scans: ScanSet) -> TrainingScans:
+        return cls([scans], [None])
+
+    @property
+    def main(self) -> ScanSet:
+        return self.sources[0]
+
+    def per_epoch(self) -> list[int]:
+        """Scans each source contributes to one epoch."""
+        n = sum(len(s) for s, r in zip(self.sources, self.shares, strict=True) if r is None)
+        return [len(s) if r is None else max(1, round(r * n))
+                for s, r in zip(self.sources, self.shares, strict=True)]
+
+    def epoch_items(self, seed: int, epoch: int) -> list[tuple[int, int, int]]:
+        """(source, position in the source, occurrence) of the scans of ``epoch``, grouped by
+        source; occurrence counts how often that scan came earlier in the same epoch."""
+        items: list[tuple[int, int, int]] = []
+        for j, (src, share, count) in enumerate(zip(self.sources, self.shares,
+                                                    self.per_epoch(), strict=True)):
+            if share is None:
+                items += [(j, k, 0) for k in range(len(src))]
+                continue
+            n, start = len(src), epoch * count
+            seen: dict[int, int] = {}
+            for pos in range(start, start + count):
+                cycle, at = divmod(pos, n)
+                k = int(np.random.default_rng([seed, 7, j, cycle]).permutation(n)[at])
+                items.append((j, k, seen.get(k, 0)))
+                seen[k] = seen.get(k, 0) + 1
+        return items
+
+    def __len__(self) -> int:
+        return sum(self.per_epoch())
+
+    def describe(self) -> list[dict]:
+        """Plain description of the sources (for checkpoints and logs)."""
+        return [{"name": s.name, "kind": s.kind, "scans": len(s), "share": r,
+                 "per_epoch": c}
+                for s, r, c in zip(self.sources, self.shares, self.per_epoch(), strict=True)]
 
 
 class ScanImages(IterableDataset):
@@ -203,26 +281,38 @@ class ScanImages(IterableDataset):
     data-loader workers; a shuffle buffer of ``shuffle_buffer`` images mixes scans.
     """
 
-    def __init__(self, scans: ScanSet, config: SampleConfig, seed: int,
+    def __init__(self, scans: ScanSet | TrainingScans, config: SampleConfig, seed: int,
                  means: np.ndarray | None, stds: np.ndarray | None, rank: int = 0,
                  world: int = 1, shuffle_buffer: int = 40) -> None:
         super().__init__()
+        if isinstance(scans, ScanSet):
+            scans = TrainingScans.single(scans)
         self.scans, self.config, self.seed = scans, config, int(seed)
         self.means, self.stds = means, stds
         self.rank, self.world = rank, world
         self.shuffle_buffer = shuffle_buffer
-        self.view = view_for(scans.kind, training=True)
+        self.views = [view_for(s.kind, training=True) for s in scans.sources]
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
-    def scan_order(self) -> list[int]:
-        """This process's scans (positions in the set) for the current epoch."""
-        sampler = DistributedSampler(range(len(self.scans)), num_replicas=self.world,
+    def scan_order(self) -> list[tuple[int, int, int]]:
+        """This process's scans (source, position, occurrence) for the current epoch."""
+        items = self.scans.epoch_items(self.seed, self.epoch)
+        sampler = DistributedSampler(range(len(items)), num_replicas=self.world,
                                      rank=self.rank, shuffle=True, seed=self.seed)
         sampler.set_epoch(self.epoch)
-        return list(sampler)
+        return [items[i] for i in sampler]
+
+    def scan_rng(self, source: int, k: int, occurrence: int) -> np.random.Generator:
+        """The generator of one scan's images: keyed by (seed, epoch, frame index), plus the
+        source and occurrence for mixed-in sources (the main source's key is unchanged)."""
+        index = self.scans.sources[source].indices[k]
+        key = [self.seed, self.epoch, index]
+        if source or occurrence:
+            key += [source, occurrence]
+        return np.random.default_rng(key)
 
     def batches(self, batch_size: int, workers: int) -> int:
         """Number of batches a DataLoader with ``workers`` yields per epoch."""
@@ -242,10 +332,11 @@ class ScanImages(IterableDataset):
             order = order[info.id::info.num_workers]
         mix = np.random.default_rng([self.seed, self.epoch, self.rank, wid, 99])
         buf: list[tuple[torch.Tensor, torch.Tensor]] = []
-        for k in order:
-            points, intensity, ring, labels = self.scans.load(k, self.config.use_rings)
-            rng = np.random.default_rng([self.seed, self.epoch, self.scans.indices[k]])
-            for s in scan_samples(points, intensity, labels, self.scans.sensor, self.view,
+        for j, k, occurrence in order:
+            source = self.scans.sources[j]
+            points, intensity, ring, labels = source.load(k, self.config.use_rings)
+            rng = self.scan_rng(j, k, occurrence)
+            for s in scan_samples(points, intensity, labels, source.sensor, self.views[j],
                                   self.config, rng, ring):
                 x = normalize_channels(s.channels, self.means, self.stds)
                 buf.append((torch.from_numpy(np.ascontiguousarray(x)),
@@ -256,6 +347,22 @@ class ScanImages(IterableDataset):
                 yield buf.pop()
         mix.shuffle(buf)
         yield from buf
+
+
+def training_statistics(scans: TrainingScans, channels: Sequence[str], seed: int,
+                        crop_width: int | None = None, rank: int = 0, world: int = 1
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`scan_statistics` over the scans of the first epoch (every source in its
+    share), this process's part (every ``world``-th scan from ``rank``)."""
+    sums = np.zeros((len(channels), 3))
+    counts = np.zeros(3, dtype=np.int64)
+    items = scans.epoch_items(seed, 0)[rank::world]
+    for j, src in enumerate(scans.sources):
+        positions = [k for s, k, occurrence in items if s == j and occurrence == 0]
+        if positions:
+            a, b = scan_statistics(src, channels, crop_width, True, positions)
+            sums, counts = sums + a, counts + b
+    return sums, counts
 
 
 def scan_statistics(scans: ScanSet, channels: Sequence[str], crop_width: int | None = None,
@@ -272,6 +379,8 @@ def scan_statistics(scans: ScanSet, channels: Sequence[str], crop_width: int | N
     view = view_for(scans.kind, training=False)
     sums = np.zeros((len(channels), 3))
     counts = np.zeros(3, dtype=np.int64)
+    if not len(scans):
+        return sums, counts
     for k in (range(len(scans)) if positions is None else positions):
         points, intensity, ring, labels = scans.load(k, use_rings)
         vi = view_input(points, intensity, scans.sensor, tuple(channels), view, ring,
@@ -415,8 +524,11 @@ class Trainer:
             the configuration must be the one it was trained with).
     """
 
-    def __init__(self, config: TrainConfig, train: ScanSet, val: ScanSet | None = None,
-                 ctx: DistContext | None = None, state: dict | None = None) -> None:
+    def __init__(self, config: TrainConfig, train: ScanSet | TrainingScans,
+                 val: ScanSet | None = None, ctx: DistContext | None = None,
+                 state: dict | None = None) -> None:
+        if isinstance(train, ScanSet):
+            train = TrainingScans.single(train)
         self.config = config
         self.ctx = ctx or DistContext()
         self.device = resolve_device(config.device, self.ctx)
@@ -463,9 +575,9 @@ class Trainer:
     # -- statistics
 
     def _compute_statistics(self) -> None:
-        positions = range(self.ctx.rank, len(self.train_set), self.ctx.world)
-        sums, counts = scan_statistics(self.train_set, self.channels, self.config.crop_width,
-                                       True, positions)
+        sums, counts = training_statistics(self.train_set, self.channels, self.config.seed,
+                                           self.config.crop_width, self.ctx.rank,
+                                           self.ctx.world)
         sums = _all_sum(sums, self.ctx, self.device)
         counts = _all_sum(counts, self.ctx, self.device)
         mean, std = means_stds(sums)
@@ -561,7 +673,8 @@ class Trainer:
 
     def meta(self) -> dict:
         """What inference needs beside the weights (plain values)."""
-        s = self.train_set.sensor
+        main = self.train_set.main
+        s = main.sensor
         return {
             "channels": list(self.channels), "means": self.means.tolist(),
             "stds": None if self.stds is None else self.stds.tolist(),
@@ -569,7 +682,8 @@ class Trainer:
             "sensor": {"name": s.name, "elevations_deg": list(map(float, s.elevations_deg)),
                        "cols": s.cols, "mount_height": s.mount_height,
                        "max_range": s.max_range, "min_range": s.min_range},
-            "ordered": bool(self.train_set.ordered), "label_kind": self.train_set.kind,
+            "ordered": bool(main.ordered), "label_kind": main.kind,
+            "training_sources": self.train_set.describe(),
             "crop_width": self.sample_config.width(s),
             "class_counts": self.class_counts.tolist(),
             "class_weights": None if self.class_weights is None

@@ -44,6 +44,7 @@ from dynmap.model.training import (
     ScanSet,
     TrainConfig,
     Trainer,
+    TrainingScans,
     init_distributed,
     shutdown_distributed,
 )
@@ -52,6 +53,24 @@ from dynmap.sensors import get_sensor
 
 #: dataset format -> label source
 FORMAT_KINDS = {"kitti-object": "boxes", "semantickitti": "semantic"}
+
+
+class MixSource(Strict):
+    """Another labelled dataset mixed into the training scans (e.g. the synthetic world
+    beside real KITTI labels, or more real frames in another folder)."""
+
+    data: str = Field(description="Dataset folder.")
+    format: Literal["kitti-object", "semantickitti"] = Field(
+        description="kitti-object (boxes, camera view) or semantickitti (classes, 360°).")
+    ratio: float | None = Field(
+        None, gt=0, description="Scans of this source per epoch, as a multiple of the scans "
+        "that every epoch sees in full (the main data and sources without a ratio), drawn in "
+        "a seeded order that walks through the whole source over the epochs; None: every "
+        "scan of this source in every epoch.")
+    ordered: Literal["auto", "yes", "no"] = Field(
+        "auto", description="As the run's ordered, for this source.")
+    max_scans: int | None = Field(None, ge=1, description="Use at most this many of its "
+                                  "labelled scans (evenly spread).")
 
 
 class TrainRunConfig(Strict):
@@ -74,6 +93,8 @@ class TrainRunConfig(Strict):
         "auto", description="Rows of the un-shifted image from the beam order (yes), from "
                             "elevation (no), or as the format allows (auto).")
     box_grow: float = Field(0.4, ge=0, description="Horizontal growth of KITTI boxes [m].")
+    mix: list[MixSource] = Field(default_factory=list, description="More training datasets "
+                                 "mixed into every epoch (validation stays on the main data).")
     training: TrainConfig = Field(default_factory=TrainConfig)
 
 
@@ -132,8 +153,20 @@ def _spread(indices: list[int], n: int | None) -> list[int]:
     return [indices[i] for i in pick]
 
 
-def scan_sets(cfg: TrainRunConfig) -> tuple[ScanSet, ScanSet | None]:
-    """Open the training (and validation) scans a configuration describes.
+def _mix_set(src: MixSource, sensor, labeler) -> ScanSet:
+    reader = open_dataset(src.data, src.format, sensor=sensor)
+    ids = labelled_ids(reader, src.format)
+    if not ids:
+        raise DataError(Path(src.data), "no labelled scans to mix into the training")
+    ordered = reader.ordered if src.ordered == "auto" else src.ordered == "yes"
+    return ScanSet(reader, labeler, sensor, FORMAT_KINDS[src.format], ordered,
+                   _spread(ids, src.max_scans), verify_rings=src.ordered == "auto",
+                   name=str(src.data))
+
+
+def scan_sets(cfg: TrainRunConfig) -> tuple[TrainingScans, ScanSet | None]:
+    """Open the training (and validation) scans a configuration describes: the main data
+    (less its validation split) and the ``mix`` sources.
 
     Raises:
         DataError: missing folders, no labelled scans, lists naming unknown frames.
@@ -141,9 +174,14 @@ def scan_sets(cfg: TrainRunConfig) -> tuple[ScanSet, ScanSet | None]:
     sensor = get_sensor(cfg.sensor)
     kind = FORMAT_KINDS[cfg.format]
     labeler = make_labeler(cfg.box_grow)
+    verify = cfg.ordered == "auto"
 
     def ordered(reader: DatasetReader) -> bool:
         return reader.ordered if cfg.ordered == "auto" else cfg.ordered == "yes"
+
+    def scan_set(reader: DatasetReader, ids: list[int], name: str) -> ScanSet:
+        return ScanSet(reader, labeler, sensor, kind, ordered(reader), ids,
+                       verify_rings=verify, name=name)
 
     reader = open_dataset(cfg.data, cfg.format, sensor=sensor)
     ids = labelled_ids(reader, cfg.format)
@@ -155,14 +193,12 @@ def scan_sets(cfg: TrainRunConfig) -> tuple[ScanSet, ScanSet | None]:
         vreader = open_dataset(cfg.val_data, cfg.format, sensor=sensor)
         vids = _select(vreader, labelled_ids(vreader, cfg.format), cfg.val_list)
         train_ids = _select(reader, ids, cfg.train_list)
-        val = ScanSet(vreader, labeler, sensor, kind, ordered(vreader), _spread(vids,
-                      cfg.max_val_scans))
+        val = scan_set(vreader, _spread(vids, cfg.max_val_scans), str(cfg.val_data))
     elif cfg.val_list is not None:
         vids = _select(reader, ids, cfg.val_list)
         train_ids = _select(reader, ids, cfg.train_list) if cfg.train_list else \
             [i for i in ids if i not in set(vids)]
-        val = ScanSet(reader, labeler, sensor, kind, ordered(reader),
-                      _spread(vids, cfg.max_val_scans))
+        val = scan_set(reader, _spread(vids, cfg.max_val_scans), str(cfg.data))
     else:
         ids = _select(reader, ids, cfg.train_list)
         n_val = int(math.floor(len(ids) * cfg.val_split))
@@ -170,13 +206,12 @@ def scan_sets(cfg: TrainRunConfig) -> tuple[ScanSet, ScanSet | None]:
             n_val = 1
         train_ids, vids = ids[: len(ids) - n_val], ids[len(ids) - n_val:]
         if vids:
-            val = ScanSet(reader, labeler, sensor, kind, ordered(reader),
-                          _spread(vids, cfg.max_val_scans))
+            val = scan_set(reader, _spread(vids, cfg.max_val_scans), str(cfg.data))
     if not train_ids:
         raise DataError(Path(cfg.data), "no training scans left after the validation split")
-    train = ScanSet(reader, labeler, sensor, kind, ordered(reader),
-                    _spread(train_ids, cfg.max_scans))
-    return train, val
+    train = scan_set(reader, _spread(train_ids, cfg.max_scans), str(cfg.data))
+    mixed = [_mix_set(src, sensor, labeler) for src in cfg.mix]
+    return TrainingScans([train, *mixed], [None, *(src.ratio for src in cfg.mix)]), val
 
 
 # ----------------------------------------------------------------------------- files
@@ -308,9 +343,12 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
         if main and echo is not None:
             n_val = len(val) if val is not None else 0
             what = "resuming at epoch" if resume else "starting at epoch"
-            echo(f"{len(train)} training scans × {trainer.sample_config.images_per_scan} "
-                 f"images, {n_val} validation scans; {trainer.batches_per_epoch} batches per "
-                 f"epoch; {what} {trainer.epoch + 1}/{epochs} on {trainer.device}"
+            mixed = "".join(f" + {d['per_epoch']} of {d['name']}"
+                            for d in train.describe()[1:])
+            echo(f"{len(train.main)}{mixed} training scans per epoch × "
+                 f"{trainer.sample_config.images_per_scan} images, {n_val} validation scans; "
+                 f"{trainer.batches_per_epoch} batches per epoch; {what} "
+                 f"{trainer.epoch + 1}/{epochs} on {trainer.device}"
                  + (f" × {ctx.world} processes" if ctx.distributed else ""))
         with progress_bar(progress and main,
                           f"[bold]train[/] epoch {{task.fields[epoch]}}/{epochs}",
