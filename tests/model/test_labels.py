@@ -67,6 +67,43 @@ def test_ignore_outside_image_and_behind_camera_overrides_dynamic():
     assert labels.tolist() == [IGNORE, IGNORE, DYNAMIC]
 
 
+def test_columns_region_labels_below_the_image_between_its_edges():
+    # camera y down: v = 180 + 500 * y / z; the image ends at v = 360, i.e. y / z = 0.36
+    below = (0.0, 4.0, 10.0)  # v = 380: below the image, between its left and right edges
+    below_car = (0.5, 0.9, 2.2)  # v = 384.5: in the box's lower part, below the image
+    beside = (20.0, 4.0, 10.0)  # right of the image and below it
+    behind = (0.0, 4.0, -10.0)
+    car = _obj(loc=(0.0, 1.0, 2.0), dims=(1.5, 1.6, 4.0))
+    pts = _cam_to_velo([below, below_car, beside, behind])
+    assert kitti_point_labels(pts, [car], CALIB, SIZE).tolist() == [IGNORE] * 4
+    cols = kitti_point_labels(pts, [car], CALIB, SIZE, region="columns")
+    assert cols.tolist() == [STATIC, DYNAMIC, IGNORE, IGNORE]
+    with pytest.raises(ValueError, match="region"):
+        kitti_point_labels(pts, [car], CALIB, SIZE, region="everything")
+
+
+def test_uncertain_misc_boxes_and_dontcare_regions_can_be_ignored():
+    misc = _obj(type_="Misc", loc=(5.0, 1.0, 10.0))
+    car = _obj()
+    # DontCare: only its 2D box counts (its 3D fields are -1 / -1000 in KITTI)
+    dontcare = ObjectLabel(type="DontCare", truncated=-1, occluded=-1, alpha=-10,
+                           bbox=(100.0, 100.0, 200.0, 200.0), dimensions=(-1.0, -1.0, -1.0),
+                           location=(-1000.0, -1000.0, -1000.0), rotation_y=-10)
+    cam = [(5.0, 0.5, 10.0),  # in the Misc box
+           (-8.0, 0.0, 10.0),  # u = 200, v = 180: on the DontCare box's edge
+           (-8.4, 0.0, 10.0),  # u = 180: inside it
+           (-9.0, -3.0, 10.0),  # u = 150, v = 30: above it
+           (0.0, 0.5, 10.0),  # in the car
+           (-3.0, 0.5, 10.0)]  # plain static
+    pts = _cam_to_velo(cam)
+    objects = [misc, dontcare, car]
+    assert kitti_point_labels(pts, objects, CALIB, SIZE).tolist() == [0, 0, 0, 0, 1, 0]
+    got = kitti_point_labels(pts, objects, CALIB, SIZE, uncertain="ignore")
+    assert got.tolist() == [IGNORE, IGNORE, IGNORE, STATIC, DYNAMIC, STATIC]
+    with pytest.raises(ValueError, match="uncertain"):
+        kitti_point_labels(pts, objects, CALIB, SIZE, uncertain="maybe")
+
+
 def test_not_movable_types_stay_static_and_unknown_types_fail():
     pts = _cam_to_velo([(0.0, 0.5, 10.0)])
     for t in ("Misc", "DontCare"):

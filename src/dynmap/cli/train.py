@@ -129,6 +129,13 @@ def train(
                                 "(default: auto)"),
     box_grow: float = typer.Option(None, help="Grow KITTI boxes by this much in length and "
                                    "width, in metres. (default: 0.4)"),
+    box_region: str = typer.Option(None, help="Points KITTI boxes label: image (those in the "
+                                   "camera image, as the paper) or columns (also the ground "
+                                   "below the image, between its left and right edges). "
+                                   "(default: image)"),
+    box_uncertain: str = typer.Option(None, help="Misc boxes and DontCare regions: static (as "
+                                      "the paper) or ignore (left out of the loss). "
+                                      "(default: static)"),
     workers: int = typer.Option(None, help="Data-loader worker processes making the images "
                                 "(0 = in the training process). (default: 0)"),
     threads: int = typer.Option(None, help="Torch CPU threads. On a machine whose cores are "
@@ -164,7 +171,8 @@ def train(
                    train_list=None if train_list is None else str(train_list),
                    val_list=None if val_list is None else str(val_list), max_scans=max_scans,
                    max_val_scans=max_val_scans, sensor=sensor, ordered=ordered,
-                   box_grow=box_grow, mix=_mix_sources(mix) or None)
+                   box_grow=box_grow, box_region=box_region, box_uncertain=box_uncertain,
+                   mix=_mix_sources(mix) or None)
         training = {k: v for k, v in given.items() if v is not None}
         run = {k: v for k, v in run.items() if v is not None}
         if resume:

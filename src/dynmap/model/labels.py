@@ -72,10 +72,50 @@ def in_camera_image(points: np.ndarray, calib: KittiCalib,
                 & (uv[:, 1] >= 0) & (uv[:, 1] < height))
 
 
+#: Which points KITTI box labels cover: ``image`` (those projecting into the camera image,
+#: the paper's rule) or ``columns`` (into the image's columns, any row: see
+#: :func:`kitti_point_labels`).
+BOX_REGIONS = ("image", "columns")
+#: What Misc boxes and DontCare regions are: ``static`` (the paper: not movable) or
+#: ``ignore`` (unknown: left out of the loss).
+UNCERTAIN_LABELS = ("static", "ignore")
+
+
+def in_camera_columns(points: np.ndarray, calib: KittiCalib,
+                      image_size: tuple[int, int] = KITTI_IMAGE_SIZE,
+                      camera: int = 2) -> np.ndarray:
+    """(N,) bool: the point is in front of the camera and projects between the image's left
+    and right edges (at any height, below or above the image too)."""
+    uv, depth = calib.project_velo_to_image(_points(points), camera=camera)
+    with np.errstate(invalid="ignore"):
+        return (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < image_size[0])
+
+
+def in_image_box(points: np.ndarray, calib: KittiCalib, bbox: tuple[float, float, float, float],
+                 camera: int = 2) -> np.ndarray:
+    """(N,) bool: the point is in front of the camera and projects into the 2D ``bbox``
+    (left, top, right, bottom) [pixels] (a DontCare region has only this box)."""
+    uv, depth = calib.project_velo_to_image(_points(points), camera=camera)
+    left, top, right, bottom = bbox
+    with np.errstate(invalid="ignore"):
+        return ((depth > 0) & (uv[:, 0] >= left) & (uv[:, 0] <= right) & (uv[:, 1] >= top)
+                & (uv[:, 1] <= bottom))
+
+
 def kitti_point_labels(points: np.ndarray, objects: Sequence[ObjectLabel], calib: KittiCalib,
                        image_size: tuple[int, int] = KITTI_IMAGE_SIZE, grow: float = 0.4,
-                       camera: int = 2) -> np.ndarray:
+                       camera: int = 2, region: str = "image",
+                       uncertain: str = "static") -> np.ndarray:
     """Per-point labels from KITTI object boxes.
+
+    ``region="columns"`` also labels the points below the image's bottom edge that lie
+    between its left and right edges (the ground 3.7–6.4 m ahead, which the HDL-64E's lower
+    beams see and the camera, looking level from 1.65 m, does not). The labels hold there
+    too: every object with a point there also shows in the image (an object below the image
+    at 4 m would have to be lower than 0.6 m), is labelled with its 3D box, and the box
+    reaches down to the ground. ``uncertain="ignore"`` leaves Misc boxes (grown as movable
+    ones) and the points projecting into DontCare 2D regions (unlabelled objects, often far
+    cars) out of the loss instead of calling them static.
 
     Args:
         points: (N, 3) float32 Velodyne frame [m].
@@ -83,23 +123,40 @@ def kitti_point_labels(points: np.ndarray, objects: Sequence[ObjectLabel], calib
         calib: the frame's calibration.
         image_size: (width, height) of the camera image [pixels].
         grow: horizontal growth of length and width [m] (0.2 m each side by default).
+        region: :data:`BOX_REGIONS`.
+        uncertain: :data:`UNCERTAIN_LABELS`.
 
     Returns:
-        (N,) uint8: 1 in a grown movable box, 2 outside the camera image or behind it, else 0.
+        (N,) uint8: 1 in a grown movable box, 2 outside the region or behind the camera (and
+        in uncertain areas with ``uncertain="ignore"``), else 0.
 
     Raises:
-        ValueError: bad point array or an unknown object type.
+        ValueError: bad point array, an unknown object type, region or uncertain value.
     """
+    if region not in BOX_REGIONS:
+        raise ValueError(f"region must be one of {BOX_REGIONS}, got {region!r}")
+    if uncertain not in UNCERTAIN_LABELS:
+        raise ValueError(f"uncertain must be one of {UNCERTAIN_LABELS}, got {uncertain!r}")
     pts = _points(points)
     labels = np.full(len(pts), STATIC, dtype=np.uint8)
     movable = [o for o in objects if kitti_type_is_movable(o.type)]
+    rect = velo_to_rect(pts, calib) if objects else None
+    if uncertain == "ignore":
+        unknown = np.zeros(len(pts), dtype=bool)
+        for obj in objects:
+            if obj.type == "Misc":
+                unknown |= in_box(rect, obj, grow)
+            elif obj.type == "DontCare":
+                unknown |= in_image_box(pts, calib, obj.bbox, camera)
+        labels[unknown] = IGNORE
     if movable:
-        rect = velo_to_rect(pts, calib)
         dynamic = np.zeros(len(pts), dtype=bool)
         for obj in movable:
             dynamic |= in_box(rect, obj, grow)
         labels[dynamic] = DYNAMIC
-    labels[~in_camera_image(pts, calib, image_size, camera)] = IGNORE
+    inside = (in_camera_image(pts, calib, image_size, camera) if region == "image"
+              else in_camera_columns(pts, calib, image_size, camera))
+    labels[~inside] = IGNORE
     return labels
 
 

@@ -190,11 +190,13 @@ def label_kind(frame: Frame) -> str | None:
 
 
 def point_labels(frame: Frame, image_size: tuple[int, int] = KITTI_IMAGE_SIZE,
-                 grow: float = 0.4) -> np.ndarray:
+                 grow: float = 0.4, region: str = "image",
+                 uncertain: str = "static") -> np.ndarray:
     """(N,) uint8 per-point labels 0/1/2 of a frame.
 
     KITTI object frames: grown movable boxes are dynamic, points outside the camera image
-    ``image_size`` (width, height) ignore (:func:`dynmap.model.labels.kitti_point_labels`).
+    ``image_size`` (width, height) ignore; ``region`` and ``uncertain`` as in
+    :func:`dynmap.model.labels.kitti_point_labels`.
     SemanticKITTI frames: the reader's ``dynamic`` labels (movable classes 1, 0/1 ignore).
 
     Raises:
@@ -204,7 +206,8 @@ def point_labels(frame: Frame, image_size: tuple[int, int] = KITTI_IMAGE_SIZE,
     if kind == "boxes":
         if frame.calib is None:
             raise ValueError(f"{frame.source}: object labels without a calibration")
-        return kitti_point_labels(frame.points, frame.objects, frame.calib, image_size, grow)
+        return kitti_point_labels(frame.points, frame.objects, frame.calib, image_size, grow,
+                                  region=region, uncertain=uncertain)
     if kind == "semantic":
         if frame.dynamic is not None:
             return np.asarray(frame.dynamic, dtype=np.uint8)

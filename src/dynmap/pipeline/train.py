@@ -93,6 +93,13 @@ class TrainRunConfig(Strict):
         "auto", description="Rows of the un-shifted image from the beam order (yes), from "
                             "elevation (no), or as the format allows (auto).")
     box_grow: float = Field(0.4, ge=0, description="Horizontal growth of KITTI boxes [m].")
+    box_region: Literal["image", "columns"] = Field(
+        "image", description="Points KITTI boxes label: those in the camera image (the "
+        "paper), or in its columns at any height (also the ground below the image, which "
+        "every box reaches down to; see dynmap.model.labels.kitti_point_labels).")
+    box_uncertain: Literal["static", "ignore"] = Field(
+        "static", description="Misc boxes and DontCare regions: static (the paper) or "
+        "ignore (left out of the loss: they hold unlabelled objects).")
     mix: list[MixSource] = Field(default_factory=list, description="More training datasets "
                                  "mixed into every epoch (validation stays on the main data).")
     training: TrainConfig = Field(default_factory=TrainConfig)
@@ -101,14 +108,16 @@ class TrainRunConfig(Strict):
 # ----------------------------------------------------------------------------- data
 
 
-def make_labeler(grow: float = 0.4) -> Callable:
-    """``Frame -> (N,) uint8`` labels; KITTI frames use their camera image's real size."""
+def make_labeler(grow: float = 0.4, region: str = "image",
+                 uncertain: str = "static") -> Callable:
+    """``Frame -> (N,) uint8`` labels; KITTI frames use their camera image's real size
+    (``region``, ``uncertain``: :func:`dynmap.model.labels.kitti_point_labels`)."""
 
     def labeler(frame):
         size = KITTI_IMAGE_SIZE
         if frame.objects is not None and frame.image_path is not None:
             size = png_size(frame.image_path)
-        return point_labels(frame, size, grow)
+        return point_labels(frame, size, grow, region, uncertain)
 
     return labeler
 
@@ -173,7 +182,7 @@ def scan_sets(cfg: TrainRunConfig) -> tuple[TrainingScans, ScanSet | None]:
     """
     sensor = get_sensor(cfg.sensor)
     kind = FORMAT_KINDS[cfg.format]
-    labeler = make_labeler(cfg.box_grow)
+    labeler = make_labeler(cfg.box_grow, cfg.box_region, cfg.box_uncertain)
     verify = cfg.ordered == "auto"
 
     def ordered(reader: DatasetReader) -> bool:
