@@ -135,7 +135,7 @@ def labelled_ids(reader: DatasetReader, fmt: str) -> list[int]:
     return [i for i, h in enumerate(have) if h]
 
 
-def _read_id_list(path: str) -> list[str]:
+def read_id_list(path: str) -> list[str]:
     p = Path(path)
     if not p.exists():
         raise DataError(p, "frame list does not exist")
@@ -148,7 +148,7 @@ def _read_id_list(path: str) -> list[str]:
 def _select(reader: DatasetReader, indices: list[int], id_file: str | None) -> list[int]:
     if id_file is None:
         return indices
-    wanted = {i.zfill(6) if i.isdigit() else i for i in _read_id_list(id_file)}
+    wanted = {i.zfill(6) if i.isdigit() else i for i in read_id_list(id_file)}
     pos = {fid: i for i, fid in enumerate(reader.frame_ids)}
     missing = sorted(w for w in wanted if w not in pos)
     if missing:
