@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -67,8 +68,7 @@ def run_row(name: str, cfg: TrainRunConfig, evaluate: dict[str, str], out: Path,
     else:
         finished = False
     if not finished:
-        train_run(None if resume else cfg, run, resume=resume, threads=threads,
-                  progress=False, echo=lambda line: print(f"[{name}] {line}", flush=True))
+        train_run(None if resume else cfg, run, resume=resume, threads=threads, progress=False)
     history = json.loads((run / "history.json").read_text())
     last = history[-1]
     ev = evaluate_datasets(run / "last.pt", evaluate, run / "eval", threads=threads,
@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default=None, help="comma-separated row names to run")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M")
     spec = yaml.safe_load(args.rows.read_text()) or {}
     base = spec.pop("base", {})
     evaluate = spec.pop("evaluate", {})

@@ -58,7 +58,7 @@ def test_train_on_boxes_mixed_with_a_360_degree_source(tiny_kitti, tiny_seq, tmp
     assert f"2 + 3 of {tiny_seq} training scans per epoch" in r.output
     cfg = yaml.safe_load((run / "config.yaml").read_text())
     assert cfg["mix"] == [{"data": str(tiny_seq), "format": "semantickitti", "ratio": 1.5,
-                           "ordered": "auto", "max_scans": None}]
+                           "ordered": "auto", "max_scans": None, "bank": True}]
     hist = json.loads((run / "history.json").read_text())
     per = 2 * 2  # (1 + 1 origin shift) x (1 + 1 augmentation)
     assert hist[0]["images"] == (2 + 3) * per
@@ -67,6 +67,8 @@ def test_train_on_boxes_mixed_with_a_360_degree_source(tiny_kitti, tiny_seq, tmp
     assert [s["kind"] for s in meta["training_sources"]] == ["boxes", "semantic"]
     r = _cli("--data", tiny_kitti, "--out", tmp_path / "bad", "--mix", tmp_path, *TINY)
     assert r.exit_code == 1 and "--mix" in r.output
+    r = _cli("--out", run, "--resume", "--mix", f"{tiny_seq}:0.5", *TINY)
+    assert r.exit_code == 1 and "differ from it: mix" in r.output
 
 
 def test_user_errors_are_clean(tiny_seq, tmp_path):
@@ -148,3 +150,15 @@ def test_torchrun_two_cpu_processes(tiny_seq, tmp_path):
     assert [h["images"] for h in hist] == [8, 8]
     assert hist[1]["loss"] < hist[0]["loss"]
     load_checkpoint(run / "best.pt")
+
+
+def test_train_with_inserted_objects(tiny_kitti, tmp_path):
+    run = tmp_path / "run"
+    r = _cli("--data", tiny_kitti, "--format", "kitti-object", "--out", run, "--epochs", 1,
+             "--val-split", "0.34", "--insert-objects", *TINY)
+    assert r.exit_code == 0, r.output
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    assert cfg["training"]["insert"]["enabled"] is True
+    assert (30.0, 60.0) in [tuple(b) for b in cfg["training"]["insert"]["range_bands_m"]]
+    r = _cli("--out", run, "--resume", "--no-insert-objects", "--epochs", 1, *TINY)
+    assert r.exit_code == 1 and "insert_objects" in r.output

@@ -24,7 +24,9 @@ No file I/O: the pipeline (:mod:`dynmap.pipeline.train`) reads scans through a
   and applied by :class:`~dynmap.model.predict.TorchPredictor` / ``OnnxPredictor``.
 * **Data:** :class:`ScanImages`, an ``IterableDataset`` that yields each scan's 20 images
   (:func:`dynmap.model.samples.scan_samples`), generated on the fly and seeded by (seed,
-  epoch, scan), mixed across scans by a small shuffle buffer. Scans are split between
+  epoch, scan), mixed across scans by a small shuffle buffer. With ``insert.enabled``
+  objects are inserted into the scans first (:mod:`dynmap.model.insert`; real ones from a
+  bank cut out of the training scans, :func:`scan_set_bank`). Scans are split between
   processes exactly as ``DistributedSampler`` splits them (it is used to draw the order) and
   then between data-loader workers.
 * **Validation:** per-class IoU on *points* after back-projection (every point gets its
@@ -45,7 +47,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -62,7 +64,9 @@ from dynmap.io.frame import Frame
 from dynmap.model import build_model
 from dynmap.model.augment import AugmentConfig
 from dynmap.model.checkpoint import FORMAT, VERSION, to_plain
+from dynmap.model.insert import InsertConfig, Insertion
 from dynmap.model.labels import pixel_labels
+from dynmap.model.object_bank import ObjectBank, build_object_bank, labelled_scan_from_frame
 from dynmap.model.predict import TorchPredictor, normalize_channels
 from dynmap.model.samples import (
     SampleConfig,
@@ -107,6 +111,9 @@ class TrainConfig(Strict):
                                    "default a quarter of the sensor's columns (512 of 2048).")
     shuffle_buffer: int = Field(40, ge=0, description="Images mixed across scans.")
     val_every: int = Field(1, ge=1, description="Validate every n epochs (and after the last).")
+    insert: InsertConfig = Field(default_factory=InsertConfig,
+                                 description="Objects inserted into the training scans "
+                                             "(off unless insert.enabled).")
 
     @field_validator("channels")
     @classmethod
@@ -173,6 +180,7 @@ class ScanSet:
             to the camera's view) fall back to the unordered path
             (:func:`dynmap.projection.ring_problem`).
         name: how the set is called in logs and checkpoints (e.g. its folder).
+        bank: its labelled objects join the bank of real objects for insertion.
     """
 
     frames: Sequence
@@ -183,6 +191,7 @@ class ScanSet:
     indices: list[int] | None = None
     verify_rings: bool = True
     name: str = ""
+    bank: bool = True
 
     def __post_init__(self) -> None:
         if self.indices is None:
@@ -275,6 +284,29 @@ class TrainingScans:
                 for s, r, c in zip(self.sources, self.shares, self.per_epoch(), strict=True)]
 
 
+def scan_key(source: int, index: int) -> Hashable:
+    """The identity of a training scan: its frame index in the main source, (source, frame
+    index) in a mixed-in one (so a scan never receives its own objects from the bank)."""
+    return index if source == 0 else (source, index)
+
+
+def scan_set_bank(scans: ScanSet | TrainingScans, config: InsertConfig) -> ObjectBank:
+    """The bank of real objects of the training scans: every source whose ``bank`` flag is
+    set (simulated sources are left out: their objects come in as synthetic insertions)."""
+    if isinstance(scans, ScanSet):
+        scans = TrainingScans.single(scans)
+    items = []
+    for j, src in enumerate(scans.sources):
+        if not src.bank:
+            continue
+        for k in range(len(src)):
+            points, intensity, ring, labels = src.load(k, True)
+            frame = src.frames[src.indices[k]]
+            items.append(labelled_scan_from_frame(frame, labels, ring,
+                                                  key=scan_key(j, src.indices[k])))
+    return build_object_bank(items, scans.main.sensor, **config.bank_options())
+
+
 class ScanImages(IterableDataset):
     """Yields ``(channels, labels)``: (C, H, W) float32 normalised, (H, W) int64 tensors.
 
@@ -286,11 +318,13 @@ class ScanImages(IterableDataset):
 
     def __init__(self, scans: ScanSet | TrainingScans, config: SampleConfig, seed: int,
                  means: np.ndarray | None, stds: np.ndarray | None, rank: int = 0,
-                 world: int = 1, shuffle_buffer: int = 40) -> None:
+                 world: int = 1, shuffle_buffer: int = 40,
+                 insertion: Insertion | None = None) -> None:
         super().__init__()
         if isinstance(scans, ScanSet):
             scans = TrainingScans.single(scans)
         self.scans, self.config, self.seed = scans, config, int(seed)
+        self.insertion = insertion
         self.means, self.stds = means, stds
         self.rank, self.world = rank, world
         self.shuffle_buffer = shuffle_buffer
@@ -340,7 +374,8 @@ class ScanImages(IterableDataset):
             points, intensity, ring, labels = source.load(k, self.config.use_rings)
             rng = self.scan_rng(j, k, occurrence)
             for s in scan_samples(points, intensity, labels, source.sensor, self.views[j],
-                                  self.config, rng, ring):
+                                  self.config, rng, ring, self.insertion,
+                                  scan_key(j, source.indices[k])):
                 x = normalize_channels(s.channels, self.means, self.stds)
                 buf.append((torch.from_numpy(np.ascontiguousarray(x)),
                             torch.from_numpy(s.labels.astype(np.int64))))
@@ -525,11 +560,13 @@ class Trainer:
         ctx: distributed context (default: a single process).
         state: a checkpoint from :meth:`checkpoint` to resume from (its statistics are reused;
             the configuration must be the one it was trained with).
+        bank: real objects for ``config.insert`` (default: built from ``train`` when
+            insertion is on and takes bank objects).
     """
 
     def __init__(self, config: TrainConfig, train: ScanSet | TrainingScans,
                  val: ScanSet | None = None, ctx: DistContext | None = None,
-                 state: dict | None = None) -> None:
+                 state: dict | None = None, bank: ObjectBank | None = None) -> None:
         if isinstance(train, ScanSet):
             train = TrainingScans.single(train)
         self.config = config
@@ -564,8 +601,14 @@ class Trainer:
             self._compute_statistics()
         w = parse_class_weights(config.class_weights, self.class_counts)
         self.class_weights = None if w is None else torch.as_tensor(w, device=self.device)
+        self.insertion = None
+        if config.insert.enabled:
+            if bank is None and config.insert.synthetic_share < 1:
+                bank = scan_set_bank(train, config.insert)
+            self.insertion = Insertion(config.insert, bank)
         self.data = ScanImages(train, self.sample_config, config.seed, self.means, self.stds,
-                               self.ctx.rank, self.ctx.world, config.shuffle_buffer)
+                               self.ctx.rank, self.ctx.world, config.shuffle_buffer,
+                               self.insertion)
         self.batches_per_epoch = self.data.batches(config.batch_size, config.workers)
         self.total_iters = max(1, config.epochs * self.batches_per_epoch)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr,

@@ -74,6 +74,9 @@ class MixSource(Strict):
         "auto", description="As the run's ordered, for this source.")
     max_scans: int | None = Field(None, ge=1, description="Use at most this many of its "
                                   "labelled scans (evenly spread).")
+    bank: bool = Field(True, description="Its labelled objects join the bank of real objects "
+                       "that object insertion copies into other scans (false for simulated "
+                       "data, whose objects the insertion ray-casts itself).")
 
 
 class TrainRunConfig(Strict):
@@ -173,7 +176,7 @@ def _mix_set(src: MixSource, sensor, labeler) -> ScanSet:
     ordered = reader.ordered if src.ordered == "auto" else src.ordered == "yes"
     return ScanSet(reader, labeler, sensor, FORMAT_KINDS[src.format], ordered,
                    _spread(ids, src.max_scans), verify_rings=src.ordered == "auto",
-                   name=str(src.data))
+                   name=str(src.data), bank=src.bank)
 
 
 def scan_sets(cfg: TrainRunConfig) -> tuple[TrainingScans, ScanSet | None]:
