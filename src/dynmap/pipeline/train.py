@@ -45,6 +45,7 @@ from dynmap.model.training import (
     ScanSet,
     TrainConfig,
     Trainer,
+    TrainingScans,
     init_distributed,
     shutdown_distributed,
 )
@@ -55,6 +56,27 @@ log = logging.getLogger(__name__)
 
 #: dataset format -> label source
 FORMAT_KINDS = {"kitti-object": "boxes", "semantickitti": "semantic"}
+
+
+class MixSource(Strict):
+    """Another labelled dataset mixed into the training scans (e.g. the synthetic world
+    beside real KITTI labels, or more real frames in another folder)."""
+
+    data: str = Field(description="Dataset folder.")
+    format: Literal["kitti-object", "semantickitti"] = Field(
+        description="kitti-object (boxes, camera view) or semantickitti (classes, 360°).")
+    ratio: float | None = Field(
+        None, gt=0, description="Scans of this source per epoch, as a multiple of the scans "
+        "that every epoch sees in full (the main data and sources without a ratio), drawn in "
+        "a seeded order that walks through the whole source over the epochs; None: every "
+        "scan of this source in every epoch.")
+    ordered: Literal["auto", "yes", "no"] = Field(
+        "auto", description="As the run's ordered, for this source.")
+    max_scans: int | None = Field(None, ge=1, description="Use at most this many of its "
+                                  "labelled scans (evenly spread).")
+    bank: bool = Field(True, description="Its labelled objects join the bank of real objects "
+                       "that object insertion copies into other scans (false for simulated "
+                       "data, whose objects the insertion ray-casts itself).")
 
 
 class TrainRunConfig(Strict):
@@ -77,20 +99,31 @@ class TrainRunConfig(Strict):
         "auto", description="Rows of the un-shifted image from the beam order (yes), from "
                             "elevation (no), or as the format allows (auto).")
     box_grow: float = Field(0.4, ge=0, description="Horizontal growth of KITTI boxes [m].")
+    box_region: Literal["image", "columns"] = Field(
+        "image", description="Points KITTI boxes label: those in the camera image (the "
+        "paper), or in its columns at any height (also the ground below the image, which "
+        "every box reaches down to; see dynmap.model.labels.kitti_point_labels).")
+    box_uncertain: Literal["static", "ignore"] = Field(
+        "static", description="Misc boxes and DontCare regions: static (the paper) or "
+        "ignore (left out of the loss: they hold unlabelled objects).")
+    mix: list[MixSource] = Field(default_factory=list, description="More training datasets "
+                                 "mixed into every epoch (validation stays on the main data).")
     training: TrainConfig = Field(default_factory=TrainConfig)
 
 
 # ----------------------------------------------------------------------------- data
 
 
-def make_labeler(grow: float = 0.4) -> Callable:
-    """``Frame -> (N,) uint8`` labels; KITTI frames use their camera image's real size."""
+def make_labeler(grow: float = 0.4, region: str = "image",
+                 uncertain: str = "static") -> Callable:
+    """``Frame -> (N,) uint8`` labels; KITTI frames use their camera image's real size
+    (``region``, ``uncertain``: :func:`dynmap.model.labels.kitti_point_labels`)."""
 
     def labeler(frame):
         size = KITTI_IMAGE_SIZE
         if frame.objects is not None and frame.image_path is not None:
             size = png_size(frame.image_path)
-        return point_labels(frame, size, grow)
+        return point_labels(frame, size, grow, region, uncertain)
 
     return labeler
 
@@ -105,7 +138,7 @@ def labelled_ids(reader: DatasetReader, fmt: str) -> list[int]:
     return [i for i, h in enumerate(have) if h]
 
 
-def _read_id_list(path: str) -> list[str]:
+def read_id_list(path: str) -> list[str]:
     p = Path(path)
     if not p.exists():
         raise DataError(p, "frame list does not exist")
@@ -118,7 +151,7 @@ def _read_id_list(path: str) -> list[str]:
 def _select(reader: DatasetReader, indices: list[int], id_file: str | None) -> list[int]:
     if id_file is None:
         return indices
-    wanted = {i.zfill(6) if i.isdigit() else i for i in _read_id_list(id_file)}
+    wanted = {i.zfill(6) if i.isdigit() else i for i in read_id_list(id_file)}
     pos = {fid: i for i, fid in enumerate(reader.frame_ids)}
     missing = sorted(w for w in wanted if w not in pos)
     if missing:
@@ -135,18 +168,35 @@ def _spread(indices: list[int], n: int | None) -> list[int]:
     return [indices[i] for i in pick]
 
 
-def scan_sets(cfg: TrainRunConfig) -> tuple[ScanSet, ScanSet | None]:
-    """Open the training (and validation) scans a configuration describes.
+def _mix_set(src: MixSource, sensor, labeler) -> ScanSet:
+    reader = open_dataset(src.data, src.format, sensor=sensor)
+    ids = labelled_ids(reader, src.format)
+    if not ids:
+        raise DataError(Path(src.data), "no labelled scans to mix into the training")
+    ordered = reader.ordered if src.ordered == "auto" else src.ordered == "yes"
+    return ScanSet(reader, labeler, sensor, FORMAT_KINDS[src.format], ordered,
+                   _spread(ids, src.max_scans), verify_rings=src.ordered == "auto",
+                   name=str(src.data), bank=src.bank)
+
+
+def scan_sets(cfg: TrainRunConfig) -> tuple[TrainingScans, ScanSet | None]:
+    """Open the training (and validation) scans a configuration describes: the main data
+    (less its validation split) and the ``mix`` sources.
 
     Raises:
         DataError: missing folders, no labelled scans, lists naming unknown frames.
     """
     sensor = get_sensor(cfg.sensor)
     kind = FORMAT_KINDS[cfg.format]
-    labeler = make_labeler(cfg.box_grow)
+    labeler = make_labeler(cfg.box_grow, cfg.box_region, cfg.box_uncertain)
+    verify = cfg.ordered == "auto"
 
     def ordered(reader: DatasetReader) -> bool:
         return reader.ordered if cfg.ordered == "auto" else cfg.ordered == "yes"
+
+    def scan_set(reader: DatasetReader, ids: list[int], name: str) -> ScanSet:
+        return ScanSet(reader, labeler, sensor, kind, ordered(reader), ids,
+                       verify_rings=verify, name=name)
 
     reader = open_dataset(cfg.data, cfg.format, sensor=sensor)
     ids = labelled_ids(reader, cfg.format)
@@ -158,14 +208,12 @@ def scan_sets(cfg: TrainRunConfig) -> tuple[ScanSet, ScanSet | None]:
         vreader = open_dataset(cfg.val_data, cfg.format, sensor=sensor)
         vids = _select(vreader, labelled_ids(vreader, cfg.format), cfg.val_list)
         train_ids = _select(reader, ids, cfg.train_list)
-        val = ScanSet(vreader, labeler, sensor, kind, ordered(vreader), _spread(vids,
-                      cfg.max_val_scans))
+        val = scan_set(vreader, _spread(vids, cfg.max_val_scans), str(cfg.val_data))
     elif cfg.val_list is not None:
         vids = _select(reader, ids, cfg.val_list)
         train_ids = _select(reader, ids, cfg.train_list) if cfg.train_list else \
             [i for i in ids if i not in set(vids)]
-        val = ScanSet(reader, labeler, sensor, kind, ordered(reader),
-                      _spread(vids, cfg.max_val_scans))
+        val = scan_set(reader, _spread(vids, cfg.max_val_scans), str(cfg.data))
     else:
         ids = _select(reader, ids, cfg.train_list)
         n_val = int(math.floor(len(ids) * cfg.val_split))
@@ -173,13 +221,12 @@ def scan_sets(cfg: TrainRunConfig) -> tuple[ScanSet, ScanSet | None]:
             n_val = 1
         train_ids, vids = ids[: len(ids) - n_val], ids[len(ids) - n_val:]
         if vids:
-            val = ScanSet(reader, labeler, sensor, kind, ordered(reader),
-                          _spread(vids, cfg.max_val_scans))
+            val = scan_set(reader, _spread(vids, cfg.max_val_scans), str(cfg.data))
     if not train_ids:
         raise DataError(Path(cfg.data), "no training scans left after the validation split")
-    train = ScanSet(reader, labeler, sensor, kind, ordered(reader),
-                    _spread(train_ids, cfg.max_scans))
-    return train, val
+    train = scan_set(reader, _spread(train_ids, cfg.max_scans), str(cfg.data))
+    mixed = [_mix_set(src, sensor, labeler) for src in cfg.mix]
+    return TrainingScans([train, *mixed], [None, *(src.ratio for src in cfg.mix)]), val
 
 
 # ----------------------------------------------------------------------------- files
@@ -313,9 +360,12 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
         if main:
             n_val = len(val) if val is not None else 0
             what = "resuming at epoch" if resume else "starting at epoch"
-            log.info(f"{len(train)} training scans × {trainer.sample_config.images_per_scan} "
-                     f"images, {n_val} validation scans; {trainer.batches_per_epoch} batches "
-                     f"per epoch; {what} {trainer.epoch + 1}/{epochs} on {trainer.device}"
+            mixed = "".join(f" + {d['per_epoch']} of {d['name']}"
+                            for d in train.describe()[1:])
+            log.info(f"{len(train.main)}{mixed} training scans per epoch × "
+                     f"{trainer.sample_config.images_per_scan} images, {n_val} validation "
+                     f"scans; {trainer.batches_per_epoch} batches per epoch; {what} "
+                     f"{trainer.epoch + 1}/{epochs} on {trainer.device}"
                      + (f" × {ctx.world} processes" if ctx.distributed else ""))
         with progress_bar(progress and main,
                           f"[bold]train[/] epoch {{task.fields[epoch]}}/{epochs}",
