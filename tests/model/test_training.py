@@ -265,3 +265,29 @@ def test_training_with_inserted_objects_is_seeded_and_resumes_exactly(tmp_path):
     for k, v in full.net.state_dict().items():
         assert torch.equal(v, resumed.net.state_dict()[k]), k
     assert saved["ckpt"]["meta"]["train_config"]["insert"]["enabled"] is True
+
+
+def test_init_from_starts_with_the_checkpoints_weights_and_normalisation(seq, tmp_path):
+    from dynmap.model.checkpoint import save_checkpoint
+
+    train, _ = _sets(seq, train=(0, 1), val=())
+    first = Trainer(_cfg(epochs=1), train)
+    first.fit()
+    ckpt = tmp_path / "pre.pt"
+    save_checkpoint(ckpt, first.net, first.meta())
+    other, _ = _sets(seq, train=(2, 3), val=())
+    tuned = Trainer(_cfg(epochs=1, init_from=str(ckpt), seed=4), other)
+    for (k, a), b in zip(first.net.state_dict().items(), tuned.net.state_dict().values(),
+                         strict=True):
+        assert torch.equal(a, b), k
+    np.testing.assert_array_equal(tuned.means, first.means)
+    np.testing.assert_array_equal(tuned.stds, first.stds)
+    fresh = Trainer(_cfg(epochs=1), other)
+    assert not np.array_equal(fresh.means, first.means)  # other scans, other statistics
+    tuned.fit()
+    assert tuned.meta()["init_from"] == str(ckpt)
+    with pytest.raises(ValueError, match="channels"):
+        Trainer(_cfg(epochs=1, init_from=str(ckpt), channels=["range"]), other)
+    with pytest.raises(ValueError, match="network"):
+        Trainer(_cfg(epochs=1, init_from=str(ckpt), model_kwargs={"widths": [8, 8, 8, 16]}),
+                other)

@@ -18,6 +18,7 @@ TRAINING_OPTIONS = {
     "augment_per_image": "augment_per_image", "crop_width": "crop_width",
     "model_kwargs": "model_kwargs",
     "insert_objects": "insert",  # --insert-objects sets insert.enabled
+    "init_from": "init_from",
 }
 #: CLI option name -> field of TrainRunConfig
 RUN_OPTIONS = {name: name for name in (
@@ -86,6 +87,10 @@ def train(
     model_arg: list[str] = typer.Option(None, "--model-arg", help="Extra network argument "
                                         "KEY=VALUE, repeatable, e.g. --model-arg "
                                         "widths=[8,16,32,64] for a smaller light net."),
+    init_from: Path = typer.Option(None, "--init-from", help="Start from this checkpoint's "
+                                   "weights and channel normalisation (fine-tuning, e.g. a "
+                                   "model pretrained on the synthetic world); same network "
+                                   "and channels."),
     mix: list[str] = typer.Option(None, "--mix", help="Another labelled dataset to mix into "
                                   "the training, as PATH (every scan every epoch) or "
                                   "PATH:RATIO (RATIO × as many scans per epoch as the main "
@@ -180,7 +185,8 @@ def train(
                  device=device, workers=workers, threads=threads, normalize=normalize,
                  augment=augment,
                  origin_shifts=origin_shifts, augment_per_image=augment_per_image,
-                 crop_width=crop_width, model_kwargs=_model_args(model_arg))
+                 crop_width=crop_width, model_kwargs=_model_args(model_arg),
+                 init_from=None if init_from is None else str(init_from))
     try:
         if channels is not None:
             given["channels"] = list(parse_channels(channels))

@@ -63,7 +63,7 @@ from dynmap.evaluation.iou import IoUAccumulator
 from dynmap.io.frame import Frame
 from dynmap.model import build_model
 from dynmap.model.augment import AugmentConfig
-from dynmap.model.checkpoint import FORMAT, VERSION, to_plain
+from dynmap.model.checkpoint import FORMAT, VERSION, load_checkpoint, to_plain
 from dynmap.model.insert import InsertConfig, Insertion
 from dynmap.model.labels import pixel_labels
 from dynmap.model.object_bank import ObjectBank, build_object_bank, labelled_scan_from_frame
@@ -114,6 +114,10 @@ class TrainConfig(Strict):
     insert: InsertConfig = Field(default_factory=InsertConfig,
                                  description="Objects inserted into the training scans "
                                              "(off unless insert.enabled).")
+    init_from: str | None = Field(
+        None, description="A checkpoint whose weights and channel normalisation start this "
+        "run (fine-tuning, e.g. of a model pretrained on the synthetic world); its network, "
+        "network arguments and channels must be this run's.")
 
     @field_validator("channels")
     @classmethod
@@ -580,6 +584,9 @@ class Trainer:
         torch.manual_seed(config.seed)
         kwargs = {"seed": config.seed, **config.model_kwargs}
         self.net = build_model(config.model, len(self.channels), **kwargs).to(self.device)
+        init_meta = None
+        if config.init_from is not None and state is None:
+            init_meta = self._init_from(config.init_from)
         self.model: nn.Module = self.net
         if self.ctx.distributed:
             from torch.nn.parallel import DistributedDataParallel
@@ -599,6 +606,11 @@ class Trainer:
             self.class_counts = np.asarray(meta["class_counts"], dtype=np.int64)
         else:
             self._compute_statistics()
+            if init_meta is not None:  # the pretrained weights expect their normalisation
+                self.means = np.asarray(init_meta["means"], dtype=np.float64)
+                self.raw_stds = np.asarray(init_meta["channel_stds"], dtype=np.float64)
+                self.stds = (np.asarray(init_meta["stds"], dtype=np.float64)
+                             if init_meta.get("stds") else None)
         w = parse_class_weights(config.class_weights, self.class_counts)
         self.class_weights = None if w is None else torch.as_tensor(w, device=self.device)
         self.insertion = None
@@ -617,6 +629,23 @@ class Trainer:
             self.optimizer, total_iters=self.total_iters, power=config.lr_power)
         if state is not None:
             self._load(state)
+
+    def _init_from(self, path: str) -> dict:
+        """Copy the weights of checkpoint ``path`` into the network; returns its meta."""
+        net, meta = load_checkpoint(path)
+        mine = {k: v for k, v in self.net.model_kwargs.items() if k != "seed"}
+        theirs = {k: v for k, v in net.model_kwargs.items() if k != "seed"}
+        if net.model_name != self.config.model or mine != theirs:
+            raise ValueError(f"init_from {path}: a {net.model_name} {theirs} network, this run "
+                             f"trains {self.config.model} {mine}")
+        if list(meta.get("channels", [])) != list(self.channels):
+            raise ValueError(f"init_from {path}: channels {meta.get('channels')}, this run "
+                             f"{list(self.channels)}")
+        if (meta.get("stds") is None) != (self.config.normalize == "mean"):
+            raise ValueError(f"init_from {path}: normalised otherwise than this run "
+                             f"({self.config.normalize})")
+        self.net.load_state_dict(net.state_dict())
+        return meta
 
     # -- statistics
 
@@ -735,6 +764,7 @@ class Trainer:
             "class_weights": None if self.class_weights is None
             else self.class_weights.cpu().tolist(),
             "train_config": self.config.model_dump(mode="json"), "epoch": self.epoch,
+            "init_from": self.config.init_from,
             "best_epoch": self.best_epoch,
             "last": self.history[-1] if self.history else None,
         }
