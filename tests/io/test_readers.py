@@ -3,6 +3,8 @@ files written here, including every kind of bad input."""
 
 from __future__ import annotations
 
+from typing import get_args
+
 import numpy as np
 import pytest
 
@@ -14,6 +16,7 @@ from dynmap.io.frame import Frame
 from dynmap.io.pointcloud import write_pcd
 from dynmap.io.readers import (
     READERS,
+    DatasetFormat,
     DmbReader,
     FolderReader,
     KittiObjectReader,
@@ -337,9 +340,11 @@ def test_viewpoint_pose_roundtrip():
 
 
 def test_registry_and_unknown_format(tmp_path):
-    assert set(READERS) == {"kitti-object", "semantickitti", "folder", "dmb", "rosbag"}
+    assert set(READERS) == {"kitti-object", "semantickitti", "folder", "dmb", "rosbag",
+                            "nuscenes"}
+    assert set(get_args(DatasetFormat)) == {"auto", *READERS}  # one list of formats
     with pytest.raises(ValueError, match="unknown dataset format"):
-        open_dataset(tmp_path, "nuscenes")
+        open_dataset(tmp_path, "waymo")
     with pytest.raises(DataError, match="does not exist"):
         open_dataset(tmp_path / "nope")
 

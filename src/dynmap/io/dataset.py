@@ -14,11 +14,28 @@ from dynmap.sensors import HDL64E, SensorModel
 
 
 def scan_files(folder: Path, suffix: str) -> list[Path]:
-    """The ``suffix`` files of ``folder`` (hidden ones left out), sorted by name."""
+    """The files of ``folder`` whose name ends in ``suffix`` (hidden ones left out), sorted
+    by name."""
     if not folder.is_dir():
-        raise DataError(folder, "folder does not exist")
-    files = sorted(p for p in folder.iterdir() if p.suffix == suffix and not p.name.startswith("."))
+        raise DataError(folder, "folder does not exist" + layout_hint(folder.parent))
+    files = sorted(p for p in folder.iterdir() if p.name.endswith(suffix)
+                   and not p.name.startswith(".") and p.is_file())
     return files
+
+
+def layout_hint(folder: Path) -> str:
+    """A hint for a folder that holds no scans itself but a known layout below it."""
+    for sub in ("training", "testing"):
+        if (folder / sub / "velodyne").is_dir():
+            return f"; it holds a KITTI object split: give {folder / sub}"
+    seqs = folder / "sequences"
+    if seqs.is_dir():
+        names = sorted(p.name for p in seqs.iterdir() if (p / "velodyne").is_dir())
+        if names:
+            return f"; it holds SemanticKITTI sequences: give one, e.g. {seqs / names[0]}"
+    if (folder / "samples" / "LIDAR_TOP").is_dir():
+        return "; it looks like a nuScenes dataroot: use --format nuscenes"
+    return ""
 
 
 class DatasetReader(ABC):
@@ -64,7 +81,7 @@ class DatasetReader(ABC):
         """
         scans = scan_files(folder, suffix)
         if not scans:
-            raise DataError(folder, f"no {suffix} scans found")
+            raise DataError(folder, f"no {suffix} scans found" + layout_hint(folder))
         self.frame_ids = [p.stem for p in scans]
         return scans
 

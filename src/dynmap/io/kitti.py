@@ -21,7 +21,134 @@ from dynmap.errors import DataError
 from dynmap.geometry import rotation_error
 from dynmap.io.atomic import atomic_write_bytes, atomic_write_text
 
+# ----------------------------------------------------------------------------- text files
+
+
+def _text(path: Path, what: str, whole_lines: bool = True) -> str:
+    """The contents of a text file (``what`` names it in errors).
+
+    Args:
+        whole_lines: refuse a file whose last line has no newline (a truncated table).
+
+    Raises:
+        DataError: missing, a folder, not text, or ending inside a line.
+    """
+    if not path.exists():
+        raise DataError(path, f"{what} does not exist")
+    if path.is_dir():
+        raise DataError(path, f"is a folder, not a {what}")
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise DataError(path, f"not a text file (a {what} is text)") from None
+    if "\x00" in text:
+        raise DataError(path, f"not a text file (a {what} is text)")
+    if whole_lines and text.strip() and not text.endswith("\n"):
+        # KITTI's files and ours end every line: a file cut short ends inside one (where a
+        # number cut in two still reads as a number)
+        raise DataError(path, f"the {what} ends in the middle of a line: truncated? (end "
+                              "the last line with a newline if it is complete)")
+    return text
+
+
+def _numbers(values: list[str], path: Path, where: str) -> np.ndarray:
+    """float64 array of ``values``; DataError naming ``where`` for text or NaN / inf."""
+    try:
+        arr = np.array([float(v) for v in values], dtype=np.float64)
+    except ValueError:
+        raise DataError(path, f"{where}: non-numeric value") from None
+    if not np.isfinite(arr).all():
+        raise DataError(path, f"{where}: NaN or infinite value")
+    return arr
+
+
 # ----------------------------------------------------------------------------- scans
+
+
+#: a LiDAR measures at most a few hundred metres: coordinates beyond this are not a scan's
+MAX_PLAUSIBLE_COORDINATE = 1000.0
+#: share of points allowed to break a layout's rules (a few corrupted records) before the
+#: whole file is taken to have another layout
+_MAX_IMPLAUSIBLE_SHARE = 1e-3
+
+
+def _bin_records(path: Path, columns: int) -> np.ndarray:
+    """(N, columns) float32 records of a headerless float32 scan file.
+
+    Raises:
+        DataError: missing, empty, or a size that is not a whole number of records.
+    """
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise DataError(path, "scan file does not exist") from None
+    if path.is_dir():
+        raise DataError(path, "is a folder, not a scan file")
+    if size == 0:
+        raise DataError(path, "empty scan file (0 points): the copy is broken, or remove it")
+    record = 4 * columns
+    if size % record != 0:
+        hint = ""
+        if columns == 4 and size % 20 == 0:
+            hint = " (its size fits 5 float32 per point: a nuScenes .pcd.bin scan? use " \
+                   "--format nuscenes)"
+        raise DataError(path, f"size {size} bytes is not a multiple of {record} ({columns} "
+                              f"float32 per point): the file is truncated or not this kind "
+                              f"of scan{hint}")
+    return np.fromfile(path, dtype="<f4").reshape(-1, columns)
+
+
+def bin_layout_problem(raw: np.ndarray, layout: str = "kitti") -> str | None:
+    """Why the (N, C) float32 records ``raw`` cannot be scans of ``layout``, or None.
+
+    ``kitti``: x, y, z [m], reflectance ≥ 0 (0–1 on KITTI). ``nuscenes``: x, y, z [m],
+    intensity 0–255, ring index (a whole number 0–127). Coordinates must lie within
+    :data:`MAX_PLAUSIBLE_COORDINATE`; most records must be finite. A file of another layout
+    read as this one scrambles every point, which these rules catch (e.g. a 5-column file
+    read as 4 columns puts coordinates, half of them negative, into the reflectance).
+    """
+    n = len(raw)
+    if n == 0:
+        return None
+    finite = np.isfinite(raw).all(axis=1)
+    if finite.mean() < 0.5:
+        return f"{100 * (1 - finite.mean()):.0f} % of the points hold NaN or infinite values"
+    ok = raw[finite]
+    limit = max(1, int(_MAX_IMPLAUSIBLE_SHARE * n))
+    far = int((np.abs(ok[:, :3]) > MAX_PLAUSIBLE_COORDINATE).any(axis=1).sum())
+    if far > limit:
+        return (f"{far} points have a coordinate beyond {MAX_PLAUSIBLE_COORDINATE:.0f} m, which "
+                "no LiDAR measures")
+    inten = ok[:, 3]
+    negative = int((inten < 0).sum())
+    if negative > limit:
+        return f"{negative} points have a negative reflectance"
+    if layout == "kitti":
+        if int((inten > 65535).sum()) > limit:
+            return f"reflectances up to {inten.max():.3g}, beyond any sensor's scale"
+        return None
+    if int((inten > 255).sum()) > limit:
+        return f"intensities up to {inten.max():.3g}, beyond nuScenes' 0-255"
+    ring = ok[:, 4]
+    bad_ring = int(((ring != np.round(ring)) | (ring < 0) | (ring > 127)).sum())
+    if bad_ring > limit:
+        return f"{bad_ring} ring indices are not whole numbers from 0 to 127"
+    return None
+
+
+def _check_layout(path: Path, raw: np.ndarray, layout: str) -> None:
+    problem = bin_layout_problem(raw, layout)
+    if problem is None:
+        return
+    what = {"kitti": "x, y, z, reflectance (KITTI .bin)",
+            "nuscenes": "x, y, z, intensity, ring (nuScenes .pcd.bin)"}[layout]
+    hint = ""
+    if layout == "kitti" and raw.size % 5 == 0 and \
+            bin_layout_problem(raw.reshape(-1, 5), "nuscenes") is None:
+        hint = "; read as 5 float32 per point it is a plausible nuScenes scan: use --format " \
+               "nuscenes (or name the files *.pcd.bin)"
+    raise DataError(path, f"values are implausible for {what}: {problem}{hint}")
 
 
 def read_bin(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -34,25 +161,41 @@ def read_bin(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             infinite coordinate or reflectance are dropped (documented, counted by the caller).
 
     Raises:
-        DataError: the file is missing or its size is not a multiple of 16 bytes.
+        DataError: the file is missing or empty, its size is not a multiple of 16 bytes, or
+            its values are implausible for the layout (:func:`bin_layout_problem`).
     """
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise DataError(path, "scan file does not exist") from None
-    if size % 16 != 0:
-        raise DataError(
-            path,
-            f"size {size} bytes is not a multiple of 16 (4 float32 per point): "
-            "the file is truncated or not a KITTI .bin scan",
-        )
-    raw = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    raw = _bin_records(path, 4)
+    _check_layout(path, raw, "kitti")
     kept = np.isfinite(raw).all(axis=1)
     if kept.all():
         return np.ascontiguousarray(raw[:, :3]), np.ascontiguousarray(raw[:, 3]), kept
     raw = raw[kept]
     return np.ascontiguousarray(raw[:, :3]), np.ascontiguousarray(raw[:, 3]), kept
+
+
+def read_nuscenes_bin(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                   np.ndarray]:
+    """Read a nuScenes ``.pcd.bin`` scan: float32 x, y, z, intensity (0–255), ring index.
+
+    Returns:
+        points: (N, 3) float32 sensor frame [m], finite points only.
+        intensity: (N,) float32 in [0, 1] (the file's 0–255 divided by 255).
+        ring: (N,) int16 the file's ring index (its order: see
+            :func:`dynmap.io.rosbag.detect_ring_order`).
+        kept: (N_file,) bool mask of the file's points that were kept.
+
+    Raises:
+        DataError: missing, empty or truncated file, or implausible values.
+    """
+    path = Path(path)
+    raw = _bin_records(path, 5)
+    _check_layout(path, raw, "nuscenes")
+    kept = np.isfinite(raw).all(axis=1)
+    raw = raw[kept]
+    return (np.ascontiguousarray(raw[:, :3]),
+            np.clip(raw[:, 3] / np.float32(255.0), 0.0, 1.0).astype(np.float32),
+            raw[:, 4].astype(np.int16), kept)
 
 
 def write_bin(path: str | Path, points: np.ndarray, intensity: np.ndarray) -> None:
@@ -100,20 +243,15 @@ def write_semantic_label(path: str | Path, classes: np.ndarray, instances: np.nd
 
 
 def _read_key_values(path: Path) -> dict[str, np.ndarray]:
-    if not path.exists():
-        raise DataError(path, "calibration file does not exist")
     values: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_text(path, "calibration file", whole_lines=False).splitlines(), 1):
         line = line.strip()
         if not line:
             continue
         if ":" not in line:
             raise DataError(path, f"line {lineno}: expected 'KEY: values', got {line[:40]!r}")
         key, rest = line.split(":", 1)
-        try:
-            values[key.strip()] = np.array([float(v) for v in rest.split()], dtype=np.float64)
-        except ValueError:
-            raise DataError(path, f"line {lineno}: non-numeric value for {key.strip()}") from None
+        values[key.strip()] = _numbers(rest.split(), path, f"line {lineno} ({key.strip()})")
     return values
 
 
@@ -248,16 +386,11 @@ def read_poses(path: str | Path, expected: int | None = None) -> np.ndarray:
         DataError: wrong number of values on a line, too few lines, or a non-rigid matrix.
     """
     path = Path(path)
-    if not path.exists():
-        raise DataError(path, "poses file does not exist")
     poses = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_text(path, "poses file").splitlines(), 1):
         if not line.strip():
             continue
-        try:
-            vals = np.array([float(x) for x in line.split()], dtype=np.float64)
-        except ValueError:
-            raise DataError(path, f"line {lineno}: non-numeric value") from None
+        vals = _numbers(line.split(), path, f"line {lineno}")
         if vals.size != 12:
             raise DataError(path, f"line {lineno}: {vals.size} values, expected 12 (3x4 matrix)")
         T = to_homogeneous(vals.reshape(3, 4))
@@ -291,12 +424,7 @@ def lidar_to_camera_poses(lidar_poses: np.ndarray, Tr: np.ndarray) -> np.ndarray
 def read_times(path: str | Path, expected: int | None = None) -> np.ndarray:
     """Read ``times.txt``: (M,) float64 seconds. Raises DataError on too few lines."""
     path = Path(path)
-    if not path.exists():
-        raise DataError(path, "times file does not exist")
-    try:
-        t = np.array([float(x) for x in path.read_text().split()], dtype=np.float64)
-    except ValueError:
-        raise DataError(path, "non-numeric timestamp") from None
+    t = _numbers(_text(path, "times file").split(), path, "timestamps")
     if expected is not None and len(t) < expected:
         raise DataError(path, f"has {len(t)} timestamps but there are {expected} scans")
     return t
@@ -345,21 +473,21 @@ class ObjectLabel:
 
 
 def read_object_labels(path: str | Path) -> tuple[ObjectLabel, ...]:
-    """Read a KITTI ``label_2`` file. Raises DataError on a malformed line."""
+    """Read a KITTI ``label_2`` file (an empty file: a frame without objects).
+
+    Raises:
+        DataError: not text, a line without 15 (or 16) fields, a non-numeric or non-finite
+            value.
+    """
     path = Path(path)
-    if not path.exists():
-        raise DataError(path, "label file does not exist")
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_text(path, "label file").splitlines(), 1):
         f = line.split()
         if not f:
             continue
         if len(f) not in (15, 16):
             raise DataError(path, f"line {lineno}: {len(f)} fields, expected 15 (or 16 with score)")
-        try:
-            v = [float(x) for x in f[1:]]
-        except ValueError:
-            raise DataError(path, f"line {lineno}: non-numeric field") from None
+        v = _numbers(f[1:], path, f"line {lineno}").tolist()
         out.append(ObjectLabel(
             type=f[0], truncated=v[0], occluded=int(v[1]), alpha=v[2], bbox=tuple(v[3:7]),
             dimensions=tuple(v[7:10]), location=tuple(v[10:13]), rotation_y=v[13],

@@ -166,6 +166,76 @@ def write_pcd(path: str | Path, points, fields: dict[str, np.ndarray] | None = N
     atomic_write_bytes(path, buf.getvalue())
 
 
+#: header keys every PCD file has (VERSION and VIEWPOINT are optional)
+_PCD_KEYS = ("FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "POINTS", "DATA")
+#: PCD value types: size in bytes allowed per TYPE letter
+_PCD_SIZES = {"F": (4, 8), "I": (1, 2, 4, 8), "U": (1, 2, 4, 8)}
+
+
+def _check_pcd_header(path: Path, head: bytes) -> tuple[dict[str, list[str]], int]:
+    """The header entries of a PCD file and its length in bytes, checked so that pypcd4 only
+    ever sees a well-formed header.
+
+    Raises:
+        DataError: empty file, no text header, a missing key or an inconsistent entry.
+    """
+    if not head:
+        raise DataError(path, "empty PCD file")
+    entries: dict[str, list[str]] = {}
+    pos = 0
+    while "DATA" not in entries:
+        end = head.find(b"\n", pos)
+        if end < 0:
+            missing = [k for k in _PCD_KEYS if k not in entries]
+            raise DataError(path, "not a PCD file: the header ends before its DATA line "
+                                  f"(missing {', '.join(missing)})")
+        try:
+            line = head[pos:end].decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise DataError(path, "not a PCD file (its header is not text)") from None
+        pos = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        entries[key.upper()] = values
+    missing = [k for k in _PCD_KEYS if k not in entries]
+    if missing:
+        raise DataError(path, f"PCD header lacks {', '.join(missing)}")
+    fields = entries["FIELDS"]
+    if not fields:
+        raise DataError(path, "PCD header names no FIELDS")
+    for key in ("SIZE", "TYPE", "COUNT"):
+        if len(entries[key]) != len(fields):
+            raise DataError(path, f"PCD header has {len(entries[key])} {key} entries for "
+                                  f"{len(fields)} FIELDS")
+    try:
+        sizes = [int(v) for v in entries["SIZE"]]
+        counts = [int(v) for v in entries["COUNT"]]
+        width, height, points = (int(entries[k][0]) for k in ("WIDTH", "HEIGHT", "POINTS"))
+    except (ValueError, IndexError):
+        raise DataError(path, "PCD header: SIZE, COUNT, WIDTH, HEIGHT and POINTS must be "
+                              "whole numbers") from None
+    for name, t, size, count in zip(fields, entries["TYPE"], sizes, counts, strict=True):
+        if size not in _PCD_SIZES.get(t.upper(), ()) or count < 1:
+            raise DataError(path, f"PCD field {name!r}: TYPE {t} with SIZE {size} and COUNT "
+                                  f"{count} is not a valid PCD type")
+    if min(width, height, points) < 0 or points != width * height:
+        raise DataError(path, f"PCD header: POINTS {points} is not WIDTH {width} × HEIGHT "
+                              f"{height}")
+    if "VIEWPOINT" in entries:
+        try:
+            if len([float(v) for v in entries["VIEWPOINT"]]) != 7:
+                raise ValueError
+        except ValueError:
+            raise DataError(path, "PCD header: VIEWPOINT must be 7 numbers (tx ty tz qw qx "
+                                  "qy qz)") from None
+    if not entries["DATA"] or entries["DATA"][0].lower() not in (
+            "ascii", "binary", "binary_compressed"):
+        raise DataError(path, f"PCD header: unknown DATA {' '.join(entries['DATA'])!r}")
+    entries["_record_bytes"] = [str(sum(a * b for a, b in zip(sizes, counts, strict=True)))]
+    return entries, pos
+
+
 def read_pcd(path: str | Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Read a PCD file.
 
@@ -174,18 +244,37 @@ def read_pcd(path: str | Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
         viewpoint: (7,) float64 ``tx ty tz qw qx qy qz`` from the VIEWPOINT header.
 
     Raises:
-        DataError: missing file, unreadable PCD, or no x/y/z fields.
+        DataError: missing file, a header that is not PCD, data shorter than the header's
+            POINTS (a truncated file), or no x/y/z fields.
     """
     from pypcd4 import PointCloud
 
     path = Path(path)
     if not path.exists():
         raise DataError(path, "PCD file does not exist")
+    if path.is_dir():
+        raise DataError(path, "is a folder, not a PCD file")
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    entries, header_bytes = _check_pcd_header(path, head)
+    points = int(entries["POINTS"][0])
+    encoding = entries["DATA"][0].lower()
+    if encoding == "binary":
+        need = points * int(entries["_record_bytes"][0])
+        have = path.stat().st_size - header_bytes
+        if have < need:
+            raise DataError(path, f"truncated PCD file: the header says {points:,} points "
+                                  f"({need:,} bytes) but the file holds "
+                                  f"{have // max(int(entries['_record_bytes'][0]), 1):,}")
     try:
         pc = PointCloud.from_path(path)
-    except Exception as exc:  # pypcd4 raises assorted errors on bad headers / truncated data
-        raise DataError(path, f"cannot read PCD: {exc}") from None
+    except Exception as exc:  # pypcd4 raises assorted errors on bad data
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DataError(path, f"unreadable PCD data ({encoding}): {reason}") from None
     data = pc.pc_data
+    if len(data) != points:
+        raise DataError(path, f"truncated PCD file: the header says {points:,} points but the "
+                              f"file holds {len(data):,}")
     names = data.dtype.names or ()
     if not {"x", "y", "z"} <= set(names):
         raise DataError(path, f"PCD has no x, y, z fields (fields: {', '.join(names)})")

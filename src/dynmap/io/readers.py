@@ -8,9 +8,12 @@
 | `rosbag`        | ROS 1 `.bag` / ROS 2 bag folder, `sensor_msgs/PointCloud2` + odometry/tf  |
 | `dmb`           | Dynamic Map Benchmark: `pcd/NNNNNN.pcd` (world frame, pose in the   |
 |                 | VIEWPOINT header) and `gt_cloud.pcd`                                 |
+| `nuscenes`      | nuScenes `*.pcd.bin` scans (x, y, z, intensity 0–255, ring; HDL-32E), |
+|                 | a folder of them or a dataroot with `samples/LIDAR_TOP`              |
 
 Every reader returns :class:`~dynmap.io.frame.Frame` with points in the sensor frame, and
-raises :class:`~dynmap.errors.DataError` naming the file for bad input. Points with a NaN or
+raises :class:`~dynmap.errors.DataError` naming the file for bad input (a missing, empty,
+truncated or garbled file; values implausible for the layout). Points with a NaN or
 infinite coordinate are dropped (the count is in ``Frame.dropped_points``; per-point arrays
 such as labels are dropped with them).
 """
@@ -18,6 +21,7 @@ such as labels are dropped with them).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -25,14 +29,42 @@ from dynmap.classes import semantickitti_to_dynamic
 from dynmap.errors import DataError
 from dynmap.geometry import pose_from_viewpoint
 from dynmap.io import kitti
-from dynmap.io.dataset import DatasetReader, scan_files
+from dynmap.io.dataset import DatasetReader, layout_hint, scan_files
 from dynmap.io.frame import Frame
 from dynmap.io.pointcloud import read_pcd
-from dynmap.io.rosbag import RosbagReader, is_rosbag
-from dynmap.sensors import HDL64E, SensorModel
+from dynmap.io.rosbag import RosbagReader, detect_ring_order, is_rosbag
+from dynmap.sensors import HDL32E, HDL64E, SensorModel
 
-__all__ = ["READERS", "DatasetReader", "DmbReader", "FolderReader", "KittiObjectReader",
-           "RosbagReader", "SemanticKittiReader", "detect_format", "open_dataset"]
+__all__ = ["READERS", "DatasetFormat", "DatasetReader", "DmbReader", "FolderReader",
+           "KittiObjectReader", "NuScenesReader", "RosbagReader", "SemanticKittiReader",
+           "detect_format", "open_dataset", "pcd_scan"]
+
+#: ``--format`` values: ``auto`` (detect) or a key of :data:`READERS`
+DatasetFormat = Literal["auto", "kitti-object", "semantickitti", "folder", "dmb", "rosbag",
+                        "nuscenes"]
+NUSCENES_SUFFIX = ".pcd.bin"
+
+
+def pcd_scan(path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None,
+                                  np.ndarray]:
+    """A PCD scan in the sensor frame: (N, 3) float32 points, (N,) float32 intensity or None,
+    (N,) int16 ring or None (as stored), and the (N_file,) bool mask of the points kept
+    (finite coordinates and intensity).
+
+    Raises:
+        DataError: unreadable PCD, no x/y/z (see :func:`dynmap.io.pointcloud.read_pcd`).
+    """
+    fields, _ = read_pcd(path)
+    xyz = np.stack([fields["x"], fields["y"], fields["z"]], 1).astype(np.float32)
+    inten = fields.get("intensity")
+    kept = np.isfinite(xyz).all(1)
+    if inten is not None:
+        inten = inten.astype(np.float32)
+        kept &= np.isfinite(inten)
+    ring = fields.get("ring")
+    return (np.ascontiguousarray(xyz[kept]),
+            None if inten is None else np.ascontiguousarray(inten[kept]),
+            None if ring is None else ring[kept].astype(np.int16), kept)
 
 
 class KittiObjectReader(DatasetReader):
@@ -124,50 +156,89 @@ class FolderReader(DatasetReader):
     Poses, if any, come from a KITTI-format file (12 values per line) of *LiDAR* poses
     (sensor → world): ``poses`` if given, else ``poses.txt`` in the folder. A PCD's
     ``intensity`` field is used where present, and its ``ring`` field gives beam indices.
+    nuScenes ``*.pcd.bin`` files are read as :class:`NuScenesReader` reads them.
     """
 
     format = "folder"
+    #: which scan files the folder may hold
+    suffixes: tuple[str, ...] = (".bin", ".pcd")
 
     def __init__(self, root: str | Path, sensor: SensorModel = HDL64E,
                  poses: str | Path | None = None) -> None:
         super().__init__(root, sensor)
-        folder = self.root / "velodyne" if (self.root / "velodyne").is_dir() else self.root
-        bins = scan_files(folder, ".bin")
-        pcds = scan_files(folder, ".pcd")
-        if bins and pcds:
-            raise DataError(folder, "holds both .bin and .pcd scans; keep one kind per folder")
-        self._scans = bins or pcds
-        if not self._scans:
-            raise DataError(folder, "no .bin or .pcd scans found")
-        self.ordered = bool(bins)
-        self.frame_ids = [p.stem for p in self._scans]
+        folder = self._scan_folder()
+        found = {suffix: scan_files(folder, suffix) for suffix in self.suffixes}
+        kinds = [k for k, files in found.items() if files]
+        if len(kinds) > 1:
+            raise DataError(folder, f"holds both {' and '.join(kinds)} scans; keep one kind "
+                                    "per folder")
+        if not kinds:
+            raise DataError(folder, f"no {' or '.join(self.suffixes)} scans found"
+                            + layout_hint(folder))
+        self._scans = found[kinds[0]]
+        self.nuscenes = all(p.name.endswith(NUSCENES_SUFFIX) for p in self._scans)
+        self.ordered = kinds[0] == ".bin" and not self.nuscenes
+        self.frame_ids = [p.name.removesuffix(NUSCENES_SUFFIX) if self.nuscenes else p.stem
+                          for p in self._scans]
         poses_path = Path(poses) if poses is not None else self.root / "poses.txt"
         self.poses = None
         if poses is not None or poses_path.exists():
             self.poses = kitti.read_poses(poses_path, expected=len(self._scans))
             self.has_poses = True
+        self.ring_order = "top-first"
+        if self.nuscenes:
+            probe = kitti.read_nuscenes_bin(self._scans[0])
+            self.ring_order = detect_ring_order(probe[0], probe[2])
+
+    def _scan_folder(self) -> Path:
+        return self.root / "velodyne" if (self.root / "velodyne").is_dir() else self.root
 
     def read(self, index: int) -> Frame:
         scan = self._scans[index]
         ring = None
-        if scan.suffix == ".bin":
+        if self.nuscenes:
+            points, intensity, ring, kept = kitti.read_nuscenes_bin(scan)
+            if ring.size and ring.max() >= self.sensor.rows:
+                raise DataError(scan, f"ring index {int(ring.max())} does not exist on the "
+                                      f"{self.sensor.name} ({self.sensor.rows} beams); give "
+                                      "the right --sensor")
+            if self.ring_order == "bottom-first":
+                ring = (self.sensor.rows - 1 - ring).astype(np.int16)
+        elif scan.suffix == ".bin":
             points, intensity, kept = kitti.read_bin(scan)
         else:
-            fields, _ = read_pcd(scan)
-            xyz = np.stack([fields["x"], fields["y"], fields["z"]], 1).astype(np.float32)
-            inten = fields.get("intensity")
-            kept = np.isfinite(xyz).all(1)
-            if inten is not None:
-                inten = inten.astype(np.float32)
-                kept &= np.isfinite(inten)
-            points = np.ascontiguousarray(xyz[kept])
-            intensity = None if inten is None else np.ascontiguousarray(inten[kept])
-            if "ring" in fields:
-                ring = fields["ring"][kept].astype(np.int16)
+            points, intensity, ring, kept = pcd_scan(scan)
+        if not kept.any():
+            raise DataError(scan, "scan holds no points with finite coordinates")
         return Frame(
-            index=index, frame_id=scan.stem, points=points, intensity=intensity, ring=ring,
-            pose=None if self.poses is None else self.poses[index], source=scan,
+            index=index, frame_id=self.frame_ids[index], points=points, intensity=intensity,
+            ring=ring, pose=None if self.poses is None else self.poses[index], source=scan,
             dropped_points=int((~kept).sum()), kept_mask=None if kept.all() else kept)
+
+
+class NuScenesReader(FolderReader):
+    """nuScenes LiDAR scans: ``*.pcd.bin`` files of float32 x, y, z, intensity (0–255) and
+    ring index, from the HDL-32E (the default sensor here), in the sensor frame.
+
+    ``root`` is a folder of such files (e.g. ``samples/LIDAR_TOP``) or a nuScenes dataroot
+    holding ``samples/LIDAR_TOP``. Intensity is divided by 255; the ring gives each point's
+    beam (its order, bottom or top first, is found from the first scan's elevations), so the
+    ordered projection needs no point order. Poses: a KITTI-format ``poses.txt`` of LiDAR
+    poses in the folder (or ``poses``), as for ``folder``; nuScenes' own pose tables are not
+    read.
+    """
+
+    format = "nuscenes"
+    suffixes = (NUSCENES_SUFFIX,)
+
+    def __init__(self, root: str | Path, sensor: SensorModel = HDL32E,
+                 poses: str | Path | None = None) -> None:
+        super().__init__(root, sensor, poses)
+        self.sensor_source = "ring"  # the HDL-32E's beams come with every point
+
+    def _scan_folder(self) -> Path:
+        lidar = self.root / "samples" / "LIDAR_TOP"
+        return lidar if lidar.is_dir() else self.root
 
 
 class DmbReader(DatasetReader):
@@ -190,9 +261,15 @@ class DmbReader(DatasetReader):
     def read(self, index: int) -> Frame:
         scan = self._scans[index]
         fields, vp = read_pcd(scan)
-        pose = pose_from_viewpoint(vp)
+        try:
+            pose = pose_from_viewpoint(vp)
+        except ValueError as exc:
+            raise DataError(scan, f"VIEWPOINT {' '.join(f'{v:g}' for v in vp)} is not a pose "
+                                  f"(tx ty tz qw qx qy qz): {exc}") from None
         xyz = np.stack([fields["x"], fields["y"], fields["z"]], 1).astype(np.float64)
         kept = np.isfinite(xyz).all(1)
+        if not kept.any():
+            raise DataError(scan, "scan holds no points with finite coordinates")
         local = (xyz[kept] - pose[:3, 3]) @ pose[:3, :3]  # world → sensor: Rᵀ (p − t)
         dynamic = None
         if "intensity" in fields:
@@ -213,15 +290,22 @@ class DmbReader(DatasetReader):
 
 READERS: dict[str, type[DatasetReader]] = {
     cls.format: cls for cls in (KittiObjectReader, SemanticKittiReader, FolderReader, DmbReader,
-                                RosbagReader)
+                                RosbagReader, NuScenesReader)
 }
 
 
 def detect_format(path: str | Path) -> str:
-    """Guess the layout of a dataset folder (see the module table)."""
+    """Guess the layout of a dataset folder (see the module table).
+
+    Raises:
+        DataError: the path does not exist, or is a file that is no dataset (with a hint).
+    """
     path = Path(path)
     if is_rosbag(path):
         return "rosbag"
+    if path.is_file():
+        raise DataError(path, "is a file, not a dataset folder: give the folder that holds "
+                              "the scans (or a ROS .bag file)")
     if (path / "pcd").is_dir():
         return "dmb"
     if (path / "velodyne").is_dir():
@@ -230,6 +314,9 @@ def detect_format(path: str | Path) -> str:
         if (path / "labels").is_dir() or (path / "calib.txt").exists():
             return "semantickitti"
         return "folder"
+    if (path / "samples" / "LIDAR_TOP").is_dir() or \
+            (path.is_dir() and any(path.glob(f"*{NUSCENES_SUFFIX}"))):
+        return "nuscenes"
     if path.is_dir():
         return "folder"
     raise DataError(path, "dataset folder does not exist")
@@ -242,5 +329,8 @@ def open_dataset(path: str | Path, format: str = "auto", **options) -> DatasetRe
         cls = READERS[fmt]
     except KeyError:
         raise ValueError(f"unknown dataset format {fmt!r}; known: {', '.join(READERS)}") from None
+    if fmt != "rosbag" and Path(path).is_file():
+        raise DataError(path, "is a file, not a dataset folder: give the folder that holds "
+                              "the scans")
     return cls(path, **options)
 
