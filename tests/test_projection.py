@@ -12,9 +12,11 @@ from dynmap.projection import (
     back_project,
     estimate_elevation_table,
     project_scan,
+    ring_problem,
     rings_from_scan_order,
+    scan_rings,
 )
-from dynmap.sensors import HDL64E, SensorModel
+from dynmap.sensors import HDL32E, HDL64E, SensorModel
 
 SMALL = SensorModel("small", (10.0, 6.0, 3.0, 1.0, -1.0, -4.0, -8.0, -12.0), cols=32)
 
@@ -289,6 +291,61 @@ def test_rings_from_scan_order_with_a_missing_beam():
     np.testing.assert_array_equal(ring, truth[keep])
     table = estimate_elevation_table(pts[keep], ring, 64)
     np.testing.assert_allclose(table[1:], HDL64E.elevations_deg[1:], atol=1e-3)
+
+
+def test_ring_problem_flags_cropped_scans_and_accepts_full_ones():
+    pts, truth = _kitti_ordered_scan(HDL64E, per_ring=200)
+    assert ring_problem(pts, rings_from_scan_order(pts, HDL64E), HDL64E) is None
+    front = np.abs(np.arctan2(pts[:, 1], pts[:, 0])) < np.radians(45)  # a camera crop
+    ring = rings_from_scan_order(pts[front], HDL64E)
+    assert len(np.unique(ring)) == 1  # the crop never wraps: one "beam"
+    assert "cropped" in ring_problem(pts[front], ring, HDL64E)
+    assert ring_problem(pts[front], truth[front], HDL64E) is None  # true beams pass
+    shuffled = truth.copy()
+    np.random.default_rng(0).shuffle(shuffled)
+    assert "fall" in ring_problem(pts, shuffled, HDL64E)
+    assert ring_problem(pts[:0], truth[:0], HDL64E) is None
+
+
+def test_ring_problem_checks_each_row_against_the_sensor_table():
+    """A 32-beam scan taken for an HDL-64E: its 32 beams pass the count and fall in order,
+    but sit on rows whose elevations they do not have."""
+    pts, truth = _kitti_ordered_scan(HDL32E, per_ring=200)
+    assert ring_problem(pts, truth, HDL32E) is None
+    ring = rings_from_scan_order(pts, HDL64E)
+    assert len(np.unique(ring)) >= HDL64E.rows // 2
+    assert "elevation table" in ring_problem(pts, ring, HDL64E)
+    # a constant offset of the whole table (KITTI's unit sits ~0.8 deg up) is no problem
+    lifted, truth64 = _kitti_ordered_scan(HDL64E, per_ring=200)
+    r = np.linalg.norm(lifted, axis=1)
+    el = np.arcsin(lifted[:, 2] / r) + np.radians(0.8)
+    xy = np.cos(el) / np.cos(np.arcsin(lifted[:, 2] / r))
+    lifted = np.stack([lifted[:, 0] * xy, lifted[:, 1] * xy, r * np.sin(el)], 1)
+    assert ring_problem(lifted.astype(np.float32), truth64, HDL64E) is None
+
+
+def test_scan_rings_verify_falls_back_to_none_and_takes_modes():
+    pts, truth = _kitti_ordered_scan(HDL64E, per_ring=200)
+    front = np.abs(np.arctan2(pts[:, 1], pts[:, 0])) < np.radians(45)
+    assert scan_rings(pts[front], HDL64E, ordered=True) is not None  # trusted: one row
+    assert scan_rings(pts[front], HDL64E, ordered=True, verify=True) is None
+    assert scan_rings(pts[front], HDL64E, ordered="auto") is None
+    np.testing.assert_array_equal(scan_rings(pts, HDL64E, ordered="auto"), truth)
+    assert scan_rings(pts, HDL64E, ordered="no") is None
+    with pytest.raises(ValueError, match="auto, yes or no"):
+        scan_rings(pts, HDL64E, ordered="maybe")
+
+
+def test_ring_problem_on_real_full_and_cropped_scans(shared_data):
+    from dynmap.io.readers import open_dataset
+
+    full = open_dataset(shared_data / "kitti_object" / "training", "kitti-object")[0]
+    assert ring_problem(full.points, rings_from_scan_order(full.points), HDL64E) is None
+    az = np.degrees(np.arctan2(full.points[:, 1], full.points[:, 0]))
+    crop = full.points[np.abs(az) < 40]  # cropped here, in the scan's own order
+    assert ring_problem(crop, rings_from_scan_order(crop), HDL64E) is not None
+    fov = open_dataset(shared_data / "kitti_object_fovcrop" / "training", "kitti-object")[0]
+    assert ring_problem(fov.points, rings_from_scan_order(fov.points), HDL64E) is not None
 
 
 def _plane_and_wall_scan():

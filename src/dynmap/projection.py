@@ -463,15 +463,77 @@ def rings_from_scan_order(points: np.ndarray, sensor: SensorModel = HDL64E,
     return row_of_run[runs].astype(np.int16)
 
 
+def ring_problem(points: np.ndarray, ring: np.ndarray, sensor: SensorModel = HDL64E,
+                 min_points: int = 16) -> str | None:
+    """Why recovered beam indices are implausible for ``sensor``, or None when they look right.
+
+    A scan cropped to the camera's view (KITTI ``velodyne_reduced`` style) never sweeps the
+    full circle, so :func:`rings_from_scan_order` finds one beam (every point on row 0). The
+    checks: at least half of the sensor's beams hold ``min_points`` points, and the beams'
+    median elevations fall from the top beam down (at least 90 % of neighbouring pairs).
+
+    Args:
+        points: (N, 3) float32 sensor frame [m].
+        ring: (N,) beam index per point (0 = top beam).
+    """
+    points = _check_points(points)
+    ring = np.asarray(ring)
+    if len(points) == 0:
+        return None
+    counts = np.bincount(ring.astype(np.int64), minlength=sensor.rows)
+    used = np.flatnonzero(counts >= min_points)
+    if len(used) < sensor.rows // 2:
+        return (f"only {len(used)} of the sensor's {sensor.rows} beams hold points (a scan "
+                "cropped to part of the circle has no beam order)")
+    elev = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    med = np.array([np.median(elev[ring == r]) for r in used])
+    falling = np.mean(np.diff(med) < 0)
+    if falling < 0.9:
+        return (f"beam elevations do not fall from the top beam down ({falling:.0%} of "
+                "neighbouring beams in order)")
+    return _row_elevation_problem(med, used, sensor)
+
+
+#: a recovered beam whose median elevation, after the scan's constant offset, lies farther
+#: than this from the sensor table's row is on the wrong row (real KITTI units stay within
+#: 0.85 deg of the nominal HDL-64E table; a row of another sensor is off by several degrees)
+ROW_ELEVATION_TOLERANCE_DEG = 1.5
+
+
+def _row_elevation_problem(med: np.ndarray, rows: np.ndarray, sensor: SensorModel,
+                           max_share: float = 0.25) -> str | None:
+    """Per-row check of ``ring_problem``: the beams' median elevations ``med`` [deg] on
+    ``rows`` against the sensor's table, up to a constant offset (a unit's own table sits
+    apart from the nominal one); None when at most ``max_share`` rows are off."""
+    d = med - np.asarray(sensor.elevations_deg)[rows]
+    d -= np.median(d)
+    off = np.abs(d) > ROW_ELEVATION_TOLERANCE_DEG
+    if off.mean() > max_share:
+        return (f"{int(off.sum())} of {len(rows)} beams lie more than "
+                f"{ROW_ELEVATION_TOLERANCE_DEG} deg from the {sensor.name} elevation table (up "
+                f"to {np.abs(d).max():.1f} deg): not this sensor's beam order")
+    return None
+
+
 def scan_rings(points: np.ndarray, sensor: SensorModel, ring: np.ndarray | None = None,
-               ordered: bool = False) -> np.ndarray | None:
+               ordered: bool | str = False, verify: bool = False) -> np.ndarray | None:
     """Beam index per point for the ordered path: ``ring`` if given, else recovered from the
     KITTI point order when ``ordered`` (:func:`rings_from_scan_order`); None = the unordered
-    path. The one place a scan's beams are recovered."""
+    path. With ``verify``, recovered beams that fail :func:`ring_problem` (e.g. a
+    camera-cropped scan) give None too. ``ordered`` may also be ``"yes"`` (True), ``"no"``
+    (False) or ``"auto"`` (True with ``verify``). The one place a scan's beams are
+    recovered."""
+    if isinstance(ordered, str):
+        if ordered not in ("auto", "yes", "no"):
+            raise ValueError(f"ordered must be auto, yes or no, not {ordered!r}")
+        ordered, verify = ordered != "no", verify or ordered == "auto"
     if ring is not None:
         return np.asarray(ring)
     if ordered and len(points):
-        return rings_from_scan_order(points, sensor)
+        rings = rings_from_scan_order(points, sensor)
+        if verify and ring_problem(points, rings, sensor) is not None:
+            return None
+        return rings
     return None
 
 
