@@ -244,7 +244,8 @@ def write_semantic_label(path: str | Path, classes: np.ndarray, instances: np.nd
 
 def _read_key_values(path: Path) -> dict[str, np.ndarray]:
     values: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(_text(path, "calibration file", whole_lines=False).splitlines(), 1):
+    text = _text(path, "calibration file", whole_lines=False)
+    for lineno, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line:
             continue
