@@ -18,3 +18,12 @@ def test_data_error_pickles_with_path_and_problem():
 def test_data_error_without_path_pickles():
     err = pickle.loads(pickle.dumps(DataError(None, "no scans selected")))
     assert err.path is None and str(err) == "no scans selected"
+
+
+def test_missing_channel_error_pickles_with_its_channel():
+    from dynmap.errors import MissingChannelError
+
+    err = pickle.loads(pickle.dumps(MissingChannelError(Path("a.pcd"), "no intensity",
+                                                        channel="intensity")))
+    assert isinstance(err, DataError) and err.channel == "intensity"
+    assert str(err) == "a.pcd: no intensity"

@@ -57,7 +57,7 @@ class StaticMapper:
 
     def add_scan(self, points: np.ndarray, intensity: np.ndarray | None = None,
                  pose: np.ndarray | None = None, *, ring: np.ndarray | None = None,
-                 ordered: bool = False, p: np.ndarray | None = None,
+                 ordered: bool | str = False, p: np.ndarray | None = None,
                  timer: StageTimer | None = None) -> ScanResult:
         """Insert one scan.
 

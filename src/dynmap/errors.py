@@ -19,3 +19,19 @@ class DataError(ValueError):
     def __reduce__(self):
         # Pickle by the constructor's own two arguments (worker processes send errors back).
         return (type(self), (self.path, self.problem))
+
+
+class MissingChannelError(DataError):
+    """A scan lacks an input the model takes (e.g. no intensity for an intensity model).
+
+    Attributes:
+        channel: the missing input channel, e.g. ``"intensity"``.
+    """
+
+    def __init__(self, path: str | Path | None, problem: str, channel: str = "intensity"
+                 ) -> None:
+        super().__init__(path, problem)
+        self.channel = channel
+
+    def __reduce__(self):
+        return (type(self), (self.path, self.problem, self.channel))

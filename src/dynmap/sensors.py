@@ -10,6 +10,7 @@ right as a driver would see it. Everything here is pure: arrays in, arrays out.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -118,6 +119,8 @@ VLP16 = SensorModel("vlp16", _uniform(15.0, -15.0, 16), cols=1024, max_range=100
 OS1_128 = SensorModel("os1-128", _uniform(22.5, -22.5, 128), cols=2048, max_range=120.0)
 
 SENSORS: dict[str, SensorModel] = {s.name: s for s in (HDL64E, HDL32E, VLP16, OS1_128)}
+#: the registered sensor names, as a type for configuration fields (the keys of SENSORS)
+SensorName = Literal["hdl64e", "hdl32e", "vlp16", "os1-128"]
 
 
 def get_sensor(name: str) -> SensorModel:

@@ -33,6 +33,14 @@ class StageTimer:
     def add(self, stage: str, seconds: float) -> None:
         self.samples[stage].append(float(seconds))
 
+    def add_to_last(self, stage: str, seconds: float) -> None:
+        """Charge ``seconds`` more to the latest sample of ``stage`` (work of the same scan
+        done elsewhere); a new sample if there is none."""
+        if self.samples[stage]:
+            self.samples[stage][-1] += float(seconds)
+        else:
+            self.add(stage, seconds)
+
     def summary(self) -> dict[str, dict[str, float]]:
         """Per stage: count, median_ms, p95_ms, mean_ms, total_s."""
         out = {}

@@ -61,3 +61,41 @@ def test_merge_matches_a_plain_python_sum(spread):
         np.testing.assert_allclose(getattr(got, name), [want[c][j] for c in cells], rtol=1e-6)
     empty = GridPart(config, np.zeros((0, 3), np.int32), *np.zeros((4, 0), np.float32))
     assert len(GridPart.merge([empty, empty])) == 0
+
+
+def test_needed_bytes_do_not_depend_on_how_the_map_was_built():
+    """"map MB" is the memory the map needs: the same for a map grown from a small capacity,
+    one allocated large, one saved and loaded (a resumed run), the sum of its parts and of
+    its shards (Ray), unlike the capacity the arrays happen to hold."""
+    from dynmap.io.mapfiles import load_map, save_map
+
+    rng = np.random.default_rng(7)
+    scans = [(rng.normal(0, 6, (300, 3)), rng.normal(0, 2, 3)) for _ in range(4)]
+
+    def build(capacity, chunk=slice(None)):
+        grid = CountingGrid(map_config("dynmap", voxel_size=0.5, track_probability=True),
+                            capacity_blocks=capacity)
+        for pts, t in scans[chunk]:
+            pose = np.eye(4)
+            pose[:3, 3] = t
+            grid.insert_scan(pts, pose, np.full(len(pts), 0.3, np.float32))
+        return grid
+
+    small, large = build(16), build(1 << 14)
+    assert small.memory_bytes != large.memory_bytes  # what the allocator holds differs
+    assert small.needed_bytes == large.needed_bytes > 0
+    ncell = small.block_size ** 3
+    blocks = len(np.unique(small.to_cells().keys // small.block_size, axis=0))  # observed
+    # α, β, Σp, end count (float32) and the hit stamp (int32) per cell; per block its
+    # coordinates (3 int32) and two hash slots (int64 key + int32 index)
+    assert small.needed_bytes == blocks * (ncell * (4 + 4 + 4 + 4 + 4) + 3 * 4 + 2 * 12)
+    merged = GridPart.merge([GridPart.of(build(16, slice(0, 2))),
+                             GridPart.of(build(64, slice(2, 4)))]).grid()
+    assert merged.needed_bytes == small.needed_bytes
+    assert sum(s.needed_bytes for s in small.partition(3)) == small.needed_bytes
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        save_map(Path(tmp) / "m.npz", small)
+        assert load_map(Path(tmp) / "m.npz").needed_bytes == small.needed_bytes

@@ -113,6 +113,8 @@ def test_ray_map_equals_single_process(local_ray, moving_seq, tiny_model, single
     assert m["dropped_points"] == ref["dropped_points"] == 3
     same_scores(ref, m, EXACT)
     assert m["methods"]["em"]["iterations"] == ref["methods"]["em"]["iterations"]
+    for name in METHODS:  # the memory the map needs, not what the merge allocated
+        assert m["methods"][name]["map_MB"] == ref["methods"][name]["map_MB"], name
     # the same files as a single-process run
     for rel in ("static_map.ply", "static_map.pcd", "comparison.md", "config.yaml",
                 "pictures/fig5_dynamic_removal.png", "pictures/static_map_top.png"):
@@ -140,6 +142,8 @@ def test_sharded_map_and_streamed_export(local_ray, moving_seq, tiny_model, sing
     # EM per shard stops at the round the single-process EM stops at
     assert m["methods"]["em"]["iterations"] == ref["methods"]["em"]["iterations"]
     same_scores(ref, m, ("all-static", "em"))
+    for name in ("all-static", "em", "dynmap"):  # the shards add up to the whole map
+        assert m["methods"][name]["map_MB"] == ref["methods"][name]["map_MB"], name
     assert m["main_method"] == "dynmap"
     ply = read_ply(out / "static_map.ply")
     pcd, _ = read_pcd(out / "static_map.pcd")

@@ -140,7 +140,7 @@ def test_resume_after_a_real_kill_gives_the_uninterrupted_map(tiny_seq, tmp_path
         np.testing.assert_array_equal(a.keys, b.keys)
         np.testing.assert_array_equal(a.alpha, b.alpha)
         np.testing.assert_array_equal(a.beta, b.beta)
-        for key in ("dynamic_cells_removed", "static_cells_kept", "SA", "DA"):
+        for key in ("dynamic_cells_removed", "static_cells_kept", "SA", "DA", "map_MB"):
             assert resumed["methods"][name][key] == straight["methods"][name][key]
     assert resumed["labelled_scans"] == straight["labelled_scans"] == 4
 

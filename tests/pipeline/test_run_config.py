@@ -134,3 +134,56 @@ def test_results_are_typed_and_read_back(tiny_seq, tmp_path):
     assert [r["key"] for r in rows] == ["em"] and rows[0]["method"] == "EM (Hähnel et al.)"
     with pytest.raises(ValueError):
         RunResults.model_validate({**raw, "typo": 1})
+
+
+# ----------------------------------------------------------------------------- one source of truth
+
+
+def test_the_preset_is_the_mapping_unless_given():
+    from dynmap.mapping.config import map_config
+
+    assert MapRunConfig(data=".", preset="paper").mapping == map_config("paper")
+    assert MapRunConfig(data=".").mapping == map_config("dynmap")
+    cfg = MapRunConfig(data=".", preset="paper", mapping=map_config("paper", voxel_size=0.5))
+    assert cfg.preset_overrides() == {"voxel_size": 0.5}
+    assert cfg.describe_preset() == "paper with voxel_size 0.5"
+    assert MapRunConfig(data=".", preset="paper").describe_preset() == "paper"
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("methods", ["dynmapp"]), ("format", "kitty"), ("backend", "onyx"), ("preset", "papr"),
+    ("sensor", "hdl65"), ("ordered", "maybe"), ("missing_intensity", "ignore"),
+    ("threads", 0)])
+def test_settings_are_typed(field, value):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError) as e:
+        MapRunConfig(data=".", **{field: value})
+    assert e.value.errors()[0]["loc"] == (field,)  # the error names the setting
+
+
+def test_config_yaml_says_what_ran(tiny_seq, tmp_path):
+    """The paper preset maps with the paper's update (a Python caller gives no mapping), and
+    config.yaml records the mean-p tracking the dynmap/oracle grids ran with (Fig. 4)."""
+    import yaml
+
+    from dynmap.io.mapfiles import load_map
+    from dynmap.mapping.config import map_config
+    from dynmap.pipeline.mapping import run_maps
+
+    cfg = MapRunConfig(data=str(tiny_seq), preset="paper", methods=["all-static", "oracle"],
+                       sensor="vlp16")
+    run_maps(cfg, tmp_path / "a", progress=False)
+    written = yaml.safe_load((tmp_path / "a" / "config.yaml").read_text())
+    assert written["preset"] == "paper"
+    assert written["mapping"] == map_config("paper").model_dump(mode="json")
+    ran = {name: load_map(tmp_path / "a" / "maps" / f"{name}.npz").config
+           for name in ("all-static", "oracle")}
+    assert not ran["all-static"].hit_precedence and ran["all-static"].surface_margin == 0
+    assert written["mean_probability_maps"] is True
+    assert ran["oracle"].track_probability and not ran["all-static"].track_probability
+    off = cfg.model_copy(update={"mean_probability_maps": False})
+    run_maps(off, tmp_path / "b", progress=False)
+    assert not load_map(tmp_path / "b" / "maps" / "oracle.npz").config.track_probability
+    assert yaml.safe_load((tmp_path / "b" / "config.yaml").read_text())[
+        "mean_probability_maps"] is False

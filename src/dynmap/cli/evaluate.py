@@ -10,8 +10,12 @@ from dynmap.cli.app import app, fail
 from dynmap.cli.predict import (
     OPT_DEVICE,
     OPT_INTENSITY_MEAN,
+    OPT_MISSING_INTENSITY,
+    OPT_ORDERED,
+    OPT_OVERWRITE,
     OPT_SENSOR,
     OPT_THREADS,
+    interrupted_without_checkpoint,
     parse_intensity_mean,
 )
 
@@ -36,12 +40,15 @@ def evaluate(
                                 "sits beside the checkpoint)."),
     device: str = OPT_DEVICE,
     sensor: str = OPT_SENSOR,
+    ordered: str = OPT_ORDERED,
     max_scans: int = typer.Option(None, help="Evaluate at most this many scans per dataset."),
     figures: int = typer.Option(3, help="Fig. 1 pictures per dataset (camera image with p, "
                                 "range image with p, ground truth), frames evenly spread; "
                                 "0 = none."),
     threads: int = OPT_THREADS,
     intensity_mean: str = OPT_INTENSITY_MEAN,
+    missing_intensity: str = OPT_MISSING_INTENSITY,
+    overwrite: bool = OPT_OVERWRITE,
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """IoU (static, dynamic, mean) of a model on labelled scans, counted on points (each point
@@ -52,8 +59,9 @@ def evaluate(
     from dynmap.pipeline.evaluate import evaluate_dataset, evaluate_datasets, summary_tables
 
     options = dict(format=format, view=view, backend=backend, device=device, sensor=sensor,
-                   max_scans=max_scans, threads=threads, figures=figures,
-                   intensity_mean=parse_intensity_mean(intensity_mean), progress=progress)
+                   ordered=ordered, max_scans=max_scans, threads=threads, figures=figures,
+                   intensity_mean=parse_intensity_mean(intensity_mean), progress=progress,
+                   missing_intensity=missing_intensity, overwrite=overwrite)
     try:
         if len(data) == 1:
             result = evaluate_dataset(model, data[0], out, **options)
@@ -63,6 +71,8 @@ def evaluate(
             result = evaluate_datasets(model, data, out, **options)
     except (DataError, ValueError) as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        interrupted_without_checkpoint(out)
     for title, table in summary_tables(result):
         typer.echo(f"\n{title}\n{table.plain()}")
     typer.echo(f"\nwrote {out / 'metrics.json'} and {out / 'report.md'}")

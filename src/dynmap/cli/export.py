@@ -25,16 +25,27 @@ def export_checkpoint(model: str | Path, out: Path, half_checkpoint: Path | None
 
     from dynmap.model.checkpoint import load_checkpoint, save_checkpoint
     from dynmap.model.export import OnnxPredictor, TorchPredictor, export_onnx
-    from dynmap.model.resolve import resolve_model, sensor_from_meta
+    from dynmap.model.resolve import SOURCE_KEY, file_sha256, resolve_model, sensor_from_meta
+    from dynmap.pipeline.outdir import check_output_file
 
+    if Path(out).suffix != ".onnx":
+        raise ValueError(f"{out}: the ONNX file to write must end in .onnx")
+    for value, name in ((width, "width"), (height, "height"), (opset, "opset")):
+        if value is not None and value < 1:
+            raise ValueError(f"--{name} must be a positive number, got {value}")
+    check_output_file(out, "ONNX file")
+    if half_checkpoint is not None:
+        check_output_file(half_checkpoint, "float16 checkpoint")
     src = resolve_model(model)
     if src.suffix == ".onnx":
         raise ValueError(f"{src} is already an ONNX file; give a .pt checkpoint")
     net, meta = load_checkpoint(src)
     result: dict = {"source": str(src)}
+    exported = src
     if half_checkpoint is not None:
         save_checkpoint(half_checkpoint, net, meta, half=True)
         net, meta = load_checkpoint(half_checkpoint)
+        exported = Path(half_checkpoint)
         result["checkpoint"] = str(half_checkpoint)
         result["checkpoint_bytes"] = Path(half_checkpoint).stat().st_size
     mult = tuple(getattr(net, "size_multiple", (16, 16)))
@@ -42,8 +53,19 @@ def export_checkpoint(model: str | Path, out: Path, half_checkpoint: Path | None
         sensor = sensor_from_meta(meta)
         rows = sensor.rows if sensor is not None else 64
         height = -(-rows // mult[0]) * mult[0]
+    height = -(-height // mult[0]) * mult[0]
+    if width < 2 * mult[1]:
+        # a dynamic size of a single step is specialised away by the exporter
+        raise ValueError(f"--width must be at least {2 * mult[1]} (two of the network's "
+                         f"{mult[1]}-column steps; the exported file takes any width "
+                         f"anyway), got {width}")
     width = -(-width // mult[1]) * mult[1]
-    export_onnx(net, out, height=height, width=width, meta=meta, opset=opset)
+    try:
+        export_onnx(net, out, height=height, width=width, opset=opset,
+                    meta={**meta, SOURCE_KEY: file_sha256(exported)})
+    except Exception as exc:  # torch.export fails in many ways; one line is enough here
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"ONNX export of {src} at {height}x{width} failed: {reason}") from None
     # check on an input that looks like data: N(mean, std) per channel, a third empty pixels
     c = net.in_channels
     rng = np.random.default_rng(0)

@@ -33,7 +33,8 @@ def _field(path: str):
 #: option name -> (type, the config field it sets, extra help); default and help come from
 #: the field. ``export`` is the comma-separated ``exports`` list.
 CONFIG_OPTIONS: dict[str, tuple[Any, str, str]] = {
-    "format": (str, "format", "semantickitti, kitti-object, folder, dmb, rosbag, or auto."),
+    "format": (str, "format", "semantickitti, kitti-object, folder, dmb, rosbag, nuscenes, "
+               "or auto."),
     "preset": (str, "preset", "dynmap (stops clearing near the surface a beam hit, hits "
                "win within a scan) or paper (eqs. 2-4 exactly)."),
     "voxel_size": (float, "mapping.voxel_size", ""),
@@ -46,9 +47,11 @@ CONFIG_OPTIONS: dict[str, tuple[Any, str, str]] = {
     "checkpoint_every": (int, "checkpoint_every", "For --resume."),
     "backend": (str, "backend", ""),
     "sensor": (str, "sensor", "hdl64e, hdl32e, vlp16, os1-128."),
+    "ordered": (str, "ordered", ""),
     "threads": (int, "threads", ""),
     "poses": (str, "poses", "data or kiss-icp."),
     "topic": (str, "topic", "Needed when the bag has several."),
+    "missing_intensity": (str, "missing_intensity", ""),
     "export": (str, "exports", "Comma-separated: labels, pcd, dmb (the static map's "
                "points as the Dynamic Map Benchmark's dynmap_output.pcd)."),
 }
@@ -58,9 +61,13 @@ RUN_ONLY_OPTIONS: dict[str, tuple[Any, Any]] = {
     "config": (Path, typer.Option(None, "--config", help="Start from the config.yaml a "
                                   "previous run wrote; options given here replace its "
                                   "values.")),
-    "resume": (bool, typer.Option(False, help="Continue a killed run in --out from its last "
-                                  "checkpoint (same options).")),
-    "progress": (bool, typer.Option(True, help="Show a progress bar.")),
+    "resume": (bool, typer.Option(False, "--resume", help="Continue a killed run in --out "
+                                  "from its last checkpoint (same options).")),
+    "overwrite": (bool, typer.Option(False, "--overwrite", help="Replace the results of an "
+                                     "earlier run in --out (without it such a folder is "
+                                     "refused, so that two runs never mix).")),
+    "progress": (bool, typer.Option(True, "--progress/--no-progress",
+                                    help="Show a progress bar.")),
     "ray": (bool, typer.Option(False, "--ray", help="Build the maps on Ray: chunks of scans "
                                "in parallel tasks, partial maps summed in a tree. Starts a "
                                "local Ray with --workers CPUs unless --ray-address is given.")),
@@ -72,8 +79,8 @@ RUN_ONLY_OPTIONS: dict[str, tuple[Any, Any]] = {
     "chunk_size": (int, typer.Option(None, help="With --ray: scans per task (default: about "
                                      "4 chunks per worker, at most 100).")),
     "shards": (int, typer.Option(1, help="With --ray: split the maps by block over N "
-                                 "reducers, each writing maps/<method>/shard_KK.npz (for maps "
-                                 "too large for one process); 1 writes maps/<method>.npz.")),
+                                 "reducers, each writing maps/METHOD/shard_KK.npz (for maps "
+                                 "too large for one process); 1 writes maps/METHOD.npz.")),
 }
 
 OPT_RAY_ADDRESS = RUN_ONLY_OPTIONS["ray_address"][1]
@@ -173,33 +180,53 @@ def _ray_options(options: dict[str, Any]):
         fail(str(exc))
 
 
+def interrupted(out: Path, checkpoint: Path, resume_hint: str) -> None:
+    """Ctrl-C: say what is left and how to go on (exit status 130)."""
+    if checkpoint.exists():
+        typer.secho(f"interrupted: the last checkpoint is in {checkpoint.parent}; continue "
+                    f"with {resume_hint}", fg=typer.colors.YELLOW, err=True)
+    else:
+        typer.secho(f"interrupted before the first checkpoint: nothing in {out} to resume; "
+                    "start the command again (with --overwrite)", fg=typer.colors.YELLOW,
+                    err=True)
+    raise typer.Exit(130)
+
+
 def _run(cfg, options: dict[str, Any], report: bool) -> dict:
     from dynmap.errors import DataError
     from dynmap.pipeline.run import run_pipeline, table_text, write_run_report
 
     out, resume, progress = options["out"], options["resume"], options["progress"]
+    overwrite = options["overwrite"]
+    if resume and overwrite:
+        fail("--resume continues the run in --out, --overwrite replaces it: give one")
     ray_opts = _ray_options(options)
     try:
         if ray_opts is not None:
             from dynmap.pipeline.distributed import run_maps_ray, run_pipeline_ray
 
             if report:
-                metrics = run_pipeline_ray(cfg, out, ray_opts, progress=progress)
+                metrics = run_pipeline_ray(cfg, out, ray_opts, progress=progress,
+                                           overwrite=overwrite)
             else:
-                metrics = run_maps_ray(cfg, out, options=ray_opts, progress=progress)
+                metrics = run_maps_ray(cfg, out, options=ray_opts, progress=progress,
+                                       overwrite=overwrite)
                 write_run_report(out, metrics, cfg, f"dynmap map: {cfg.data}",
                                  [f"Map of `{cfg.data}` built with {', '.join(cfg.methods)} "
                                   "on Ray."])
         elif report:
-            metrics = run_pipeline(cfg, out, resume=resume, progress=progress)
+            metrics = run_pipeline(cfg, out, resume=resume, progress=progress,
+                                   overwrite=overwrite)
         else:
             from dynmap.pipeline.mapping import run_maps
 
-            metrics = run_maps(cfg, out, resume=resume, progress=progress)
+            metrics = run_maps(cfg, out, resume=resume, progress=progress, overwrite=overwrite)
             write_run_report(out, metrics, cfg, f"dynmap map: {cfg.data}",
                              [f"Map of `{cfg.data}` built with {', '.join(cfg.methods)}."])
     except (DataError, ValueError, FileExistsError, FileNotFoundError) as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        interrupted(out, out / "checkpoint" / "state.json", "the same command and --resume")
     typer.echo(table_text(metrics))
     typer.echo(f"results in {out} (metrics.json, comparison.md, static_map.ply/.pcd, "
                "maps/, pictures/, report.html)")

@@ -13,10 +13,28 @@ from dynmap.cli.mapping import OPT_CHUNK, OPT_RAY_ADDRESS, OPT_WORKERS
 OPT_DEVICE = typer.Option("cpu", help="Torch device: cpu or cuda.")
 OPT_SENSOR = typer.Option(None, help="Sensor model (default: the model's).")
 OPT_THREADS = typer.Option(None, help="Inference threads (default: all cores).")
+OPT_ORDERED = typer.Option("auto", help="Rows of the range image from the beams: auto (the "
+                          "ring field, or the point order of KITTI .bin scans where it gives "
+                          "the sensor's beams; other scans, e.g. cropped to the camera's "
+                          "view, from the elevation angles), yes (always the point order) or "
+                          "no (always the elevation angles).")
+OPT_MISSING_INTENSITY = typer.Option("error", help="Scans without intensity (PCD without the "
+                                     "field, the Dynamic Map Benchmark, bags) for a model that "
+                                     "takes it: error (the default), or zeros to run anyway "
+                                     "(with a warning: far too many points come out dynamic).")
+OPT_OVERWRITE = typer.Option(False, "--overwrite", help="Replace earlier results in --out "
+                             "(without it such a folder is refused, so that runs never mix).")
 OPT_INTENSITY_MEAN = typer.Option(None, help="Replace the model's intensity mean, since "
                                   "reflectance scales differ between sensors: a number, or "
                                   "auto to recompute it on --data (as the paper did for its "
                                   "own sensor).")
+
+
+def interrupted_without_checkpoint(out: Path) -> None:
+    """Ctrl-C in a command that keeps no checkpoint (exit status 130)."""
+    typer.secho(f"interrupted: the results in {out} are incomplete; run the command again "
+                "with --overwrite", fg=typer.colors.YELLOW, err=True)
+    raise typer.Exit(130)
 
 
 def parse_intensity_mean(value: str | None) -> float | str | None:
@@ -58,9 +76,12 @@ def predict(
     static_class: int = typer.Option(0, help="Class id written for the other points "
                                      "(0 = unlabeled)."),
     sensor: str = OPT_SENSOR,
+    ordered: str = OPT_ORDERED,
     max_scans: int = typer.Option(None, help="Predict at most the first N scans."),
     threads: int = OPT_THREADS,
     intensity_mean: str = OPT_INTENSITY_MEAN,
+    missing_intensity: str = OPT_MISSING_INTENSITY,
+    overwrite: bool = OPT_OVERWRITE,
     ray: bool = typer.Option(False, "--ray", help="Batch inference on Ray: chunks of scans "
                              "as tasks on a local Ray with --workers CPUs, or on the cluster "
                              "of --ray-address. Writes probabilities/ and summary.json only "
@@ -79,8 +100,9 @@ def predict(
 
     if ray or ray_address:
         _predict_on_ray(model, data, out, format=format, backend=backend, device=device,
-                        view=view, sensor=sensor, max_scans=max_scans, threads=threads,
-                        intensity_mean=parse_intensity_mean(intensity_mean), labels=labels,
+                        view=view, sensor=sensor, ordered=ordered, max_scans=max_scans,
+                        threads=threads, intensity_mean=parse_intensity_mean(intensity_mean),
+                        missing_intensity=missing_intensity, overwrite=overwrite, labels=labels,
                         address=ray_address, workers=workers, chunk_size=chunk_size,
                         gpus_per_worker=gpus_per_worker, progress=progress)
         return
@@ -90,10 +112,13 @@ def predict(
         s = predict_run(model, data, out, format=format, labels=labels, png=png,
                         backend=backend, device=device, view=view, threshold=threshold,
                         dynamic_class=dynamic_class, static_class=static_class, sensor=sensor,
-                        max_scans=max_scans, threads=threads,
-                        intensity_mean=parse_intensity_mean(intensity_mean), progress=progress)
+                        ordered=ordered, max_scans=max_scans, threads=threads,
+                        intensity_mean=parse_intensity_mean(intensity_mean), progress=progress,
+                        missing_intensity=missing_intensity, overwrite=overwrite)
     except (DataError, ValueError) as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        interrupted_without_checkpoint(out)
     t = s["timing"].get("predict", {})
     typer.echo(f"{s['scans']} scans ({s['backend']}, {t.get('median_ms', 0):.0f} ms per scan "
                f"median) → {out}")
@@ -117,6 +142,8 @@ def _predict_on_ray(model, data, out, *, labels: bool, address, workers, chunk_s
         fail(f"--ray needs Ray: pip install 'dynmap[ray]' ({exc})")
     except (DataError, ValueError) as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        interrupted_without_checkpoint(out)
     t = s["timing"].get("predict", {})
     typer.echo(f"{s['scans']} scans on Ray ({s['ray']['chunks']} chunks, "
                f"{t.get('median_ms', 0):.0f} ms per scan median) → {out}")

@@ -3,9 +3,14 @@ presets (:data:`MAP_PRESETS`, :func:`map_config`)."""
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-__all__ = ["MAP_PRESETS", "MapConfig", "map_config"]
+__all__ = ["MAP_PRESETS", "MapConfig", "MapPreset", "map_config"]
+
+#: the named map settings (:data:`MAP_PRESETS`)
+MapPreset = Literal["dynmap", "paper"]
 
 
 class MapConfig(BaseModel):

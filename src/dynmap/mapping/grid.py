@@ -169,6 +169,24 @@ class CountingGrid:
         return int(np.count_nonzero((self._alpha[:n] + self._beta[:n]) > 0))
 
     @property
+    def needed_bytes(self) -> int:
+        """Bytes the map needs (the "map MB" of the tables): per block that holds an observed
+        cell, its cells' counters (α, β; Σp and end count when tracked; the scan stamp of
+        hit precedence) plus its entry in the block list and in a hash table at load factor
+        1/2. Unlike :attr:`memory_bytes` it does not depend on the capacity allocated so
+        far, so a map built in one go, resumed from a checkpoint or merged from parts needs
+        the same, and shards add up to the whole."""
+        n = self.num_blocks
+        if n == 0:
+            return 0
+        observed = (self._alpha[:n * self._ncell] + self._beta[:n * self._ncell]) > 0
+        blocks = int(observed.reshape(n, self._ncell).any(axis=1).sum())
+        per_cell = 8 + (8 if self.config.track_probability else 0) + \
+            (4 if self.config.hit_precedence else 0)
+        per_block = 3 * 4 + 2 * (8 + 4)  # int32 block coordinates; 2 × (int64 key, int32 slot)
+        return blocks * (self._ncell * per_cell + per_block)
+
+    @property
     def memory_bytes(self) -> int:
         """Bytes held by the map's arrays (allocated capacity, not just used blocks)."""
         return int(sum(a.nbytes for a in (self._alpha, self._beta, self._sum_p,

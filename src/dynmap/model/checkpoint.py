@@ -87,26 +87,59 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu"
         DataError: missing file, not a dynmap checkpoint, or weights that do not fit the model.
     """
     path = Path(path)
-    if not path.exists():
-        raise DataError(path, "checkpoint file does not exist")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises several unrelated types for a corrupt file
-        raise DataError(path, f"cannot read checkpoint: {e}") from None
+    payload = read_checkpoint_file(path)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise DataError(path, "not a dynmap checkpoint (no 'format: dynmap-checkpoint' entry)")
     if payload.get("version", 0) > VERSION:
         raise DataError(path, f"checkpoint version {payload['version']} is newer than this "
                               f"dynmap understands ({VERSION})")
-    kwargs = dict(payload["model_kwargs"])
+    missing = [k for k in ("model_name", "model_kwargs", "state_dict", "meta")
+               if k not in payload]
+    if missing:
+        raise DataError(path, f"incomplete dynmap checkpoint: no {', '.join(missing)}")
     try:
-        model = build_model(payload["model_name"], **kwargs)
-    except ValueError as e:
-        raise DataError(path, str(e)) from None
-    state = {k: (v.float() if v.is_floating_point() else v)
-             for k, v in payload["state_dict"].items()}
+        model = build_model(payload["model_name"], **dict(payload["model_kwargs"]))
+    except (ValueError, TypeError) as e:
+        raise DataError(path, f"cannot build model {payload['model_name']!r} from the "
+                              f"checkpoint's arguments: {e}") from None
     try:
+        state = {k: (v.float() if v.is_floating_point() else v)
+                 for k, v in dict(payload["state_dict"]).items()}
         model.load_state_dict(state)
-    except RuntimeError as e:
-        raise DataError(path, f"weights do not fit model {payload['model_name']}: {e}") from None
+    except (RuntimeError, AttributeError, TypeError, ValueError) as e:
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DataError(path, f"weights do not fit model {payload['model_name']}: "
+                              f"{reason}") from None
     return model.to(device).eval(), payload["meta"]
+
+
+def read_checkpoint_file(path: Path) -> Any:
+    """What a torch checkpoint file holds, read with torch's safe loader (plain values and
+    tensors only; nothing in the file can run code).
+
+    Raises:
+        DataError: missing, empty, not a torch file, corrupt, or holding other objects.
+    """
+    if not path.exists():
+        raise DataError(path, "checkpoint file does not exist")
+    if path.is_dir():
+        raise DataError(path, "is a folder, not a checkpoint file")
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    if not head:
+        raise DataError(path, "empty checkpoint file (0 bytes)")
+    if not (head.startswith(b"PK") or head[:1] == b"\x80"):
+        # torch.save writes a zip archive (older versions a pickle stream)
+        raise DataError(path, "not a checkpoint: not a file torch.save wrote (a dynmap "
+                              "checkpoint is, e.g. a run's best.pt)")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several unrelated types for a bad file
+        if "Weights only load failed" in str(e):
+            # never suggest the unsafe loader: this file holds more than weights
+            raise DataError(path, "refused: the file holds objects other than tensors and "
+                                  "plain values, which a dynmap checkpoint never does (only "
+                                  "files of dynmap.model.checkpoint.save_checkpoint are "
+                                  "read)") from None
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DataError(path, f"corrupt or truncated checkpoint ({reason})") from None

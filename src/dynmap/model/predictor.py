@@ -80,17 +80,26 @@ class Predictor:
             reflectance scale, METHOD.md §1).
         export_to: with ``backend="onnx"`` and a checkpoint without an ``.onnx`` beside it,
             export one here first.
+        missing_intensity: a scan without intensity for a model that takes it: ``error``
+            (:class:`~dynmap.errors.MissingChannelError`, the default) or ``zeros`` (run
+            with intensity 0, as a scan of black surfaces: p is off; the caller should say
+            so).
     """
 
     def __init__(self, model: str | Path = "light", *, backend: str = "auto",
                  device: str = "cpu", threads: int | None = None,
                  sensor: str | SensorModel | None = None,
                  intensity_mean: float | None = None,
-                 export_to: str | Path | None = None) -> None:
+                 export_to: str | Path | None = None,
+                 missing_intensity: str = "error") -> None:
         from dynmap.model.resolve import open_model
 
+        if missing_intensity not in ("error", "zeros"):
+            raise ValueError(f"missing_intensity must be error or zeros, not "
+                             f"{missing_intensity!r}")
         self.model = open_model(model, backend, device, threads, export_to)
         self.channels = self.model.channels
+        self.missing_intensity = missing_intensity
         if isinstance(sensor, str):
             sensor = get_sensor(sensor)
         self.sensor: SensorModel = sensor or self.model.sensor or HDL64E
@@ -126,15 +135,46 @@ class Predictor:
         self.model.meta = {**self.model.meta, "means": means,
                            "intensity_mean_override": float(value)}
 
+    def check_inputs(self, intensity: np.ndarray | None, source: str | Path | None = None
+                     ) -> bool:
+        """Whether a scan with ``intensity`` (None: the format has none) can go through the
+        model; False where an intensity channel is fed zeros (``missing_intensity="zeros"``).
+
+        Raises:
+            MissingChannelError: the model takes intensity, the scan has none, and
+                ``missing_intensity`` is ``error`` (naming ``source``, the channel and what
+                to do instead).
+        """
+        if intensity is not None or "intensity" not in self.channels:
+            return True
+        if self.missing_intensity == "zeros":
+            return False
+        from dynmap.errors import MissingChannelError
+        from dynmap.model.resolve import shipped_models_without
+
+        others = shipped_models_without("intensity")
+        offer = (f"use a model without intensity ({', '.join(others)}) or " if others else
+                 "use a model trained without intensity (dynmap train --channels "
+                 "rangediff,height) or ")
+        raise MissingChannelError(
+            source, f"the scan has no intensity, but the model {self.model.path.name} takes an "
+            f"intensity channel ({', '.join(self.channels)}); fed zeros, it flags far too many "
+            f"points dynamic. {offer[0].upper()}{offer[1:]}pass --missing-intensity zeros to "
+            "run anyway", channel="intensity")
+
     # -- range images
 
     def rings(self, points: np.ndarray, ring: np.ndarray | None = None,
-              ordered: bool = False) -> np.ndarray | None:
-        """Beam index per point (``ring``, or recovered from a KITTI-ordered scan), or None."""
+              ordered: bool | str = False) -> np.ndarray | None:
+        """Beam index per point (``ring``, or recovered from a KITTI-ordered scan), or None.
+
+        ``ordered``: True / ``"yes"`` recovers the beams from the point order, ``"auto"``
+        too but falls back to None (the unordered projection) where they fail
+        :func:`~dynmap.projection.ring_problem`, False / ``"no"`` gives None."""
         return scan_rings(points, self.sensor, ring, ordered)
 
     def project(self, points: np.ndarray, intensity: np.ndarray | None = None,
-                ring: np.ndarray | None = None, ordered: bool = False) -> RangeImage:
+                ring: np.ndarray | None = None, ordered: bool | str = False) -> RangeImage:
         """The range image the predictor works on (ordered path with ``ring`` or, for a
         KITTI-ordered scan, ``ordered=True``)."""
         return project_scan(points, intensity, self.sensor, ring=self.rings(points, ring,
@@ -148,7 +188,7 @@ class Predictor:
         return np.asarray(self.model.predictor(image.channels(self.channels)), np.float32)
 
     def predict(self, points: np.ndarray, intensity: np.ndarray | None = None,
-                ring: np.ndarray | None = None, ordered: bool = False,
+                ring: np.ndarray | None = None, ordered: bool | str = False,
                 timer: StageTimer | None = None) -> ScanResult:
         """Probabilities for one scan, on its whole range image.
 
@@ -156,10 +196,12 @@ class Predictor:
             points: (N, 3) float32, sensor frame [m].
             intensity: (N,) reflectance in [0, 1] (KITTI scale).
             ring: (N,) beam index (0 = top beam), or None.
-            ordered: the scan is in KITTI beam order (recover beams from it).
+            ordered: the scan is in KITTI beam order (recover beams from it; ``"auto"``:
+                where the recovered beams pass the check, see :meth:`rings`).
             timer: optional :class:`~dynmap.timing.StageTimer` (stages ``projection``,
                 ``inference``, ``back-projection``).
         """
+        self.check_inputs(intensity)
         with timed(timer, "projection"):
             image = self.project(points, intensity, ring, ordered)
         with timed(timer, "inference"):
@@ -169,11 +211,12 @@ class Predictor:
         return ScanResult(p, image, p_image)
 
     def predict_view(self, points: np.ndarray, intensity: np.ndarray | None = None,
-                     ring: np.ndarray | None = None, ordered: bool = False,
+                     ring: np.ndarray | None = None, ordered: bool | str = False,
                      view: str = "full") -> tuple[ViewInput, np.ndarray]:
         """Probabilities in one view (``full`` or ``camera``) of the scan's image, as the
         network was validated: the view input and the (H', W') float32 p(dynamic) of its
         padded window (:meth:`ViewInput.point_values` gives them per point, NaN outside)."""
+        self.check_inputs(intensity)
         vi = view_input(points, intensity, self.sensor, self.channels, view,
                         self.rings(points, ring, ordered), self.crop_width)
         return vi, np.asarray(self.model.predictor(vi.channels), dtype=np.float32)

@@ -7,15 +7,18 @@ weights, about 94 MB in float32, are too large to ship; train them with ``dynmap
 ``best.pt``) or an ONNX file.
 
 Backends: ``onnx`` (onnxruntime, CPU) and ``torch``. ``auto`` picks ONNX for an ``.onnx``
-path, or when an ``.onnx`` file of the same name sits beside the checkpoint and the device is
-the CPU; torch otherwise.
+path, or when an ``.onnx`` file of the same name sits beside the checkpoint, the device is
+the CPU, and that file is the checkpoint's export: for a shipped model by name, for a
+checkpoint named by its path only where the ONNX file records the checkpoint's SHA-256
+(``dynmap export`` writes it), so a stale ``.onnx`` beside a retrained ``best.pt`` never
+replaces it; torch otherwise.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from dynmap.errors import DataError
 from dynmap.resources import data_path
@@ -23,7 +26,9 @@ from dynmap.sensors import SENSORS, SensorModel, get_sensor
 
 #: Model names and the file each one means in ``dynmap/data``.
 SHIPPED = {"light": "light.pt", "adapnet": "adapnet.pt"}
-BACKENDS = ("auto", "onnx", "torch")
+#: inference backends (see the module docstring)
+Backend = Literal["auto", "onnx", "torch"]
+BACKENDS: tuple[str, ...] = get_args(Backend)
 
 TRAIN_HINT = {
     "light": "dynmap train --data SIM/sequences/00 --format semantickitti --model light "
@@ -58,6 +63,22 @@ def resolve_model(name_or_path: str | Path) -> Path:
                 return path / cand
         raise DataError(path, "is a folder without best.pt or last.pt")
     return path
+
+
+def shipped_models_without(channel: str) -> list[str]:
+    """Names of the installed shipped models (:data:`SHIPPED`) that do not take ``channel``
+    (e.g. a model for scans without intensity). Opens each installed one; unreadable ones
+    are left out."""
+    names = []
+    for name in SHIPPED:
+        if not data_path(SHIPPED[name]).exists():
+            continue
+        try:
+            if channel not in open_model(name).channels:
+                names.append(name)
+        except (DataError, ValueError, ImportError):
+            continue
+    return names
 
 
 def sensor_from_meta(meta: dict[str, Any]) -> SensorModel | None:
@@ -128,7 +149,9 @@ def open_model(name_or_path: str | Path, backend: str = "auto", device: str = "c
         raise ValueError(f"{path} is an ONNX file; the torch backend needs a .pt checkpoint")
     sibling = path.with_suffix(".onnx")
     if backend == "auto":
-        backend = "onnx" if is_onnx or (sibling.exists() and str(device) == "cpu") else "torch"
+        exported = sibling.exists() and str(device) == "cpu" and (
+            str(name_or_path) in SHIPPED or exported_from(sibling, path))
+        backend = "onnx" if is_onnx or exported else "torch"
     if backend == "torch":
         from dynmap.model.checkpoint import load_checkpoint
         from dynmap.model.predict import TorchPredictor
@@ -149,9 +172,41 @@ def open_model(name_or_path: str | Path, backend: str = "auto", device: str = "c
 
         model, meta = load_checkpoint(path)
         onnx_path = export_onnx(model, export_to, height=_example_height(model, meta),
-                                meta=meta)
+                                meta={**meta, SOURCE_KEY: file_sha256(path)})
     pred = OnnxPredictor(onnx_path, threads=threads)
     return LoadedModel(pred, dict(pred.info.get("meta", {})), "onnx", path, onnx_path)
+
+
+#: the key of an ONNX file's meta that records the checkpoint it was exported from
+SOURCE_KEY = "checkpoint_sha256"
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def exported_from(onnx_path: Path, checkpoint: Path) -> bool:
+    """The ONNX file records ``checkpoint``'s SHA-256 (it is that checkpoint's export)."""
+    import json
+
+    try:
+        import onnx
+
+        from dynmap.model.predict import ONNX_META_KEY
+
+        model = onnx.load(str(onnx_path), load_external_data=False)
+        props = {p.key: p.value for p in model.metadata_props}
+        recorded = json.loads(props.get(ONNX_META_KEY, "{}")).get("meta", {}).get(SOURCE_KEY)
+    except Exception:  # an unreadable ONNX file is no export of anything
+        return False
+    return recorded is not None and recorded == file_sha256(checkpoint)
 
 
 def _example_height(model: Any, meta: dict[str, Any]) -> int:

@@ -37,6 +37,7 @@ counts of all of them pooled), ``report.md``/``.html`` and the pooled reliabilit
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -67,8 +68,9 @@ from dynmap.io.atomic import atomic_write_text
 from dynmap.io.frame import Frame
 from dynmap.model.labels import pixel_labels
 from dynmap.model.samples import ViewInput, view_for
-from dynmap.pipeline.predict import InferenceSetup, open_inference
-from dynmap.pipeline.progress import SCANS_PER_S, progress_bar
+from dynmap.pipeline.outdir import EVALUATE_OUTPUTS, check_output_folder
+from dynmap.pipeline.predict import InferenceSetup, check_inference_options, open_inference
+from dynmap.pipeline.progress import SCANS_PER_S, progress_bar, short_label
 from dynmap.pipeline.report import Section, Table, write_report
 from dynmap.pipeline.train import FORMAT_KINDS, labelled_ids, make_labeler
 
@@ -104,6 +106,9 @@ class Evaluation(Strict):
     intensity_mean_override: float | None
     sensor: str
     ordered: bool
+    ordered_fallback_scans: int = Field(0, description="Scans whose beams could not be "
+                                        "recovered from the point order (e.g. cropped to the "
+                                        "camera's view) and took the unordered projection.")
     data: str
     per_scan: list[ScanIoU]
     false_positive_rate: float | None = Field(description="FP / (TN + FP).")
@@ -176,6 +181,19 @@ def _draw_frame(path: Path, frame: Frame, vi: ViewInput, p_win: np.ndarray, p: n
 # ----------------------------------------------------------------------------- one dataset
 
 
+def _check_options(view: str, threshold: float, max_scans: int | None, threads: int | None,
+                   ordered: str, figures: int, bins: int, box_grow: float) -> None:
+    """Refuse nonsense option values before any work (ValueError naming the option)."""
+    check_inference_options(view=view, threshold=threshold, max_scans=max_scans,
+                            threads=threads, ordered=ordered, views=("auto", "camera", "full"))
+    if figures < 0:
+        raise ValueError(f"figures must be 0 or more, got {figures}")
+    if bins < 1:
+        raise ValueError(f"bins must be at least 1, got {bins}")
+    if box_grow < 0:
+        raise ValueError(f"box grow must be 0 m or more, got {box_grow}")
+
+
 def _pick(ids: list[int], n: int) -> list[int]:
     """At most ``n`` of ``ids``, evenly spread (all of them when n >= len(ids))."""
     if n is None or n >= len(ids):
@@ -206,9 +224,10 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
     ignored = 0
     figure_files = []
     out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
     with progress_bar(progress, "[bold]evaluate[/] {task.description}", SCANS_PER_S) as bar:
-        task = bar.add_task(str(data), total=len(ids), rate=0.0)
-        for i in ids:
+        task = bar.add_task(short_label(data), total=len(ids), rate=0.0)
+        for done, i in enumerate(ids, 1):
             frame = setup.reader[i]
             labels = labeler(frame)
             vi, p_win = setup.run(frame, view)
@@ -222,7 +241,7 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
                 _draw_frame(out / rel, frame, vi, p_win, p, labels,
                             f"{name} {frame.frame_id}  ({setup.model.path.name}, {view} view)")
                 figure_files.append(rel)
-            bar.update(task, advance=1)
+            bar.update(task, advance=1, rate=done / max(time.perf_counter() - start, 1e-9))
     b = tally.summary()
     lm = setup.model
     ev = Evaluation(
@@ -236,7 +255,8 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
         model=str(lm.path), backend=lm.backend, channels=list(lm.channels),
         means=list(map(float, lm.predictor.means or [])),
         intensity_mean_override=lm.meta.get("intensity_mean_override"),
-        sensor=setup.sensor.name, ordered=setup.ordered, data=str(data),
+        sensor=setup.sensor.name, ordered=setup.ordered,
+        ordered_fallback_scans=setup.beams.fallbacks, data=str(data),
         per_scan=tally.per_scan(), false_positive_rate=b.false_positive_rate,
         per_class=b.per_class, per_type=b.per_type, per_band=b.per_band,
         calibration=b.calibration, static_classes=b.static_classes, objects=b.objects,
@@ -280,7 +300,8 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
                      max_scans: int | None = None, threads: int | None = None,
                      intensity_mean: float | str | None = None,
                      figures: int = DEFAULT_FIGURES, bins: int = DEFAULT_BINS,
-                     name: str | None = None, progress: bool = True) -> Evaluation:
+                     name: str | None = None, progress: bool = True,
+                     missing_intensity: str = "error", overwrite: bool = False) -> Evaluation:
     """Evaluate ``model`` on the labelled scans of ``data`` into ``out`` (module docstring).
 
     Args:
@@ -291,14 +312,17 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
         figures: Fig. 1 pictures to draw (frames evenly spread); 0 = none.
         bins: reliability bins for the ECE.
         name: the dataset's name in reports (default :func:`dataset_name`).
+        missing_intensity: see :func:`dynmap.pipeline.predict.open_inference`.
+        overwrite: replace an earlier evaluation in ``out`` (else refused).
 
     Raises:
-        DataError: unreadable or unlabelled data. ValueError: bad options.
+        DataError: unreadable or unlabelled data, ``out`` unusable. ValueError: bad options.
     """
-    out = Path(out)
+    _check_options(view, threshold, max_scans, threads, ordered, figures, bins, box_grow)
+    out = check_output_folder(out, EVALUATE_OUTPUTS, overwrite=overwrite)
     setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
                            export_to=out / "model.onnx" if backend == "onnx" else None,
-                           intensity_mean=intensity_mean)
+                           intensity_mean=intensity_mean, missing_intensity=missing_intensity)
     ev, _ = _evaluate(setup, Path(data), out, name or dataset_name(data), view, threshold,
                       box_grow, max_scans, figures, bins, progress)
     save_config(out / "config.yaml", {
@@ -335,7 +359,8 @@ def evaluate_datasets(model: str | Path,
                       box_grow: float = 0.4, max_scans: int | None = None,
                       threads: int | None = None, intensity_mean: float | str | None = None,
                       figures: int = DEFAULT_FIGURES, bins: int = DEFAULT_BINS,
-                      progress: bool = True) -> EvaluationSet:
+                      progress: bool = True, missing_intensity: str = "error",
+                      overwrite: bool = False) -> EvaluationSet:
     """Evaluate one model on several datasets in one call, each on its own and all pooled.
 
     Args:
@@ -351,14 +376,16 @@ def evaluate_datasets(model: str | Path,
     named = _unique_names(datasets)
     if not named:
         raise ValueError("no datasets to evaluate")
-    out = Path(out)
+    _check_options(view, threshold, max_scans, threads, ordered, figures, bins, box_grow)
+    out = check_output_folder(out, EVALUATE_OUTPUTS + tuple(named), overwrite=overwrite)
     results: dict[str, Evaluation] = {}
     pooled: EvaluationTally | None = None
     model_path = str(model)
     for name, data in named.items():
         setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
                                export_to=out / name / "model.onnx" if backend == "onnx"
-                               else None, intensity_mean=intensity_mean)
+                               else None, intensity_mean=intensity_mean,
+                               missing_intensity=missing_intensity)
         model_path = str(setup.model.path)
         ev, tally = _evaluate(setup, data, out / name, name, view, threshold, box_grow,
                               max_scans, figures, bins, progress)

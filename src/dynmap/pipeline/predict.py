@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,9 +36,33 @@ from dynmap.io.readers import DatasetReader, detect_format, open_dataset
 from dynmap.model.predictor import Predictor
 from dynmap.model.resolve import LoadedModel
 from dynmap.model.window import ViewInput, view_input
-from dynmap.pipeline.progress import SCANS_PER_S, progress_bar
+from dynmap.pipeline.beams import ORDERED_CHOICES, BeamOrder
+from dynmap.pipeline.outdir import PREDICT_OUTPUTS, check_output_folder
+from dynmap.pipeline.progress import SCANS_PER_S, progress_bar, short_label
 from dynmap.sensors import SensorModel
 from dynmap.timing import StageTimer
+
+log = logging.getLogger(__name__)
+
+
+class MissingInputs:
+    """Each scan's inputs checked against the model's channels
+    (:meth:`Predictor.check_inputs`): an error naming the scan, or, where the run allows
+    zeros for a missing intensity, one loud warning per run and a count."""
+
+    def __init__(self, predictor: Predictor) -> None:
+        self.predictor = predictor
+        self.zero_filled = 0
+
+    def check(self, frame: Frame) -> None:
+        if self.predictor.check_inputs(frame.intensity, frame.source):
+            return
+        if self.zero_filled == 0:
+            log.warning("%s: the scan has no intensity; the model %s takes an intensity "
+                        "channel and is fed zeros (--missing-intensity zeros): its "
+                        "probabilities will be wrong, far too many points dynamic",
+                        frame.source or frame.frame_id, self.predictor.model.path.name)
+        self.zero_filled += 1
 
 
 @dataclass
@@ -47,7 +72,16 @@ class InferenceSetup:
     predictor: Predictor
     reader: DatasetReader
     format: str
-    ordered: bool
+    beams: BeamOrder
+    inputs: MissingInputs = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.inputs = MissingInputs(self.predictor)
+
+    @property
+    def ordered(self) -> bool:
+        """Scans are projected by their beams where these can be recovered."""
+        return self.beams.ordered
 
     @property
     def model(self) -> LoadedModel:
@@ -59,37 +93,62 @@ class InferenceSetup:
 
     def run(self, frame: Frame, view: str) -> tuple[ViewInput, np.ndarray]:
         """Project ``frame`` and predict: the view input and (H', W') float32 p(dynamic)."""
-        return self.predictor.predict_view(frame.points, frame.intensity, frame.ring,
-                                           self.ordered, view)
+        self.inputs.check(frame)
+        return self.predictor.predict_view(frame.points, frame.intensity,
+                                           self.beams.rings(frame), view=view)
 
 
 def open_inference(model: str | Path, data: str | Path, format: str = "auto",
                    backend: str = "auto", device: str = "cpu", sensor: str | None = None,
                    ordered: str = "auto", threads: int | None = None,
                    export_to: Path | None = None,
-                   intensity_mean: float | str | None = None) -> InferenceSetup:
+                   intensity_mean: float | str | None = None,
+                   missing_intensity: str = "error") -> InferenceSetup:
     """Open ``model`` (name or path) and the dataset ``data`` for inference.
 
     The sensor is ``sensor`` if given, else the one the model was trained with, else the
     HDL-64E. ``ordered``: ``auto`` uses the beam order where the format has one.
     ``intensity_mean`` replaces the model's stored intensity mean (METHOD.md §1: reflectance
     scales differ between sensors): a number, or ``"auto"`` to recompute it on ``data``
-    (:func:`data_channel_mean`).
+    (:func:`data_channel_mean`). ``missing_intensity``: ``error`` (default) or ``zeros`` for
+    scans without intensity (:class:`~dynmap.model.predictor.Predictor`).
     """
-    if ordered not in ("auto", "yes", "no"):
+    if ordered not in ORDERED_CHOICES:
         raise ValueError(f"ordered must be auto, yes or no, not {ordered!r}")
     predictor = Predictor(model, backend=backend, device=device, threads=threads,
-                          sensor=sensor or None, export_to=export_to)
+                          sensor=sensor or None, export_to=export_to,
+                          missing_intensity=missing_intensity)
     fmt = detect_format(data) if format == "auto" else format
     reader = open_dataset(data, fmt, sensor=predictor.sensor)
-    use = reader.ordered if ordered == "auto" else ordered == "yes"
-    setup = InferenceSetup(predictor, reader, fmt, use)
+    setup = InferenceSetup(predictor, reader, fmt,
+                           BeamOrder(ordered, bool(reader.ordered), predictor.sensor))
     if intensity_mean is not None:
         if "intensity" not in predictor.channels:
             raise ValueError("--intensity-mean: the model takes no intensity channel")
         predictor.set_intensity_mean(data_channel_mean(setup, "intensity")
                                      if intensity_mean == "auto" else float(intensity_mean))
     return setup
+
+
+def check_inference_options(*, view: str | None = None, threshold: float | None = None,
+                            max_scans: int | None = None, threads: int | None = None,
+                            ordered: str | None = None, views: tuple[str, ...] = (
+                                "full", "camera")) -> None:
+    """Refuse option values that make no sense, before any work (None: not checked).
+
+    Raises:
+        ValueError: naming the option and the values it takes.
+    """
+    if view is not None and view not in views:
+        raise ValueError(f"view must be {', '.join(views[:-1])} or {views[-1]}, not {view!r}")
+    if threshold is not None and not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"threshold {threshold} is not a probability (0 to 1)")
+    if max_scans is not None and max_scans < 1:
+        raise ValueError(f"max scans must be at least 1, got {max_scans}")
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads must be at least 1, got {threads}")
+    if ordered is not None and ordered not in ORDERED_CHOICES:
+        raise ValueError(f"ordered must be auto, yes or no, not {ordered!r}")
 
 
 def data_channel_mean(setup: InferenceSetup, channel: str, scans: int = 20) -> float:
@@ -100,8 +159,9 @@ def data_channel_mean(setup: InferenceSetup, channel: str, scans: int = 20) -> f
     total = count = 0.0
     for i in picks:
         frame = setup.reader[int(i)]
-        ring = setup.predictor.rings(frame.points, frame.ring, setup.ordered)
-        vi = view_input(frame.points, frame.intensity, setup.sensor, (channel,), "full", ring)
+        setup.inputs.check(frame)
+        vi = view_input(frame.points, frame.intensity, setup.sensor, (channel,), "full",
+                        setup.beams.rings(frame))
         valid = vi.image.valid
         total += float(vi.image.channel(channel)[valid].astype(np.float64).sum())
         count += float(valid.sum())
@@ -131,23 +191,25 @@ def predict_run(model: str | Path, data: str | Path, out: str | Path, format: st
                 device: str = "cpu", view: str = "full", threshold: float = 0.5,
                 dynamic_class: int = 10, static_class: int = 0, sensor: str | None = None,
                 ordered: str = "auto", max_scans: int | None = None, threads: int | None = None,
-                intensity_mean: float | str | None = None, progress: bool = True) -> dict:
+                intensity_mean: float | str | None = None, progress: bool = True,
+                missing_intensity: str = "error", overwrite: bool = False) -> dict:
     """Predict every scan of ``data`` into ``out`` (module docstring); returns the summary.
 
-    ``intensity_mean``: see :func:`open_inference`.
+    ``intensity_mean``, ``missing_intensity``: see :func:`open_inference`. ``overwrite``:
+    replace the results of an earlier prediction in ``out`` (else refused).
 
     Raises:
-        DataError: unreadable model or data. ValueError: bad options.
+        DataError: unreadable model or data, ``out`` unusable. ValueError: bad options.
     """
-    if view not in ("full", "camera"):
-        raise ValueError(f"view must be full or camera, not {view!r}")
+    check_inference_options(view=view, threshold=threshold, max_scans=max_scans,
+                            threads=threads, ordered=ordered)
     for name, cid in (("dynamic", dynamic_class), ("static", static_class)):
         if not 0 <= cid < 1 << 16:
             raise ValueError(f"{name} class id {cid} does not fit 16 bits")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_folder(out, PREDICT_OUTPUTS, overwrite=overwrite)
     setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
-                           export_to=out / "model.onnx", intensity_mean=intensity_mean)
+                           export_to=out / "model.onnx", intensity_mean=intensity_mean,
+                           missing_intensity=missing_intensity)
     reader = setup.reader
     n = len(reader) if max_scans is None else min(len(reader), max_scans)
     timer = StageTimer()
@@ -162,7 +224,7 @@ def predict_run(model: str | Path, data: str | Path, out: str | Path, format: st
 
     start = time.perf_counter()
     with progress_bar(progress, "[bold]predict[/] {task.description}", SCANS_PER_S) as bar:
-        task = bar.add_task(str(data), total=n, rate=0.0)
+        task = bar.add_task(short_label(data), total=n, rate=0.0)
         for i in range(n):
             frame, vi, p_win, p = predict_to_file(setup, i, view, out, timer,
                                                   write_labels if labels else None)
@@ -214,7 +276,9 @@ def inference_summary(setup: InferenceSetup, view: str, scans: int, points: int,
         "channels": list(setup.model.channels), "means": setup.model.predictor.means,
         "intensity_mean_override": setup.model.meta.get("intensity_mean_override"),
         "sensor": setup.sensor.name,
-        "ordered": setup.ordered, "format": setup.format, "view": view, "scans": scans,
+        "ordered": setup.ordered, "unordered_fallback_scans": setup.beams.fallbacks,
+        "scans_without_intensity": setup.inputs.zero_filled,
+        "format": setup.format, "view": view, "scans": scans,
         "points": points, "points_without_probability": nan_points, **extra,
         "timing": timer.summary(),
     }

@@ -8,9 +8,11 @@ import numpy as np
 
 from dynmap.errors import DataError
 from dynmap.io.atomic import atomic_save_npz
-from dynmap.io.kitti import read_bin
-from dynmap.io.pointcloud import read_pcd
-from dynmap.projection import CHANNELS, project_scan, rings_from_scan_order
+from dynmap.io.kitti import read_bin, read_nuscenes_bin
+from dynmap.io.readers import pcd_scan
+from dynmap.io.rosbag import detect_ring_order
+from dynmap.pipeline.outdir import check_output_folder
+from dynmap.projection import CHANNELS, project_scan, ring_problem, rings_from_scan_order
 from dynmap.resources import embedded_scan_path
 from dynmap.sensors import get_sensor
 
@@ -18,20 +20,17 @@ PNG_CHANNELS = ("range", "intensity", "height", "rangediff")
 
 
 def read_scan_file(path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """(N, 3) points, (N,) intensity or None, (N,) ring or None from a .bin or .pcd file."""
+    """(N, 3) points, (N,) intensity or None, (N,) ring or None (as stored) from a KITTI
+    ``.bin``, a nuScenes ``.pcd.bin`` or a ``.pcd`` file."""
+    if path.name.endswith(".pcd.bin"):
+        points, intensity, ring, _ = read_nuscenes_bin(path)
+        return points, intensity, ring
     if path.suffix == ".bin":
         points, intensity, _ = read_bin(path)
         return points, intensity, None
     if path.suffix == ".pcd":
-        fields, _ = read_pcd(path)
-        xyz = np.stack([fields["x"], fields["y"], fields["z"]], 1).astype(np.float32)
-        ok = np.isfinite(xyz).all(1)
-        inten = fields.get("intensity")
-        ring = fields.get("ring")
-        return (np.ascontiguousarray(xyz[ok]),
-                None if inten is None else inten[ok].astype(np.float32),
-                None if ring is None else ring[ok].astype(np.int16))
-    raise DataError(path, "unknown scan format (expected .bin or .pcd)")
+        return pcd_scan(path)[:3]
+    raise DataError(path, "unknown scan format (expected .bin, .pcd.bin or .pcd)")
 
 
 def project_file(scan: Path | None, out: Path, sensor_name: str = "hdl64e",
@@ -44,17 +43,22 @@ def project_file(scan: Path | None, out: Path, sensor_name: str = "hdl64e",
     """
     from dynmap.viz.range_image import save_channel_png
 
+    out = check_output_folder(out, ())  # its PNGs and .npz are replaced in place
     scan = embedded_scan_path() if scan is None else Path(scan)
     sensor = get_sensor(sensor_name)
     points, intensity, ring = read_scan_file(scan)
     if len(points) == 0:
         raise DataError(scan, "scan holds no finite points")
+    if ring is not None and detect_ring_order(points, ring) == "bottom-first":
+        ring = (sensor.rows - 1 - ring).astype(np.int16)  # dynmap's rows: 0 = the top beam
     if ring is None:
         use_order = (scan.suffix == ".bin" and sensor.rows == 64) if ordered is None else ordered
         if use_order:
             if scan.suffix != ".bin":
                 raise DataError(scan, "the ordered path needs a KITTI-ordered .bin scan")
             ring = rings_from_scan_order(points, sensor)
+            if ordered is None and ring_problem(points, ring, sensor) is not None:
+                ring = None  # auto: a cropped scan has no beam order, use the elevations
     ri = project_scan(points, intensity, sensor, ring=ring)
     out.mkdir(parents=True, exist_ok=True)
     files = []

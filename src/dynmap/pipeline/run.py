@@ -104,14 +104,15 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
 
 def run_pipeline(cfg: MapRunConfig, out: str | Path, resume: bool = False,
                  progress: bool = True, title: str | None = None,
-                 intro: list[str] | None = None) -> dict[str, Any]:
+                 intro: list[str] | None = None, overwrite: bool = False) -> dict[str, Any]:
     """``dynmap run``: stream the scans through projection, network and map, then write the
-    maps, per-scan probabilities, ``metrics.json`` and the report."""
+    maps, per-scan probabilities, ``metrics.json`` and the report (``resume``,
+    ``overwrite``: as for :func:`~dynmap.pipeline.mapping.run_maps`)."""
     out = Path(out)
-    metrics = run_maps(cfg, out, resume=resume, progress=progress)
+    metrics = run_maps(cfg, out, resume=resume, progress=progress, overwrite=overwrite)
     write_run_report(out, metrics, cfg, title or f"dynmap run: {cfg.data}", intro or [
         f"`dynmap run` on `{cfg.data}` ({cfg.format}) with the `{cfg.model}` model and the "
-        f"`{cfg.preset}` map preset."])
+        f"`{cfg.describe_preset()}` map preset."])
     return metrics
 
 
@@ -136,7 +137,7 @@ def run_demo(out: str | Path, scans: int = 80, seed: int = 7, model: str = "ligh
     cfg = make_run_config(data=str(sim_dir / "sequences" / "00"), format="semantickitti",
                           methods=methods or DEMO_METHODS, model=model,
                           save_probabilities=True, figure_scans=2)
-    metrics = run_maps(cfg, out, progress=progress)
+    metrics = run_maps(cfg, out, progress=progress, overwrite=True)  # the demo re-runs
     save_config(out / "config.yaml", cfg)
     intro = [
         "The demo simulates a drive through the synthetic parking lot (the paper's mapping "

@@ -24,6 +24,7 @@ Output folder layout (every file is read by :mod:`dynmap.io.kitti`)::
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import shutil
@@ -52,6 +53,8 @@ from dynmap.sim.camera import boxes_to_sensor, kitti_like_calib, odometry_calib,
 from dynmap.sim.lidar import LidarConfig, SimScan, simulate_scan
 from dynmap.sim.scenes import SCENES, build_scene
 from dynmap.sim.trajectory import Stationary
+
+log = logging.getLogger(__name__)
 
 FORMAT = "dynmap-sim-1"
 
@@ -155,6 +158,40 @@ _OWNED_FILES = ("sequences/00/poses.txt", "sequences/00/calib.txt", "sequences/0
                 "scene.json", "scene.npz")
 
 
+#: share of a scan's range-image pixels with a return (the simulated parking lot: 0.89)
+_FILL = 0.9
+#: bytes per point on disk: the .bin scan (4 float32) and the .label file (one uint32)
+_BYTES_PER_POINT = 16 + 4
+#: a reserve kept free beside the estimate [bytes]
+_DISK_RESERVE = 1 << 30
+
+
+def estimated_bytes(scans: int, sensor: SensorModel, save_rays: bool = True) -> int:
+    """About how many bytes :func:`simulate` writes for ``scans`` scans of ``sensor``: every
+    point's scan and label records, each scan's compressed beam states, and the per-scan
+    ground truth (KITTI object frames are hard links where the file system allows)."""
+    pixels = sensor.rows * sensor.cols
+    per_scan = _FILL * pixels * _BYTES_PER_POINT + (0.2 * pixels if save_rays else 0) + 2000
+    return int(scans * per_scan)
+
+
+def check_disk_space(out: Path, need: int) -> None:
+    """Refuse to start when the file system of ``out`` has less than ``need`` bytes (plus a
+    reserve) free.
+
+    Raises:
+        ValueError: naming the estimate and the free space.
+    """
+    probe = out
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if need + _DISK_RESERVE > free:
+        raise ValueError(f"{out}: the simulation needs about {need / 1e9:.1f} GB but only "
+                         f"{free / 1e9:.1f} GB are free there; simulate fewer --scans or "
+                         "write elsewhere")
+
+
 def _prepare_out(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: output path exists and is not a folder")
@@ -215,6 +252,10 @@ def simulate(scene: str, scans: int, seed: int, out: str | Path, *, kitti_object
     noise = PoseNoise.parse(pose_noise)
     out = Path(out)
     t_start = time.perf_counter()
+    need = estimated_bytes(scans, sensor, save_rays)
+    check_disk_space(out, need)
+    if need > 1e9:
+        log.info("simulating %d scans: about %.1f GB in %s", scans, need / 1e9, out)
     _prepare_out(out, overwrite)
     seq = out / "sequences" / "00"
     obj = out / "kitti_object" / "training"

@@ -57,6 +57,7 @@ from dynmap.pipeline.mapping.methods import (
 from dynmap.pipeline.mapping.results import GridStore, peak_rss_mb, write_results
 from dynmap.pipeline.mapping.run import ScanStep, figure_positions
 from dynmap.pipeline.mapping.state import RunState
+from dynmap.pipeline.outdir import MAP_RUN_OUTPUTS, check_output_folder
 from dynmap.pipeline.progress import progress_bar
 
 __all__ = ["map_chunk", "run_maps_ray", "run_pipeline_ray", "run_sequences_ray"]
@@ -377,7 +378,7 @@ def _finish_shards(job: _Job, state: RunState, methods: MethodSet, opts: RayOpti
 
 def run_sequences_ray(jobs: Sequence[tuple[MapRunConfig, str | Path]],
                       options: RayOptions | None = None, progress: bool = True,
-                      **init_options: Any) -> list[dict[str, Any]]:
+                      overwrite: bool = False, **init_options: Any) -> list[dict[str, Any]]:
     """Build the maps of several runs (e.g. one per sequence) on Ray at once: the chunks of
     every run share the workers, each run has its own reductions and results folder.
 
@@ -386,6 +387,8 @@ def run_sequences_ray(jobs: Sequence[tuple[MapRunConfig, str | Path]],
             :func:`~dynmap.pipeline.mapping.run_maps` writes there (plus ``metrics["ray"]``;
             with ``options.shards`` > 1 the maps are ``maps/<grid>/shard_KK.npz``).
         options: :class:`RayOptions`.
+        overwrite: replace earlier results in the folders (else a folder with results is
+            refused, :func:`~dynmap.pipeline.outdir.check_output_folder`).
         init_options: passed to ``ray.init`` when Ray is started here.
 
     Returns:
@@ -395,9 +398,10 @@ def run_sequences_ray(jobs: Sequence[tuple[MapRunConfig, str | Path]],
     built = []
     for i, (cfg, out) in enumerate(jobs):
         out = Path(out)
-        if RunState.exists(out / "checkpoint"):
+        if RunState.exists(out / "checkpoint") and not overwrite:
             raise FileExistsError(f"{out} holds an unfinished single-process run; finish it "
                                   "with --resume (without --ray), or use another --out")
+        check_output_folder(out, MAP_RUN_OUTPUTS, overwrite=overwrite)
         built.append(_make_job(i, cfg, out, opts))
     for job in built:
         save_config(job.out / "config.yaml", job.cfg)
@@ -438,15 +442,16 @@ def run_maps_ray(cfg: MapRunConfig, out: str | Path, address: str | None = None,
 
 def run_pipeline_ray(cfg: MapRunConfig, out: str | Path, options: RayOptions | None = None,
                      progress: bool = True, title: str | None = None,
-                     intro: list[str] | None = None) -> dict[str, Any]:
+                     intro: list[str] | None = None, overwrite: bool = False
+                     ) -> dict[str, Any]:
     """:func:`~dynmap.pipeline.run.run_pipeline` on Ray: the maps, then the report."""
     from dynmap.pipeline.run import write_run_report
 
     out = Path(out)
     opts = options or RayOptions()
-    metrics = run_maps_ray(cfg, out, options=opts, progress=progress)
+    metrics = run_maps_ray(cfg, out, options=opts, progress=progress, overwrite=overwrite)
     write_run_report(out, metrics, cfg, title or f"dynmap run: {cfg.data}", intro or [
         f"`dynmap run` on `{cfg.data}` ({cfg.format}) with the `{cfg.model}` model and the "
-        f"`{cfg.preset}` map preset, on Ray ({opts.workers} workers, "
+        f"`{cfg.describe_preset()}` map preset, on Ray ({opts.workers} workers, "
         f"{metrics['ray']['chunks']} chunks, {opts.shards} shard(s))."])
     return metrics

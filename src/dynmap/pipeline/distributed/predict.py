@@ -43,6 +43,7 @@ class _PredictChunk:
     view: str
     indices: tuple[int, ...]
     out: str
+    missing_intensity: str = "error"
 
 
 def _predict_chunk(spec: _PredictChunk) -> dict[str, Any]:
@@ -51,11 +52,12 @@ def _predict_chunk(spec: _PredictChunk) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     key = ("predict", spec.model, spec.data, spec.format, spec.backend, spec.device,
-           spec.sensor, spec.ordered, spec.threads, spec.intensity_mean)
+           spec.sensor, spec.ordered, spec.threads, spec.intensity_mean, spec.missing_intensity)
     if key not in _WORKER_CACHE:
         _WORKER_CACHE[key] = open_inference(spec.model, spec.data, spec.format, spec.backend,
                                             spec.device, spec.sensor, spec.ordered,
-                                            spec.threads, intensity_mean=spec.intensity_mean)
+                                            spec.threads, intensity_mean=spec.intensity_mean,
+                                            missing_intensity=spec.missing_intensity)
     setup = _WORKER_CACHE[key]
     timer = StageTimer()
     points = nan_points = 0
@@ -74,6 +76,7 @@ def predict_ray(model: str | Path, data: str | Path, out: str | Path, format: st
                 max_scans: int | None = None, threads: int | None = None,
                 intensity_mean: float | str | None = None,
                 options: RayOptions | None = None, progress: bool = True,
+                overwrite: bool = False, missing_intensity: str = "error",
                 **init_options: Any) -> dict[str, Any]:
     """Batch inference on Ray: ``out/probabilities/NNNNNN.npy`` for every scan, the same
     files :func:`~dynmap.pipeline.predict.predict_run` writes (float16, file order, NaN for
@@ -88,13 +91,16 @@ def predict_ray(model: str | Path, data: str | Path, out: str | Path, format: st
     Args: as :func:`~dynmap.pipeline.predict.predict_run`; ``threads`` defaults to the
         task's CPUs (``options.cpus_per_worker``).
     """
-    from dynmap.pipeline.predict import inference_summary, open_inference
+    from dynmap.pipeline.outdir import PREDICT_OUTPUTS, check_output_folder
+    from dynmap.pipeline.predict import (
+        check_inference_options,
+        inference_summary,
+        open_inference,
+    )
 
     opts = options or RayOptions()
-    if view not in ("full", "camera"):
-        raise ValueError(f"view must be full or camera, not {view!r}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_inference_options(view=view, max_scans=max_scans, threads=threads, ordered=ordered)
+    out = check_output_folder(out, PREDICT_OUTPUTS, overwrite=overwrite)
     if opts.gpus_per_worker > 0 and device == "cpu":
         device = "cuda"
     # The driver opens everything once: errors show here, an ONNX export happens once, an
@@ -103,7 +109,7 @@ def predict_ray(model: str | Path, data: str | Path, out: str | Path, format: st
     setup = open_inference(model, data, format, backend,
                            "cpu" if opts.gpus_per_worker > 0 else device, sensor, ordered,
                            threads, export_to=out / "model.onnx",
-                           intensity_mean=intensity_mean)
+                           intensity_mean=intensity_mean, missing_intensity=missing_intensity)
     mean = setup.model.meta.get("intensity_mean_override")
     if setup.model.backend == "onnx":
         worker_model, worker_backend = str(setup.model.onnx_path), "onnx"
@@ -114,7 +120,7 @@ def predict_ray(model: str | Path, data: str | Path, out: str | Path, format: st
     wthreads = threads if threads is not None else max(1, int(opts.cpus_per_worker))
     specs = [_PredictChunk(c, worker_model, str(data), setup.format, worker_backend, device,
                            sensor, ordered, wthreads, mean, view,
-                           tuple(range(s, min(n, s + size))), str(out))
+                           tuple(range(s, min(n, s + size))), str(out), missing_intensity)
              for c, s in enumerate(range(0, n, size))]
     infos = []
     t0 = time.perf_counter()

@@ -83,7 +83,7 @@ class ShardSummary:
 def static_summary(grid: CountingGrid, seconds: float = 0.0) -> ShardSummary:
     st = grid.static_cells()
     return ShardSummary(GridCells(st.keys.astype(np.int32), st.alpha, st.beta, st.sum_p,
-                                  st.end_count), grid.memory_bytes, grid.num_cells, seconds)
+                                  st.end_count), grid.needed_bytes, grid.num_cells, seconds)
 
 
 def finish_shard(parts: dict[str, GridPart], out: str, shard: int) -> dict[str, ShardSummary]:

@@ -4,24 +4,36 @@ written as ``config.yaml`` beside its results and read back by ``--config FILE``
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import yaml
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from dynmap.config import Strict, load_yaml
 from dynmap.errors import DataError
-from dynmap.mapping.config import MapConfig, map_config
+from dynmap.io.readers import DatasetFormat
+from dynmap.mapping.config import MAP_PRESETS, MapConfig, MapPreset, map_config
+from dynmap.model.resolve import Backend
+from dynmap.sensors import SensorName
 
-__all__ = ["METHOD_KEYS", "MapRunConfig", "check_method_keys", "load_run_config",
+__all__ = ["METHOD_KEYS", "MapRunConfig", "MethodKey", "check_method_keys", "load_run_config",
            "make_run_config"]
+
+#: the keys of the method registry (:data:`dynmap.pipeline.mapping.methods.REGISTRY`, which
+#: checks that it registers exactly these); a new method adds its key here and its class there
+MethodKey = Literal["dynmap", "all-static", "em", "oracle", "paper", "paper-static", "octomap",
+                    "dufomap"]
+METHOD_KEYS: tuple[str, ...] = get_args(MethodKey)
 
 
 class MapRunConfig(Strict):
-    """Everything a map-building run needs; written as ``config.yaml`` beside the results."""
+    """Everything a map-building run needs; written as ``config.yaml`` beside the results.
+
+    ``mapping`` follows ``preset`` unless given: the preset's settings with the options a
+    user changed on top (:meth:`preset_overrides` lists those)."""
 
     data: str = Field(..., description="Dataset folder.")
-    format: str = Field("auto", description="Dataset format (see dynmap.io.readers).")
+    format: DatasetFormat = Field("auto", description="Dataset format (see dynmap.io.readers).")
     methods: list[str] = Field(["dynmap"], description="Maps to build (registry keys: "
                                "dynmap, all-static, em, oracle, paper, paper-static, octomap, "
                                "dufomap; see dynmap.pipeline.mapping.methods).")
@@ -30,16 +42,23 @@ class MapRunConfig(Strict):
     probabilities: str | None = Field(
         None, description="Folder of per-scan probabilities (NNNNNN.npy, file order, as "
         "dynmap predict writes them) to use instead of the network.")
-    backend: str = Field("auto", description="Inference backend: auto, onnx, torch.")
+    backend: Backend = Field("auto", description="Inference backend: auto, onnx, torch.")
     device: str = Field("cpu", description="Torch device for the torch backend.")
-    threads: int | None = Field(None, description="Inference threads (None: default).")
-    sensor: str | None = Field(None, description="Sensor model; default the model's or "
-                               "HDL-64E.")
+    threads: int | None = Field(None, ge=1, description="Inference threads (None: default).")
+    sensor: SensorName | None = Field(None, description="Sensor model; default the model's "
+                                      "or HDL-64E.")
     ordered: Literal["auto", "yes", "no"] = Field(
-        "auto", description="Beam order of KITTI .bin scans for the projection.")
-    preset: str = Field("dynmap", description="Map update preset: dynmap or paper.")
-    mapping: MapConfig = Field(default_factory=map_config,
-                               description="Counting grid settings (from the preset).")
+        "auto", description="Rows of the range images: from the ring field or the point "
+        "order of KITTI .bin scans (yes), from the elevation angles (no), or auto: the beams "
+        "where they can be recovered, checked per scan (a scan cropped to the camera's view "
+        "takes the elevation angles).")
+    preset: MapPreset = Field("dynmap", description="Map update preset: dynmap or paper.")
+    mapping: MapConfig = Field(default_factory=map_config, description="Counting grid "
+                               "settings: the preset's unless given.")
+    mean_probability_maps: bool = Field(
+        True, description="Track the mean p per cell in the maps built from probabilities "
+        "(dynmap, oracle) for the mean-probability picture (paper Fig. 4), whatever "
+        "mapping.track_probability says for the other maps; costs two float32 per cell.")
     no_return_beams: bool = Field(True, description="Insert empty range-image pixels above "
                                   "the horizon as maximum-range beams.")
     first_scan: int = Field(0, ge=0, description="First scan to use.")
@@ -61,22 +80,43 @@ class MapRunConfig(Strict):
         "data", description="Scan poses: from the dataset, or estimated with KISS-ICP "
         "(written to poses_kiss_icp.txt in KITTI format).")
     topic: str | None = Field(None, description="ROS bag: the PointCloud2 topic.")
+    missing_intensity: Literal["error", "zeros"] = Field(
+        "error", description="Scans without intensity for a model that takes it: error, or "
+        "zeros to run anyway (with a warning: p is off, far too many points dynamic).")
     exports: list[Literal["labels", "pcd", "dmb"]] = Field(
         [], description="Extra outputs: per-scan SemanticKITTI .label files (labels/), "
         "per-scan PCD with a p_dynamic field (pcd/), and the static map's kept points in "
         "the Dynamic Map Benchmark's layout (<method>_output.pcd).")
 
 
+    @model_validator(mode="before")
+    @classmethod
+    def _mapping_from_preset(cls, data: Any) -> Any:
+        # one source of truth: without a mapping section, the preset's settings are the map's
+        if isinstance(data, dict) and data.get("mapping") is None:
+            preset = data.get("preset", "dynmap")
+            data = {k: v for k, v in data.items() if k != "mapping"}
+            if preset in MAP_PRESETS:  # an unknown one fails as the preset field
+                data["mapping"] = map_config(preset)
+        return data
+
     @field_validator("methods")
     @classmethod
     def _registered(cls, methods: list[str]) -> list[str]:
         return check_method_keys(methods)
 
+    def preset_overrides(self) -> dict[str, Any]:
+        """The ``mapping`` settings that differ from the preset's (empty: the preset as
+        it is)."""
+        base = map_config(self.preset).model_dump()
+        return {k: v for k, v in self.mapping.model_dump().items() if base[k] != v}
 
-#: the keys of the method registry (:data:`dynmap.pipeline.mapping.methods.REGISTRY`, which
-#: checks that it registers exactly these); a new method adds its key here and its class there
-METHOD_KEYS = ("dynmap", "all-static", "em", "oracle", "paper", "paper-static", "octomap",
-               "dufomap")
+    def describe_preset(self) -> str:
+        """``paper``, or ``dynmap with voxel_size 0.5`` where settings were changed."""
+        changed = self.preset_overrides()
+        if not changed:
+            return self.preset
+        return f"{self.preset} with " + ", ".join(f"{k} {v}" for k, v in changed.items())
 
 
 def check_method_keys(keys) -> list[str]:
@@ -96,8 +136,6 @@ def make_run_config(**kw: Any) -> MapRunConfig:
     Raises:
         ValueError: unknown method keys or invalid settings (pydantic's ValidationError).
     """
-    if "mapping" not in kw or kw["mapping"] is None:
-        kw["mapping"] = map_config(kw.get("preset", "dynmap"))
     return MapRunConfig(**kw)
 
 

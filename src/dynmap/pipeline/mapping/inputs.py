@@ -18,6 +18,7 @@ from dynmap.io.dataset import DatasetReader
 from dynmap.io.frame import Frame
 from dynmap.io.readers import detect_format, open_dataset
 from dynmap.model.predictor import Predictor
+from dynmap.pipeline.beams import BeamOrder
 from dynmap.pipeline.mapping.config import MapRunConfig
 from dynmap.pipeline.mapping.methods import REGISTRY
 from dynmap.sensors import SensorModel, get_sensor
@@ -86,13 +87,18 @@ class RunInputs:
         predictor: the network, or None where no method needs it (or p comes from files).
         sensor: the sensor of the range images: the run's, else the one the data's ring
             field shows, else the model's, else the reader's.
-        ordered: project by the KITTI beam order (``cfg.ordered``, ``auto``: the reader's).
+        beams: each scan's beams (``cfg.ordered``; :class:`~dynmap.pipeline.beams.BeamOrder`).
     """
 
     reader: Any
     predictor: Predictor | None
     sensor: SensorModel
-    ordered: bool
+    beams: BeamOrder
+
+    @property
+    def ordered(self) -> bool:
+        """Scans are projected by their beams where these can be recovered."""
+        return self.beams.ordered
 
 
 def needs_network(cfg: MapRunConfig) -> bool:
@@ -128,12 +134,17 @@ def open_inputs(cfg: MapRunConfig, out: Path, *, network: bool | None = None,
         predictor = Predictor(cfg.model, backend=cfg.backend,
                               device=cfg.device if device is None else device,
                               threads=cfg.threads if threads is None else threads,
-                              sensor=sensor)
+                              sensor=sensor, missing_intensity=cfg.missing_intensity)
     sensor = sensor or (predictor.sensor if predictor else reader.sensor)
     if cfg.poses == "kiss-icp":
         reader = with_kiss_icp_poses(reader, sensor, Path(out) / "poses_kiss_icp.txt")
-    ordered = reader.ordered if cfg.ordered == "auto" else cfg.ordered == "yes"
-    return RunInputs(reader, predictor if network else None, sensor, ordered)
+    elif not reader.has_poses:
+        note = getattr(reader, "pose_note", None)
+        raise DataError(reader.root, "the scans have no poses" + (f" ({note})" if note else "")
+                        + "; a map needs them: give a poses file (poses.txt of LiDAR poses "
+                        "in the folder, KITTI format) or use --poses kiss-icp")
+    beams = BeamOrder(cfg.ordered, bool(reader.ordered), sensor)
+    return RunInputs(reader, predictor if network else None, sensor, beams)
 
 
 def selected_positions(cfg: MapRunConfig, n: int) -> list[int]:

@@ -87,7 +87,8 @@ class MethodOutcome:
         key: the method's registry key.
         static: its static cells (int64 keys; α, β where the method has them), sorted.
         seconds: its own work over the run [s] (inference included where it needs it).
-        memory_bytes: the map's memory, or NaN where the method does not report it.
+        memory_bytes: the memory the map needs (:attr:`CountingGrid.needed_bytes`; a peer's
+            own figure), or NaN where the method does not report it.
         note: a remark for the table (EM's iterations, DUFOMap's memory).
         extra: more figures for ``metrics.json`` (EM: ``iterations``, ``converged``).
     """
@@ -146,7 +147,7 @@ class MapMethod:
         """The finished map, from the run's grids and seconds (which it may add to)."""
         grid = grids[self.grid_name]
         return MethodOutcome(self.key, grid.static_cells(), seconds[self.key],
-                             grid.memory_bytes)
+                             grid.needed_bytes)
 
     def kept_points(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
                     frame: Frame) -> np.ndarray:
@@ -162,7 +163,7 @@ class DynmapMethod(MapMethod):
     key, label, needs_p, grid_name = "dynmap", "dynmap (predicted p)", True, "dynmap"
 
     def grid_config(self) -> MapConfig:
-        return self.cfg.mapping.model_copy(update={"track_probability": True})
+        return tracking_config(self.cfg)
 
     def probabilities(self, scan: MappedScan) -> np.ndarray:
         return scan.result.p
@@ -176,10 +177,17 @@ class OracleMethod(MapMethod):
     key, label, grid_name = "oracle", "ground-truth p (upper bound)", "oracle"
 
     def grid_config(self) -> MapConfig:
-        return self.cfg.mapping.model_copy(update={"track_probability": True})
+        return tracking_config(self.cfg)
 
     def probabilities(self, scan: MappedScan) -> np.ndarray:
         return scan.oracle_p
+
+
+def tracking_config(cfg: MapRunConfig) -> MapConfig:
+    """The run's map settings, with the mean p tracked where ``cfg.mean_probability_maps``
+    asks for it (the maps built from probabilities)."""
+    track = cfg.mapping.track_probability or cfg.mean_probability_maps
+    return cfg.mapping.model_copy(update={"track_probability": track})
 
 
 def _paper_config(mapping: MapConfig) -> MapConfig:
@@ -220,7 +228,7 @@ class EMMethod(MapMethod):
                            tol=self.cfg.em_tolerance, max_iterations=self.cfg.em_max_iterations)
         seconds[self.key] += time.perf_counter() - t
         grids["em"] = em.grid
-        return em_outcome(em.grid.static_cells(), seconds[self.key], em.grid.memory_bytes,
+        return em_outcome(em.grid.static_cells(), seconds[self.key], em.grid.needed_bytes,
                           em.iterations, em.converged)
 
 

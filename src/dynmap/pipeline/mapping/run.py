@@ -39,8 +39,10 @@ from dynmap.pipeline.mapping.inputs import (
 from dynmap.pipeline.mapping.methods import MappedScan, MethodSet, build_methods
 from dynmap.pipeline.mapping.results import GridStore, write_results
 from dynmap.pipeline.mapping.state import RunState
+from dynmap.pipeline.outdir import MAP_RUN_OUTPUTS, check_output_folder
+from dynmap.pipeline.predict import MissingInputs
 from dynmap.pipeline.progress import progress_bar
-from dynmap.projection import project_scan, scan_rings
+from dynmap.projection import project_scan
 from dynmap.timing import timed
 
 __all__ = ["ScanStep", "figure_positions", "run_maps"]
@@ -75,6 +77,7 @@ class ScanStep:
         self.labels = labels
         self.grids = methods.grids()
         self.predictor = inputs.predictor if methods.needs_p else None
+        self.missing = MissingInputs(self.predictor) if self.predictor is not None else None
 
     # -- the steps
 
@@ -90,8 +93,12 @@ class ScanStep:
             p_file = probability_file(Path(self.cfg.probabilities), frame)
         t = time.perf_counter()
         if self.predictor is not None and p_file is None:
-            result = self.predictor.predict(frame.points, frame.intensity, frame.ring,
-                                            self.inputs.ordered, state.timer)
+            self.missing.check(frame)
+            ring = self.inputs.beams.rings(frame)
+            t_ring = time.perf_counter() - t
+            result = self.predictor.predict(frame.points, frame.intensity, ring,
+                                            timer=state.timer)
+            state.timer.add_to_last("projection", t_ring)  # beams are part of the projection
             self.methods.charge(state.method_seconds, time.perf_counter() - t, needs_p=True)
         else:
             result = self.project(frame, state)
@@ -106,10 +113,9 @@ class ScanStep:
 
     def project(self, frame: Frame, state: RunState | None = None) -> ScanResult:
         """The frame's range image without the network (p = 0)."""
-        sensor = self.inputs.sensor
-        ring = scan_rings(frame.points, sensor, frame.ring, self.inputs.ordered)
         with timed(None if state is None else state.timer, "projection"):
-            image = project_scan(frame.points, frame.intensity, sensor, ring=ring)
+            ring = self.inputs.beams.rings(frame)
+            image = project_scan(frame.points, frame.intensity, self.inputs.sensor, ring=ring)
         return ScanResult(np.zeros(frame.num_points, np.float32), image)
 
     def insert(self, state: RunState, scan: MappedScan) -> None:
@@ -229,7 +235,8 @@ class _Inserter:
 
 
 def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress: bool = True,
-             reader: Any = None, predictor: Predictor | None = None) -> dict[str, Any]:
+             reader: Any = None, predictor: Predictor | None = None,
+             overwrite: bool = False) -> dict[str, Any]:
     """Build the maps of ``cfg.methods`` over ``cfg.data`` in this process and write the
     results to ``out``.
 
@@ -240,12 +247,23 @@ def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress:
     Args:
         resume: continue from ``out/checkpoint`` (same settings required).
         reader, predictor: already opened ones to use.
+        overwrite: replace the results of an earlier run in ``out`` (without it, and
+            without ``resume``, a folder with results is refused).
+
+    Raises:
+        DataError: ``out`` cannot take the results (:func:`check_output_folder`), nothing to
+            resume, bad data. FileExistsError: ``out`` holds an unfinished run.
     """
     out = Path(out)
     ckpt = out / "checkpoint"
-    if not resume and RunState.exists(ckpt):
-        raise FileExistsError(f"{out} holds an unfinished run; use --resume, or another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    if resume and not RunState.exists(ckpt):
+        raise DataError(out, "nothing to resume: no checkpoint here (the run finished, or "
+                             "stopped before its first checkpoint); start it again without "
+                             "--resume")
+    if not resume and not overwrite and RunState.exists(ckpt):
+        raise FileExistsError(f"{out} holds an unfinished run; use --resume (or --overwrite "
+                              "to start again), or another --out")
+    check_output_folder(out, MAP_RUN_OUTPUTS, overwrite=overwrite, resume=resume)
     threads = cfg.threads
     if threads is None and cfg.overlap:
         from dynmap.model.predict import available_cores
