@@ -18,15 +18,16 @@ def readme_example() -> str:
 
 def test_readme_api_example_runs(tmp_path, capsys):
     code = readme_example()
-    assert len(code.strip().splitlines()) <= 14  # "a ten-line example", give or take imports
+    assert len(code.strip().splitlines()) <= 15  # "a ten-line example", give or take imports
     cwd = os.getcwd()
     os.chdir(tmp_path)
     try:
-        exec(compile(code, "README.md", "exec"), {"__name__": "__readme__"})
+        for _ in range(2):  # a user runs it again in the same folder
+            exec(compile(code, "README.md", "exec"), {"__name__": "__readme__"})
+            out = capsys.readouterr().out
+            assert "dynamic" in out and (tmp_path / "static_map.ply").exists()
     finally:
         os.chdir(cwd)
-    out = capsys.readouterr().out
-    assert "dynamic" in out and (tmp_path / "static_map.ply").exists()
 
 
 def test_demo_end_to_end_on_a_short_drive(tmp_path):

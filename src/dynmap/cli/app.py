@@ -5,10 +5,39 @@ from __future__ import annotations
 import logging
 
 import typer
+from typer.core import TyperCommand, TyperGroup
 
 from dynmap import __version__
 
-app = typer.Typer(
+
+def _flags_without_value(params: list) -> list:
+    # typer's rich help shows a "<bool>" value column for flags, which take no value
+    for param in params:
+        if getattr(param, "is_flag", False) and param.metavar is None:
+            param.metavar = ""
+    return params
+
+
+class _Command(TyperCommand):
+    def get_params(self, ctx):
+        return _flags_without_value(super().get_params(ctx))
+
+
+class _Group(TyperGroup):
+    def get_params(self, ctx):
+        return _flags_without_value(super().get_params(ctx))
+
+
+class _App(typer.Typer):
+    """Every command of the app uses :class:`_Command`."""
+
+    def command(self, *args, **kwargs):
+        kwargs.setdefault("cls", _Command)
+        return super().command(*args, **kwargs)
+
+
+app = _App(
+    cls=_Group,
     name="dynmap",
     help="Static 3D maps from LiDAR scans with learned dynamic-object probabilities "
          "(Ruchti & Burgard). Run `dynmap demo` for the whole pipeline on built-in data.",

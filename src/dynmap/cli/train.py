@@ -180,6 +180,10 @@ def train(
                                             for e in exc.errors()))
     except (DataError, ValueError) as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        from dynmap.cli.mapping import interrupted
+
+        interrupted(out, out / "last.pt", f"dynmap train --out {out} --resume")
     if not summary["main"]:
         return
     best = summary["best_epoch"]

@@ -30,12 +30,31 @@ The output of every wrapper is the same as :meth:`CountingGrid.static_cells().ke
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterable
+from contextlib import contextmanager
 
 import numpy as np
 
 __all__ = ["DufoMapPeer", "OctoMapPeer", "PeerUnavailable"]
+
+
+@contextmanager
+def _stderr_closed():
+    """File descriptor 2 points to /dev/null inside (C++ libraries write there directly)."""
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 class PeerUnavailable(RuntimeError):
@@ -176,14 +195,19 @@ class DufoMapPeer:
 
     def __init__(self, voxel_size: float = 0.25, inflate_hits: float = 0.2,
                  inflate_unknown: int = 1, num_threads: int = 2) -> None:
+        # DUFOMap logs its configuration with glog (C++ INFO lines on stderr, through any
+        # progress bar): keep INFO off when it is first loaded, and stderr shut while it
+        # starts in case glog was set up before
+        os.environ.setdefault("GLOG_minloglevel", "1")
         try:
             from dufomap import dufomap
         except ImportError as exc:  # pragma: no cover - depends on the environment
             raise PeerUnavailable("DUFOMap peer needs dufomap: pip install dufomap "
                                   "(or dynmap[peers])") from exc
         self.voxel_size = float(voxel_size)
-        self._map = dufomap(self.voxel_size, float(inflate_hits), int(inflate_unknown),
-                            num_threads=int(num_threads))
+        with _stderr_closed():
+            self._map = dufomap(self.voxel_size, float(inflate_hits), int(inflate_unknown),
+                                num_threads=int(num_threads))
         self._finished = False
         self.insert_seconds: list[float] = []
 

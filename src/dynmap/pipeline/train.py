@@ -37,6 +37,7 @@ from dynmap.config import Strict, load_yaml, save_config
 from dynmap.errors import DataError
 from dynmap.io.atomic import atomic_write_bytes, atomic_write_text
 from dynmap.io.readers import DatasetReader, open_dataset
+from dynmap.model.checkpoint import read_checkpoint_file
 from dynmap.model.labels import KITTI_IMAGE_SIZE
 from dynmap.model.samples import png_size, point_labels
 from dynmap.model.training import (
@@ -48,6 +49,7 @@ from dynmap.model.training import (
     init_distributed,
     shutdown_distributed,
 )
+from dynmap.pipeline.outdir import check_output_folder
 from dynmap.pipeline.progress import progress_bar
 from dynmap.sensors import get_sensor
 
@@ -277,7 +279,7 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
         summary dict: main (this process is rank 0), epochs, best_epoch, best (score), last
         (history record), files.
     """
-    out = Path(out)
+    out = check_output_folder(out, ())  # a writable folder, before any work
     last = out / "last.pt"
     state = None
     if resume:
@@ -289,7 +291,7 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
                              "with the saved one (only --device, --workers and --threads may "
                              "change)")
         cfg = saved
-        state = torch.load(last, map_location="cpu", weights_only=True)
+        state = read_checkpoint_file(last)
     else:
         if cfg is None:
             raise ValueError("a new run needs a configuration")
@@ -310,6 +312,11 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
             if not resume:
                 save_config(out / "config.yaml", cfg)
         epochs = cfg.training.epochs
+        if resume and trainer.epoch >= epochs:
+            if main:
+                log.info(f"{out} has finished all {epochs} epochs already: nothing to resume "
+                         f"(best epoch {trainer.best_epoch})")
+            return _summary(trainer, out)
         if main:
             n_val = len(val) if val is not None else 0
             what = "resuming at epoch" if resume else "starting at epoch"
@@ -339,13 +346,20 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
                         bar.console.print(line)
                     else:
                         log.info(line)
-                    bar.update(task, completed=0, epoch=min(rec.epoch + 1, epochs))
+                    if rec.epoch < epochs:  # the last epoch's bar stays full
+                        bar.update(task, completed=0, epoch=rec.epoch + 1)
+                    else:
+                        bar.update(task, completed=trainer.batches_per_epoch)
                 if on_epoch_end is not None:
                     on_epoch_end(t, rec)
 
             trainer.fit(epoch_cb, batch_cb)
     finally:
         shutdown_distributed()
+    return _summary(trainer, out)
+
+
+def _summary(trainer: Trainer, out: Path) -> dict:
     return {"main": trainer.is_main, "epochs": trainer.epoch, "best_epoch": trainer.best_epoch,
             "best": trainer.best,
             "last": trainer.history[-1] if trainer.history else None,
