@@ -45,3 +45,19 @@ def tiny_model(tiny_seq, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "run"
     train_run(tiny_run_config(tiny_seq), out, progress=False)
     return out / "best.pt"
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Opening a dataset or a model for inference fails the test: what a command checks
+    first must fail before any of that."""
+    import dynmap.pipeline.evaluate as evaluate
+    import dynmap.pipeline.mapping.inputs as inputs
+    import dynmap.pipeline.predict as predict
+
+    def started(*args, **kwargs):
+        raise AssertionError("work started before the checks")
+
+    for module in (predict, evaluate):  # imported first: they keep their own names
+        monkeypatch.setattr(module, "open_inference", started)
+    monkeypatch.setattr(inputs, "open_reader", started)

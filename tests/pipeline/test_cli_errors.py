@@ -63,15 +63,7 @@ def test_invalid_methods(tiny_seq, tmp_path):
     (["evaluate", "--figures", "-1"], "figures must be 0 or more"),
 ])
 def test_nonsense_values_are_refused_before_any_work(args, says, tiny_seq, tmp_path,
-                                                     monkeypatch):
-    import dynmap.pipeline.evaluate as evaluate
-    import dynmap.pipeline.predict as predict
-
-    def no_work(*a, **k):
-        raise AssertionError("work started")
-
-    for module in (predict, evaluate):  # imported first: they keep their own names
-        monkeypatch.setattr(module, "open_inference", no_work)
+                                                     no_work):
     line = one_line_error([*args, "--model", "light", "--data", tiny_seq, "--out",
                            tmp_path / "o"])
     assert says in line

@@ -89,17 +89,7 @@ def test_used_out_is_refused_unless_overwrite(name, tiny_seq, tiny_model, tmp_pa
 
 @pytest.mark.parametrize("name", list(COMMANDS))
 def test_out_that_is_a_file_fails_before_any_work(name, tiny_seq, tiny_model, tmp_path,
-                                                  monkeypatch):
-    import dynmap.pipeline.evaluate as evaluate
-    import dynmap.pipeline.mapping.inputs as inputs
-    import dynmap.pipeline.predict as predict
-
-    def no_work(*args, **kwargs):
-        raise AssertionError("work started before the output path was checked")
-
-    for module in (predict, evaluate):  # imported first: they keep their own names
-        monkeypatch.setattr(module, "open_inference", no_work)
-    monkeypatch.setattr(inputs, "open_reader", no_work)
+                                                  no_work):
     target = tmp_path / "file"
     target.write_text("")
     result = _run(*_args(name, tiny_seq, tiny_model, target))

@@ -47,6 +47,7 @@ from dynmap.io.kitti import (
     write_semantic_label,
     write_times,
 )
+from dynmap.pipeline.outdir import check_output_folder
 from dynmap.pipeline.progress import progress_bar
 from dynmap.sensors import SensorModel, get_sensor
 from dynmap.sim.camera import boxes_to_sensor, kitti_like_calib, odometry_calib, scan_object_labels
@@ -195,6 +196,7 @@ def check_disk_space(out: Path, need: int) -> None:
 def _prepare_out(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: output path exists and is not a folder")
+    check_output_folder(out, ())  # can be created and written
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise ValueError(f"{out}: output folder is not empty (pass overwrite=True to "
