@@ -141,7 +141,7 @@ def run_row(args, channels: tuple[str, ...], augment: bool, train_data: Path,
     train_s = time.perf_counter() - start
     m = evaluate_run(run / "last.pt", val_data, run / "eval", format=args.format,
                      backend="torch", device=args.device, threads=args.threads,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, overwrite=True)  # a rerun re-evaluates
     row = {"key": key, "channels": list(channels), "augment": augment, "epochs": epochs,
            "iou_static": m["iou_static"], "iou_dynamic": m["iou_dynamic"],
            "iou_mean": m["iou_mean"], "confusion_matrix": m["confusion_matrix"],

@@ -101,7 +101,7 @@ def test_export_width_and_bad_model(tmp_path):
     (tmp_path / "e.pt").write_bytes(b"")
     line = one_line_error(["export", "--model", tmp_path / "e.pt", "--out",
                            tmp_path / "y.onnx"])
-    assert "empty checkpoint file" in line
+    assert "cannot read checkpoint: empty file" in line
 
 
 def test_an_explicit_checkpoint_is_not_replaced_by_a_stale_onnx(tiny_model, tmp_path):

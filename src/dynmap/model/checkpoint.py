@@ -127,19 +127,20 @@ def read_checkpoint_file(path: Path) -> Any:
     with open(path, "rb") as fh:
         head = fh.read(4)
     if not head:
-        raise DataError(path, "empty checkpoint file (0 bytes)")
+        raise DataError(path, "cannot read checkpoint: empty file (0 bytes)")
     if not (head.startswith(b"PK") or head[:1] == b"\x80"):
         # torch.save writes a zip archive (older versions a pickle stream)
-        raise DataError(path, "not a checkpoint: not a file torch.save wrote (a dynmap "
-                              "checkpoint is, e.g. a run's best.pt)")
+        raise DataError(path, "cannot read checkpoint: not a file torch.save wrote (a "
+                              "dynmap checkpoint is, e.g. a run's best.pt)")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several unrelated types for a bad file
         if "Weights only load failed" in str(e):
             # never suggest the unsafe loader: this file holds more than weights
-            raise DataError(path, "refused: the file holds objects other than tensors and "
-                                  "plain values, which a dynmap checkpoint never does (only "
-                                  "files of dynmap.model.checkpoint.save_checkpoint are "
-                                  "read)") from None
+            raise DataError(path, "cannot read checkpoint: it holds objects other than "
+                                  "tensors and plain values, which a dynmap checkpoint never "
+                                  "does (only files of dynmap.model.checkpoint.save_checkpoint "
+                                  "are read)") from None
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise DataError(path, f"corrupt or truncated checkpoint ({reason})") from None
+        raise DataError(path, f"cannot read checkpoint: corrupt or truncated ({reason})"
+                        ) from None
