@@ -17,14 +17,37 @@ TRAINING_OPTIONS = {
     "augment": "augment", "origin_shifts": "origin_shifts",
     "augment_per_image": "augment_per_image", "crop_width": "crop_width",
     "model_kwargs": "model_kwargs",
+    "insert_objects": "insert",  # --insert-objects sets insert.enabled
 }
 #: CLI option name -> field of TrainRunConfig
 RUN_OPTIONS = {name: name for name in (
     "data", "format", "val_data", "val_split", "train_list", "val_list", "max_scans",
-    "max_val_scans", "sensor", "ordered", "box_grow")}
+    "max_val_scans", "sensor", "ordered", "box_grow", "box_region", "box_uncertain", "mix")}
+RUN_OPTIONS["mix_synthetic"] = "mix"
 #: options that are not configuration
 NON_CONFIG_OPTIONS = ("out", "model_arg", "resume", "progress", "config")
 _MAY_CHANGE_ON_RESUME = {"device", "workers", "threads"}
+
+
+def _mix_sources(values: list[str] | None, bank: bool = True) -> list[dict]:
+    """``PATH`` or ``PATH:RATIO`` items → MixSource dicts (format detected from the folder)."""
+    from dynmap.io.readers import detect_format
+
+    out = []
+    for item in values or []:
+        path, ratio = item, None
+        head, sep, tail = item.rpartition(":")
+        if sep and head:
+            try:
+                path, ratio = head, float(tail)
+            except ValueError:
+                path, ratio = item, None
+        fmt = detect_format(path)
+        if fmt not in ("kitti-object", "semantickitti"):
+            fail(f"--mix {item}: training needs labelled data (kitti-object or semantickitti), "
+                 f"the folder looks like {fmt!r}")
+        out.append({"data": path, "format": fmt, "ratio": ratio, "bank": bank})
+    return out
 
 
 def _model_args(values: list[str] | None) -> dict | None:
@@ -63,6 +86,14 @@ def train(
     model_arg: list[str] = typer.Option(None, "--model-arg", help="Extra network argument "
                                         "KEY=VALUE, repeatable, e.g. --model-arg "
                                         "widths=[8,16,32,64] for a smaller light net."),
+    mix: list[str] = typer.Option(None, "--mix", help="Another labelled dataset to mix into "
+                                  "the training, as PATH (every scan every epoch) or "
+                                  "PATH:RATIO (RATIO × as many scans per epoch as the main "
+                                  "data has, e.g. sim/train:0.5 for the synthetic world beside "
+                                  "real KITTI labels); repeatable. Format detected per folder."),
+    mix_synthetic: list[str] = typer.Option(None, "--mix-synthetic", help="As --mix, for "
+                                            "simulated data: its objects stay out of the bank "
+                                            "of real objects that --insert-objects copies."),
     val_data: Path = typer.Option(None, help="Separate validation folder (same format). "
                                   "Default: hold out the last --val-split of --data."),
     val_split: float = typer.Option(None, help="Share of the scans (the last ones, so "
@@ -109,6 +140,13 @@ def train(
                                 "(default: auto)"),
     box_grow: float = typer.Option(None, help="Grow KITTI boxes by this much in length and "
                                    "width, in metres. (default: 0.4)"),
+    box_region: str = typer.Option(None, help="Points KITTI boxes label: image (those in the "
+                                   "camera image, as the paper) or columns (also the ground "
+                                   "below the image, between its left and right edges). "
+                                   "(default: image)"),
+    box_uncertain: str = typer.Option(None, help="Misc boxes and DontCare regions: static (as "
+                                      "the paper) or ignore (left out of the loss). "
+                                      "(default: static)"),
     insert_objects: bool = typer.Option(
         None, "--insert-objects/--no-insert-objects", help="Insert simulated vehicles, "
         "people and cyclists and real objects cut from the other training scans into the "
@@ -135,7 +173,7 @@ def train(
     from dynmap.errors import DataError
     from dynmap.io.readers import detect_format
     from dynmap.model.samples import parse_channels
-    from dynmap.pipeline.train import TrainRunConfig, load_run_config, train_run
+    from dynmap.pipeline.train import MixSource, TrainRunConfig, load_run_config, train_run
 
     given = dict(model=model, epochs=epochs, batch_size=batch_size, lr=lr,
                  weight_decay=weight_decay, class_weights=class_weights, seed=seed,
@@ -151,7 +189,8 @@ def train(
                    train_list=None if train_list is None else str(train_list),
                    val_list=None if val_list is None else str(val_list), max_scans=max_scans,
                    max_val_scans=max_val_scans, sensor=sensor, ordered=ordered,
-                   box_grow=box_grow)
+                   box_grow=box_grow, box_region=box_region, box_uncertain=box_uncertain,
+                   mix=(_mix_sources(mix) + _mix_sources(mix_synthetic, bank=False)) or None)
         training = {k: v for k, v in given.items() if v is not None}
         run = {k: v for k, v in run.items() if v is not None}
         if config is not None and not resume:
@@ -160,7 +199,9 @@ def train(
             training = {**base.training.model_dump(), **training}
         if resume:
             saved = load_run_config(out)
-            diff = [k for k, v in run.items() if getattr(saved, k) != v]
+            diff = [k for k, v in run.items() if getattr(saved, k) != v and k != "mix"]
+            if "mix" in run and [MixSource(**m) for m in run["mix"]] != saved.mix:
+                diff.append("mix")
             diff += [k for k, v in training.items() if k not in _MAY_CHANGE_ON_RESUME
                      and getattr(saved.training, TRAINING_OPTIONS[k]) != v]
             if insert_objects is not None and saved.training.insert.enabled != insert_objects:
