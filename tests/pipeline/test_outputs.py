@@ -103,12 +103,13 @@ def test_out_that_is_a_file_fails_before_any_work(name, tiny_seq, tiny_model, tm
     ["project"],
     ["simulate", "--scans", "1"],
     ["export", "--model", "light"],
+    ["calibrate", "--model", "{model}", "--data", "{seq}"],
 ])
-def test_other_commands_with_an_unusable_out(args, tiny_seq, tmp_path):
+def test_other_commands_with_an_unusable_out(args, tiny_seq, tiny_model, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
-    out = blocker / "x.onnx" if args[0] == "export" else blocker
-    result = _run(*[a.format(seq=tiny_seq) for a in args], "--out", out)
+    out = {"export": blocker / "x.onnx", "calibrate": blocker / "c.pt"}.get(args[0], blocker)
+    result = _run(*[a.format(seq=tiny_seq, model=tiny_model) for a in args], "--out", out)
     assert result.exit_code == 1, result.output
     assert "Traceback" not in result.output and str(blocker) in result.output
     assert len(result.output.strip().splitlines()) == 1
