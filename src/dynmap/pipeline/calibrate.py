@@ -27,6 +27,7 @@ from dynmap.io.atomic import atomic_write_text
 from dynmap.model.checkpoint import load_checkpoint, save_checkpoint
 from dynmap.model.samples import view_for
 from dynmap.model.temperature import fit_temperature, nll, scale_logits, scaled_p
+from dynmap.pipeline.outdir import check_output_file
 from dynmap.pipeline.predict import open_inference
 from dynmap.pipeline.train import FORMAT_KINDS, labelled_ids, make_labeler, read_id_list
 
@@ -79,6 +80,7 @@ def calibrate_run(model: str | Path, data: Sequence[str | Path], out: str | Path
         raise ValueError(f"--out must name a .pt checkpoint, got {out}")
     if Path(model).resolve() == out.resolve():
         raise ValueError("--out must differ from --model (the uncalibrated model is kept)")
+    check_output_file(out, "calibrated checkpoint")  # before any work
     net, meta = load_checkpoint(model)
     parts = [held_out_points(model, d, frames, box_grow, threads) for d in data]
     p = np.concatenate([a for a, _ in parts])
