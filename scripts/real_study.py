@@ -72,7 +72,7 @@ def run_row(name: str, cfg: TrainRunConfig, evaluate: dict[str, str], out: Path,
     history = json.loads((run / "history.json").read_text())
     last = history[-1]
     ev = evaluate_datasets(run / "last.pt", evaluate, run / "eval", threads=threads,
-                           figures=2, progress=False)
+                           figures=2, progress=False, overwrite=True)  # a rerun re-evaluates
     record = {
         "name": name, "config": cfg.model_dump(mode="json"), "epochs": last["epoch"],
         "train_minutes": (time.perf_counter() - start) / 60,
