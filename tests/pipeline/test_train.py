@@ -80,6 +80,11 @@ def test_user_errors_are_clean(tiny_seq, tmp_path):
         (["--data", tmp_path / "nowhere", "--format", "semantickitti", "--out", tmp_path / "c"],
          "does not exist"),
         (["--out", tmp_path / "d", "--resume"], "config.yaml"),
+        (["--data", tiny_seq, "--out", tmp_path / "e", "--sensor", "hdl65e"], "sensor"),
+        (["--data", tiny_seq, "--out", tmp_path / "f", "--device", "gpu"], "device"),
+        (["--data", tiny_seq, "--out", tmp_path / "g", "--box-region", "all"], "box_region"),
+        (["--data", tiny_seq, "--out", tmp_path / "h", "--init-from", tmp_path / "no.pt"],
+         "no.pt"),
     ]:
         r = _cli(*args)
         assert r.exit_code == 1, r.output

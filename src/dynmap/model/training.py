@@ -96,7 +96,8 @@ class TrainConfig(Strict):
     weight_decay: float = Field(5e-4, ge=0, description="L2 weight decay.")
     class_weights: str = Field("none", description="none, auto (inverse frequency) or w0,w1.")
     seed: int = Field(0, description="Seed of the weights, data order and augmentations.")
-    device: str = Field("cpu", description="cpu, cuda, cuda:N or auto.")
+    device: str = Field("cpu", pattern=r"^(cpu|auto|cuda(:\d+)?)$",
+                        description="cpu, cuda, cuda:N or auto.")
     workers: int = Field(0, ge=0, description="Data-loader worker processes.")
     threads: int | None = Field(None, ge=1, description="Torch CPU threads (None: torch's "
                                 "default, one per core).")

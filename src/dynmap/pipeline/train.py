@@ -52,7 +52,7 @@ from dynmap.model.training import (
 )
 from dynmap.pipeline.outdir import check_output_folder
 from dynmap.pipeline.progress import progress_bar
-from dynmap.sensors import get_sensor
+from dynmap.sensors import SensorName, get_sensor
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +96,7 @@ class TrainRunConfig(Strict):
                                   "scans (evenly spread).")
     max_val_scans: int | None = Field(None, ge=1, description="At most this many validation "
                                       "scans (evenly spread).")
-    sensor: str = Field("hdl64e", description="Sensor model of the scans.")
+    sensor: SensorName = Field("hdl64e", description="Sensor model of the scans.")
     ordered: Literal["auto", "yes", "no"] = Field(
         "auto", description="Rows of the un-shifted image from the beam order (yes), from "
                             "elevation (no), or as the format allows (auto).")
