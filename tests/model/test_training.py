@@ -291,3 +291,47 @@ def test_init_from_starts_with_the_checkpoints_weights_and_normalisation(seq, tm
     with pytest.raises(ValueError, match="network"):
         Trainer(_cfg(epochs=1, init_from=str(ckpt), model_kwargs={"widths": [8, 8, 8, 16]}),
                 other)
+
+
+def _iou_loss_reference(probs, target, ignore=2):
+    """Mean over present classes of 1 − IoU of the hard (one-hot) prediction, plain loops."""
+    pred = probs.argmax(1).ravel().tolist()
+    lab = target.ravel().tolist()
+    out = []
+    for c in range(probs.shape[1]):
+        tp = sum(1 for p, t in zip(pred, lab, strict=True) if t != ignore and p == c and t == c)
+        fp = sum(1 for p, t in zip(pred, lab, strict=True) if t != ignore and p == c and t != c)
+        fn = sum(1 for p, t in zip(pred, lab, strict=True) if t == c and p != c)
+        if tp + fn:
+            out.append(1 - tp / (tp + fp + fn))
+    return float(np.mean(out)) if out else 0.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lovasz_softmax_is_one_minus_iou_for_one_hot_predictions(seed):
+    from dynmap.model.training import lovasz_softmax
+
+    g = torch.Generator().manual_seed(seed)
+    target = torch.randint(0, 3, (2, 4, 6), generator=g)  # 2 = ignore
+    if seed == 0:
+        target[target == 1] = 0  # one class absent
+    # one-hot logits: softmax within e-80 of the argmax
+    pred = torch.randint(0, 2, (2, 4, 6), generator=g)
+    logits = 80.0 * F.one_hot(pred, 2).permute(0, 3, 1, 2).double()
+    got = float(lovasz_softmax(logits.double(), target))
+    want = _iou_loss_reference(torch.softmax(logits.double(), 1).numpy(), target.numpy())
+    assert got == pytest.approx(want, abs=1e-9)
+    soft = torch.randn(2, 2, 4, 6, generator=g, requires_grad=True)
+    loss = lovasz_softmax(soft, target)
+    loss.backward()
+    assert soft.grad is not None and torch.isfinite(soft.grad).all()
+    all_ignored = torch.full((1, 2, 2), 2)
+    assert float(lovasz_softmax(torch.zeros(1, 2, 2, 2), all_ignored)) == 0.0
+
+
+def test_training_with_the_lovasz_loss_runs(seq):
+    train, val = _sets(seq)
+    t = Trainer(_cfg(epochs=1, loss="cross-entropy+lovasz"), train, val)
+    hist = t.fit()
+    assert np.isfinite(hist[0]["loss"]) and t.meta()["train_config"]["loss"] == \
+        "cross-entropy+lovasz"

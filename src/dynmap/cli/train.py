@@ -18,7 +18,7 @@ TRAINING_OPTIONS = {
     "augment_per_image": "augment_per_image", "crop_width": "crop_width",
     "model_kwargs": "model_kwargs",
     "insert_objects": "insert",  # --insert-objects sets insert.enabled
-    "init_from": "init_from",
+    "init_from": "init_from", "loss": "loss",
 }
 #: CLI option name -> field of TrainRunConfig
 RUN_OPTIONS = {name: name for name in (
@@ -116,6 +116,9 @@ def train(
     lr: float = typer.Option(None, help="Initial learning rate of Adam; decays polynomially "
                              "(power 0.9) to 0 at the last step. (default: 1e-3)"),
     weight_decay: float = typer.Option(None, help="L2 weight decay. (default: 5e-4)"),
+    loss: str = typer.Option(None, help="cross-entropy (the paper) or cross-entropy+lovasz "
+                             "(plus the Lovász-softmax surrogate of 1 − IoU). "
+                             "(default: cross-entropy)"),
     class_weights: str = typer.Option(None, help="Loss weights of static/dynamic: none, auto "
                                       "(inverse pixel frequency) or two numbers 'w0,w1'. "
                                       "(default: none)"),
@@ -181,7 +184,7 @@ def train(
     from dynmap.pipeline.train import MixSource, TrainRunConfig, load_run_config, train_run
 
     given = dict(model=model, epochs=epochs, batch_size=batch_size, lr=lr,
-                 weight_decay=weight_decay, class_weights=class_weights, seed=seed,
+                 weight_decay=weight_decay, class_weights=class_weights, seed=seed, loss=loss,
                  device=device, workers=workers, threads=threads, normalize=normalize,
                  augment=augment,
                  origin_shifts=origin_shifts, augment_per_image=augment_per_image,

@@ -115,6 +115,10 @@ class TrainConfig(Strict):
     insert: InsertConfig = Field(default_factory=InsertConfig,
                                  description="Objects inserted into the training scans "
                                              "(off unless insert.enabled).")
+    loss: Literal["cross-entropy", "cross-entropy+lovasz"] = Field(
+        "cross-entropy", description="Cross entropy over labelled pixels (the paper), or plus "
+        "the Lovász-softmax loss, a convex surrogate of 1 − IoU (Berman et al. 2018) that "
+        "weighs the rare dynamic class by what it does to its IoU.")
     init_from: str | None = Field(
         None, description="A checkpoint whose weights and channel normalisation start this "
         "run (fine-tuning, e.g. of a model pretrained on the synthetic world); its network, "
@@ -530,6 +534,43 @@ def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor,
     return total / denom.clamp_min(1e-12)
 
 
+def _lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
+    """Gradient of the Lovász extension of the Jaccard loss w.r.t. sorted errors (Berman et
+    al. 2018, Alg. 1): the Jaccard loss increments along the sorted ground truth."""
+    gts = gt_sorted.sum()
+    intersection = gts - gt_sorted.cumsum(0)
+    union = gts + (1.0 - gt_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    if len(jaccard) > 1:
+        jaccard[1:] = jaccard[1:] - jaccard[:-1]
+    return jaccard
+
+
+def lovasz_softmax(logits: torch.Tensor, target: torch.Tensor, ignore: int = 2) -> torch.Tensor:
+    """Lovász-softmax loss over the labelled pixels of a batch (Berman, Rannen Triki and
+    Blaschko, CVPR 2018): the convex surrogate of 1 − IoU, per class, averaged over the
+    classes present. For one-hot probabilities it equals the mean of 1 − IoU_c exactly.
+
+    Args:
+        logits: (N, C, H, W); target: (N, H, W) int64 labels, ``ignore`` left out.
+    """
+    probs = torch.softmax(logits, 1).permute(0, 2, 3, 1).reshape(-1, logits.shape[1])
+    labels = target.reshape(-1)
+    keep = labels != ignore
+    probs, labels = probs[keep], labels[keep]
+    losses = []
+    for c in range(probs.shape[1]):
+        fg = (labels == c).to(probs.dtype)
+        if fg.sum() == 0:
+            continue
+        errors = (fg - probs[:, c]).abs()
+        errors_sorted, order = torch.sort(errors, descending=True)
+        losses.append(torch.dot(errors_sorted, _lovasz_grad(fg[order])))
+    if not losses:
+        return logits.sum() * 0.0
+    return torch.stack(losses).mean()
+
+
 @dataclass
 class EpochRecord:
     """What one epoch did (plain numbers, for the history)."""
@@ -684,6 +725,8 @@ class Trainer:
             y = y.to(self.device, non_blocking=True)
             logits = self.model(x)
             loss = masked_cross_entropy(logits, y, self.class_weights)
+            if self.config.loss == "cross-entropy+lovasz":
+                loss = loss + lovasz_softmax(logits, y)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
