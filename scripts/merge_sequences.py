@@ -13,23 +13,29 @@ import os
 from pathlib import Path
 
 
+def merge(out: Path, sequences: list[Path], every: int = 1) -> int:
+    """Link every ``every``-th labelled scan of ``sequences`` into ``out``; returns the count."""
+    for sub in ("velodyne", "labels"):
+        (out / sub).mkdir(parents=True, exist_ok=False)
+    k = 0
+    for seq in sequences:
+        for scan in sorted((seq / "velodyne").glob("*.bin"))[::every]:
+            label = seq / "labels" / f"{scan.stem}.label"
+            if not label.exists():
+                continue
+            os.symlink(scan.resolve(), out / "velodyne" / f"{k:06d}.bin")
+            os.symlink(label.resolve(), out / "labels" / f"{k:06d}.label")
+            k += 1
+    return k
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("sequences", type=Path, nargs="+")
     ap.add_argument("--every", type=int, default=1)
     args = ap.parse_args()
-    for sub in ("velodyne", "labels"):
-        (args.out / sub).mkdir(parents=True, exist_ok=False)
-    k = 0
-    for seq in args.sequences:
-        for scan in sorted((seq / "velodyne").glob("*.bin"))[:: args.every]:
-            label = seq / "labels" / f"{scan.stem}.label"
-            if not label.exists():
-                continue
-            os.symlink(scan.resolve(), args.out / "velodyne" / f"{k:06d}.bin")
-            os.symlink(label.resolve(), args.out / "labels" / f"{k:06d}.label")
-            k += 1
+    k = merge(args.out, args.sequences, args.every)
     print(f"{k} scans linked into {args.out}")
 
 
