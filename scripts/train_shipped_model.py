@@ -46,7 +46,7 @@ SIM_VAL = ("val", "street", 24, 1)
 SIM_EVERY = 2
 
 
-def _simulate(sim: Path, name: str, scene: str, scans: int, seed: int) -> Path:
+def _simulate(sim: Path, name: str, scene: str, scans: int, seed: int, sensor: str) -> Path:
     """Simulate one world into ``sim/name`` unless a finished one is there."""
     from dynmap.pipeline.simulate import simulate
 
@@ -54,39 +54,64 @@ def _simulate(sim: Path, name: str, scene: str, scans: int, seed: int) -> Path:
     done = out / "DONE"
     if not done.exists():
         log.info("simulating %s (%d scans, seed %d) into %s", scene, scans, seed, out)
-        simulate(scene, scans, seed, out, kitti_object=False, save_rays=False,
+        simulate(scene, scans, seed, out, kitti_object=False, save_rays=False, sensor=sensor,
                  pictures=False, progress=False, overwrite=True)
-        done.write_text("")
+        done.write_text(f"{scene} {scans} {seed} {sensor}\n")
+    elif done.read_text().split() != [scene, str(scans), str(seed), sensor]:
+        raise SystemExit(f"{out} holds another simulation ({done.read_text().strip()}); "
+                         "use another --out")
     return out / "sequences" / "00"
 
 
-def synthetic_world(sim: Path) -> tuple[Path, Path]:
-    """Step 1: the synthetic training and validation folders (SemanticKITTI layout)."""
-    sequences = [_simulate(sim, *spec) for spec in SIM_TRAIN]
+def synthetic_world(sim: Path, sensor: str = "hdl64e", scans: int | None = None,
+                    val_scans: int | None = None) -> tuple[Path, Path]:
+    """Step 1: the synthetic training and validation folders (SemanticKITTI layout);
+    ``scans``/``val_scans`` replace the recipe's scan counts (for quick checks)."""
+    sequences = [_simulate(sim, name, scene, scans or n, seed, sensor)
+                 for name, scene, n, seed in SIM_TRAIN]
     train = sim / "train"
     if not (train / "DONE").exists():
         if train.exists():
             shutil.rmtree(train)
         merge(train, sequences, every=SIM_EVERY)
         (train / "DONE").write_text("")
-    return train, _simulate(sim, *SIM_VAL)
+    name, scene, n, seed = SIM_VAL
+    return train, _simulate(sim, name, scene, val_scans or n, seed, sensor)
+
+
+def _set(tree: dict, item: str) -> None:
+    """Apply one ``--set a.b.c=VALUE`` (VALUE in YAML) to the configuration dict."""
+    import yaml
+
+    key, sep, raw = item.partition("=")
+    if not sep or not key.strip():
+        raise SystemExit(f"--set must look like KEY=VALUE, got {item!r}")
+    *path, leaf = key.strip().split(".")
+    for part in path:
+        tree = tree.setdefault(part, {})
+    tree[leaf] = yaml.safe_load(raw)
 
 
 def recipe(kitti: Path, fovcrop: Path | None, sim_train: Path, channels: list[str],
-           epochs: int, loss: str, seed: int):
-    """Step 2's configuration (:class:`dynmap.pipeline.train.TrainRunConfig`)."""
+           epochs: int, loss: str, seed: int, model: str = "light", sensor: str = "hdl64e",
+           overrides: tuple[str, ...] = ()):
+    """Step 2's configuration (:class:`dynmap.pipeline.train.TrainRunConfig`);
+    ``overrides``: ``a.b=VALUE`` items applied last."""
     from dynmap.pipeline.train import TrainRunConfig
 
     mix = [] if fovcrop is None else [{"data": str(fovcrop), "format": "kitti-object"}]
     mix.append({"data": str(sim_train), "format": "semantickitti", "ratio": 0.4,
                 "bank": False})
-    return TrainRunConfig.model_validate({
-        "data": str(kitti), "format": "kitti-object", "val_split": 0.0,
+    tree = {
+        "data": str(kitti), "format": "kitti-object", "val_split": 0.0, "sensor": sensor,
         "box_region": "columns", "box_uncertain": "ignore", "mix": mix,
-        "training": {"model": "light", "channels": channels, "epochs": epochs,
+        "training": {"model": model, "channels": channels, "epochs": epochs,
                      "loss": loss, "seed": seed,
                      "insert": {"enabled": True, "synthetic_share": 0.0}},
-    })
+    }
+    for item in overrides:
+        _set(tree, item)
+    return TrainRunConfig.model_validate(tree)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,11 +125,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--name", default="light", help="model name: files NAME.pt, NAME.onnx")
     p.add_argument("--channels", default="rangediff,intensity,height",
                    help="input channels (light-noint: rangediff,height)")
+    p.add_argument("--model", default="light", choices=["light", "adapnet"],
+                   help="network (adapnet: the paper's, a documented result, not shipped)")
     p.add_argument("--epochs", type=int, default=24)
     p.add_argument("--loss", default="cross-entropy",
                    choices=["cross-entropy", "cross-entropy+lovasz"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--sensor", default="hdl64e", help="sensor of the scans (and simulation)")
+    p.add_argument("--sim-scans", type=int, default=None,
+                   help="scans per simulated training world (default: the recipe's 90)")
+    p.add_argument("--val-scans", type=int, default=None,
+                   help="scans of the synthetic validation drive (default: 24)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="change the training configuration, e.g. --set training.batch_size=4 "
+                   "(config.yaml's keys, VALUE in YAML; repeatable)")
     p.add_argument("--evaluate", action="append", default=[], metavar="NAME=FOLDER",
                    help="also evaluate the model on this labelled dataset (repeatable)")
     p.add_argument("--install", action="store_true",
@@ -119,10 +154,12 @@ def main(argv: list[str] | None = None) -> int:
 
     start = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
-    sim_train, sim_val = synthetic_world(args.out / "sim")
+    sim_train, sim_val = synthetic_world(args.out / "sim", args.sensor, args.sim_scans,
+                                         args.val_scans)
     run = args.out / args.name
     cfg = recipe(args.kitti, args.fovcrop, sim_train, list(parse_channels(args.channels)),
-                 args.epochs, args.loss, args.seed)
+                 args.epochs, args.loss, args.seed, args.model, args.sensor,
+                 tuple(args.set))
     resume = (run / "last.pt").exists()
     history = run / "history.json"
     if not (history.exists() and json.loads(history.read_text())[-1]["epoch"] >= args.epochs):
