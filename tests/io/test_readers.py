@@ -321,9 +321,17 @@ def test_dmb_layout_points_back_in_sensor_frame(tmp_path):
     f = ds[0]
     np.testing.assert_allclose(f.pose, T, atol=1e-6)
     np.testing.assert_allclose(f.points, local, atol=1e-4)
-    np.testing.assert_array_equal(f.dynamic, flag.astype(np.uint8))
+    np.testing.assert_array_equal(f.moving, flag.astype(np.uint8))
+    assert f.intensity is None and f.dynamic is None and f.labels is None
     xyz, lab = ds.gt_cloud()
     assert xyz.shape == (40, 3) and lab.sum() == flag.sum()
+    # an intensity field with other values than 0 and 1 is reflectance, not the label
+    reflectance = rng.uniform(0.0, 0.9, 40).astype(np.float32)
+    write_pcd(tmp_path / "pcd" / "000000.pcd", world32, {"intensity": reflectance},
+              viewpoint=viewpoint_from_pose(T))
+    f = ds[0]
+    assert f.moving is None
+    np.testing.assert_array_equal(f.intensity, reflectance)
 
 
 def test_viewpoint_pose_roundtrip():

@@ -211,7 +211,12 @@ def test_dmb_sequence_is_read_back_by_the_dmb_reader(tmp_path):
         np.testing.assert_allclose(f.pose, src.pose, atol=1e-9)
         np.testing.assert_allclose(f.points, src.points[:kept], atol=1e-4)  # float32 world
         expect = np.r_[np.zeros(450), np.ones(70)]  # the car, and the ego points (DMB's rule)
-        np.testing.assert_array_equal(f.dynamic, expect)
+        np.testing.assert_array_equal(f.moving, expect)
+        assert f.intensity is None  # the PCD's intensity holds the label
+        # dynmap's labels/ sidecar: the classes of the same points, so the movable truth
+        np.testing.assert_array_equal(f.labels, src.labels[:kept])
+        np.testing.assert_array_equal(f.dynamic, np.r_[np.zeros(450), np.ones(60),
+                                                       np.full(10, IGNORE)])
     gt_xyz, gt_lab = ds.gt_cloud()
     assert len(gt_xyz) == 3 * kept and gt_lab.sum() == 3 * 70
     with pytest.raises(ValueError, match="has no pose"):
@@ -251,7 +256,8 @@ def test_real_semantickitti_converts_to_the_benchmark_layout(semantickitti_seq, 
         rng = np.linalg.norm(s.points.astype(np.float64), axis=1)
         keep = rng < 50.0
         moving = np.isin(s.labels, MOVING_IDS) | ((rng < 3.0) & (s.labels <= 1))
-        np.testing.assert_array_equal(f.dynamic, moving[keep])
+        np.testing.assert_array_equal(f.moving, moving[keep])
+        np.testing.assert_array_equal(f.dynamic, s.dynamic[keep])
         assert 72 <= int(np.isin(s.labels[keep], [255]).sum()) <= 88  # the motorcyclist
         np.testing.assert_allclose(f.points, s.points[keep], atol=2e-3)  # float32 world coords
     assert stats["points"] == sum(len(f.points) for f in ds)

@@ -2,6 +2,7 @@
 imported inside the commands so that ``dynmap --help`` stays fast."""
 
 from dynmap.cli import (  # noqa: F401  (registers commands)
+    convert,
     demo,
     evaluate,
     export,

@@ -25,16 +25,21 @@ def simulate(
                                       "boxes, calib) for the network's box-label path."),
     pictures: bool = typer.Option(True, help="Write a top view of the scene and a range image."),
     overwrite: bool = typer.Option(False, help="Replace an earlier simulation in --out."),
+    layout: str = typer.Option("semantickitti", "--format", help="Layout: semantickitti (a "
+                               "SemanticKITTI sequence and KITTI object frames) or dmb (the "
+                               "Dynamic Map Benchmark's: pcd/NNNNNN.pcd in the world frame, "
+                               "gt_cloud.pcd, and labels/ for the movable ground truth)."),
 ) -> None:
     """Simulate a Velodyne drive through a seeded synthetic world with exact ground truth,
     written as a SemanticKITTI sequence (OUT/sequences/00) and KITTI object frames
-    (OUT/kitti_object/training) that every dynmap command reads."""
+    (OUT/kitti_object/training), or with --format dmb in the Dynamic Map Benchmark's layout
+    (OUT/pcd, OUT/gt_cloud.pcd), that every dynmap command reads."""
     from dynmap.pipeline.simulate import simulate as run_simulation
 
     try:
         summary = run_simulation(scene, scans, seed, out, kitti_object=kitti_object,
                                  pose_noise=pose_noise, sensor=sensor, pictures=pictures,
-                                 overwrite=overwrite)
+                                 overwrite=overwrite, layout=layout)
     except (ValueError, FileExistsError) as exc:
         fail(str(exc))
     for key, value in summary.to_dict().items():

@@ -3,11 +3,12 @@
 * Per-scan dynamic probabilities as SemanticKITTI ``.label`` files (the semantic-kitti-api
   visualiser and evaluators read them) and as PCD with a ``p_dynamic`` field (CloudCompare,
   PCL, Open3D).
-* The static map as ``<method>_output.pcd`` for the Dynamic Map Benchmark's evaluator
-  (KTH-RPL/DynamicMap_Benchmark ``export_eval_pcd``: every point of ``gt_cloud.pcd`` whose
-  nearest output point is farther than a threshold counts as removed).
-* A SemanticKITTI sequence converted to the benchmark's *input* layout, so dynmap and the
-  benchmark's methods run on the same files.
+* A cleaned map as ``<method>_output.pcd`` for the Dynamic Map Benchmark's evaluator
+  (KTH-RPL/DynamicMap_Benchmark ``scripts/cpp/export_eval_pcd.cpp``: every point of
+  ``gt_cloud.pcd`` whose nearest output point is farther than a threshold counts as removed;
+  :mod:`dynmap.evaluation.benchmark` does the same).
+* Labelled, posed frames (a SemanticKITTI sequence, a simulated drive) in the benchmark's
+  *input* layout, so dynmap and the benchmark's methods run on the same files.
 * Trajectories in KITTI (12 values per line) and TUM (``t x y z qx qy qz qw``) formats.
 
 **Label ids.** SemanticKITTI has no "movable" class, so a dynamic point gets a *moving* id:
@@ -29,15 +30,15 @@ from typing import Literal
 
 import numpy as np
 
-from dynmap.classes import SEMANTICKITTI_MOVING_OF
+from dynmap.classes import SEMANTICKITTI_MOVING, SEMANTICKITTI_MOVING_OF, semantickitti_to_moving
 from dynmap.geometry import viewpoint_from_pose
 from dynmap.io import kitti
 from dynmap.io.atomic import atomic_write_text
 from dynmap.io.frame import Frame
-from dynmap.io.pointcloud import write_pcd
+from dynmap.io.pointcloud import read_pcd, write_cloud_stream, write_pcd
 
 #: SemanticKITTI moving-* ids (what the Dynamic Map Benchmark counts as dynamic).
-MOVING_IDS = (252, 253, 254, 255, 256, 257, 258, 259)
+MOVING_IDS = tuple(sorted(SEMANTICKITTI_MOVING))
 _STATIC_OF_MOVING = {v: k for k, v in SEMANTICKITTI_MOVING_OF.items()}
 
 #: (dynamic id, static id) of the label schemes.
@@ -216,8 +217,12 @@ def write_dmb_output(data_dir: str | Path, points_world: np.ndarray, method: str
                      intensity: np.ndarray | None = None) -> Path:
     """Write a cleaned (static) map for the Dynamic Map Benchmark's evaluator.
 
+    The evaluator (``export_eval_pcd.cpp``) loads ``<method>_output.pcd`` as PCL
+    ``PointXYZI`` from the folder that holds ``gt_cloud.pcd``: so x y z intensity, float32.
+
     Args:
-        data_dir: the benchmark sequence folder (holding ``gt_cloud.pcd`` and ``pcd/``).
+        data_dir: where to write (the benchmark looks in the sequence folder holding
+            ``gt_cloud.pcd`` and ``pcd/``).
         points_world: (M, 3) world frame [m]: the *kept input points* (scan points the map
             keeps as static), which the evaluator matches to ``gt_cloud.pcd`` by nearest
             neighbour. Cell centres also work but cost static accuracy at fine thresholds.
@@ -241,40 +246,46 @@ def write_dmb_output(data_dir: str | Path, points_world: np.ndarray, method: str
     return path
 
 
-def dmb_scan_fields(frame: Frame, *, max_range: float = 50.0, ego_range: float = 3.0,
-                    moving_ids: Iterable[int] = MOVING_IDS) -> tuple[np.ndarray, np.ndarray]:
-    """One labelled frame as the benchmark stores it (its ``extract_semkitti.py``).
+def dmb_scan_fields(frame: Frame, *, max_range: float = 50.0, ego_range: float = 3.0
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One labelled frame as the benchmark stores it.
 
-    Points farther than ``max_range`` (3-D range [m]; SemanticKITTI leaves far points
-    unlabeled) are dropped; unlabeled / outlier points within ``ego_range`` [m] (the ego
-    vehicle) count as moving, as the benchmark does.
+    Follows ``scripts/py/data/extract_semkitti.py`` and ``filterOutRange``
+    (``scripts/py/utils/__init__.py``) of KTH-RPL/DynamicMap_Benchmark: points at
+    ``max_range`` or farther from the sensor (3-D range) are dropped, the rest are moved to
+    the world frame with the scan's pose, and the label is 1 on the moving classes 252–259
+    and on unlabeled/outlier points within ``ego_range`` (the ego vehicle), 0 on everything
+    else (:func:`dynmap.classes.semantickitti_to_moving`).
 
     Returns:
-        (K, 3) float64 world points and (K,) float32 labels (1 moving, 0 other).
+        (K, 3) float64 world points, (K,) float32 labels (1 moving, 0 other) and (K,) bool:
+        which of the frame's points were kept.
     """
     if frame.pose is None:
         raise ValueError(f"{frame.source}: frame {frame.frame_id} has no pose")
     if frame.labels is None:
         raise ValueError(f"{frame.source}: frame {frame.frame_id} has no labels")
     rng = np.linalg.norm(frame.points.astype(np.float64), axis=1)
-    keep = rng < max_range
-    labels = frame.labels.astype(np.int64)
-    moving = np.isin(labels, list(moving_ids))
-    moving |= (rng < ego_range) & ((labels == 0) | (labels == 1))
-    return frame.world_points()[keep], moving[keep].astype(np.float32)
+    moving = semantickitti_to_moving(frame.labels, rng, max_range, ego_range)
+    keep = moving != 2
+    return frame.world_points()[keep], moving[keep].astype(np.float32), keep
 
 
 def write_dmb_sequence(out_dir: str | Path, frames: Iterable[Frame], *,
                        max_range: float = 50.0, ego_range: float = 3.0,
-                       gt_cloud: bool = True) -> dict[str, int]:
-    """Convert labelled, posed frames (e.g. a SemanticKITTI sequence) to the Dynamic Map
-    Benchmark's input layout.
+                       gt_cloud: bool = True, labels: bool = True) -> dict[str, int]:
+    """Write labelled, posed frames (a SemanticKITTI sequence, a simulated drive) in the
+    Dynamic Map Benchmark's input layout, as its ``extract_semkitti.py`` does.
 
-    Writes ``pcd/<frame_id>.pcd`` (x y z intensity float32, world frame, intensity 1 on moving
-    points else 0, VIEWPOINT = the scan pose ``tx ty tz qw qx qy qz``) and, with ``gt_cloud``,
-    ``gt_cloud.pcd``: every written point of every scan with the same labels (what the
-    benchmark's evaluator scores against). Frames without labels are skipped (the benchmark
-    needs ground truth); frames without a pose raise ValueError.
+    Writes ``pcd/<frame_id>.pcd`` (binary, fields x y z intensity float32, world frame,
+    intensity = the label of :func:`dmb_scan_fields`, VIEWPOINT = the scan pose
+    ``tx ty tz qw qx qy qz``) and, with ``gt_cloud``, ``gt_cloud.pcd``: every written point
+    of every scan, stacked in scan order, with the same labels (what the benchmark's
+    evaluator scores against; its VIEWPOINT is the identity). With ``labels`` (dynmap's
+    addition, which the benchmark ignores) also ``labels/<frame_id>.label``: the
+    SemanticKITTI class and instance of every written point, in the PCD's order, so that
+    dynmap can score the *movable* objective on the same files. Frames without labels are
+    skipped (the benchmark needs ground truth); frames without a pose raise ValueError.
 
     Returns:
         ``{"scans": written, "skipped": unlabelled, "points": in gt_cloud, "moving": moving
@@ -282,25 +293,33 @@ def write_dmb_sequence(out_dir: str | Path, frames: Iterable[Frame], *,
     """
     out_dir = Path(out_dir)
     written = skipped = 0
-    clouds, labels = [], []
+    n_points = n_moving = 0
+    scan_files: list[Path] = []
     for frame in frames:
         if frame.labels is None:
             skipped += 1
             continue
-        pts, lab = dmb_scan_fields(frame, max_range=max_range, ego_range=ego_range)
-        pts32 = pts.astype(np.float32)
-        write_pcd(out_dir / "pcd" / f"{frame.frame_id}.pcd", pts32, {"intensity": lab},
+        pts, lab, keep = dmb_scan_fields(frame, max_range=max_range, ego_range=ego_range)
+        path = out_dir / "pcd" / f"{frame.frame_id}.pcd"
+        write_pcd(path, pts.astype(np.float32), {"intensity": lab},
                   viewpoint=viewpoint_from_pose(frame.pose))
+        if labels:
+            kitti.write_semantic_label(
+                out_dir / "labels" / f"{frame.frame_id}.label", frame.labels[keep],
+                None if frame.instances is None else frame.instances[keep])
+        scan_files.append(path)
         written += 1
-        if gt_cloud:
-            clouds.append(pts32)
-            labels.append(lab)
-    n_points = n_moving = 0
-    if gt_cloud and clouds:
-        pts = np.concatenate(clouds)
-        lab = np.concatenate(labels)
-        write_pcd(out_dir / "gt_cloud.pcd", pts, {"intensity": lab})
-        n_points, n_moving = len(pts), int(lab.sum())
+        n_points += len(pts)
+        n_moving += int(lab.sum())
+    if gt_cloud and scan_files:
+        # streamed back from the written scans: one scan in memory at a time
+        def chunks():
+            for path in scan_files:
+                fields, _ = read_pcd(path)
+                yield (np.stack([fields[c] for c in "xyz"], 1),
+                       {"intensity": fields["intensity"]})
+
+        write_cloud_stream(out_dir / "gt_cloud.pcd", chunks())
     return {"scans": written, "skipped": skipped, "points": n_points, "moving": n_moving}
 
 

@@ -25,10 +25,14 @@ class Frame:
         ring: (N,) int16 beam index (0 = top beam), or None where the format has none.
         labels: (N,) uint16 SemanticKITTI class ids, or None (no label file for this scan).
         instances: (N,) uint16 instance ids, or None.
-        dynamic: (N,) uint8 ground truth 0 static / 1 dynamic / 2 ignore, or None. Derived
-            from ``labels`` (movable classes, SemanticKITTI) or given by the format (the
-            Dynamic Map Benchmark flags *moving* points). KITTI object boxes are turned into
-            point labels by :mod:`dynmap.model.labels`, not by the reader.
+        dynamic: (N,) uint8 ground truth of the *movable* objective (the paper's: parked
+            or moving objects), 0 static / 1 dynamic / 2 ignore, derived from ``labels``; or
+            None. KITTI object boxes are turned into point labels by
+            :mod:`dynmap.model.labels`, not by the reader.
+        moving: (N,) uint8 ground truth of the *moving* objective as the format gives it
+            (the Dynamic Map Benchmark's PCDs: 1 on points that moved), or None; where it is
+            None but ``labels`` exist, it follows from them
+            (:func:`dynmap.classes.semantickitti_to_moving`).
         pose: (4, 4) float64 sensor-to-world transform, or None.
         timestamp: seconds since the first scan, or None.
         objects: KITTI object labels (camera frame boxes), or None.
@@ -48,6 +52,7 @@ class Frame:
     labels: np.ndarray | None = None
     instances: np.ndarray | None = None
     dynamic: np.ndarray | None = None
+    moving: np.ndarray | None = None
     pose: np.ndarray | None = None
     timestamp: float | None = None
     objects: tuple[ObjectLabel, ...] | None = None
@@ -61,13 +66,13 @@ class Frame:
         n = len(self.points)
         if self.points.ndim != 2 or self.points.shape[1] != 3:
             raise ValueError(f"{self.source}: points must be (N, 3), got {self.points.shape}")
-        for name in ("intensity", "ring", "labels", "instances", "dynamic"):
+        for name in ("intensity", "ring", "labels", "instances", "dynamic", "moving"):
             arr = getattr(self, name)
             if arr is not None and len(arr) != n:
                 raise ValueError(f"{self.source}: {name} has {len(arr)} entries for {n} points")
         # Frames are shared between stages; freeze the arrays so nobody edits them in place.
-        for name in ("points", "intensity", "ring", "labels", "instances", "dynamic", "pose",
-                     "kept_mask"):
+        for name in ("points", "intensity", "ring", "labels", "instances", "dynamic", "moving",
+                     "pose", "kept_mask"):
             arr = getattr(self, name)
             if isinstance(arr, np.ndarray):
                 arr.flags.writeable = False

@@ -32,7 +32,8 @@ from dynmap.io.rosbag import RosbagReader, is_rosbag
 from dynmap.sensors import HDL64E, SensorModel
 
 __all__ = ["READERS", "DatasetReader", "DmbReader", "FolderReader", "KittiObjectReader",
-           "RosbagReader", "SemanticKittiReader", "detect_format", "open_dataset"]
+           "RosbagReader", "SemanticKittiReader", "detect_format", "open_dataset",
+           "read_gt_cloud"]
 
 
 class KittiObjectReader(DatasetReader):
@@ -171,13 +172,18 @@ class FolderReader(DatasetReader):
 
 
 class DmbReader(DatasetReader):
-    """Dynamic Map Benchmark layout: ``pcd/NNNNNN.pcd`` in the world frame, the scan pose in
-    the PCD ``VIEWPOINT`` header (``tx ty tz qw qx qy qz``), and the ground-truth map
-    ``gt_cloud.pcd`` whose ``intensity`` is 1 on dynamic points.
+    """Dynamic Map Benchmark layout (KTH-RPL/DynamicMap_Benchmark, ``docs/data/creation.md``):
+    ``pcd/NNNNNN.pcd`` in the world frame with the scan pose in the PCD ``VIEWPOINT`` header
+    (``tx ty tz qw qx qy qz``), and the ground-truth map ``gt_cloud.pcd`` whose ``intensity``
+    is 1 on dynamic points.
 
-    Points are returned in the sensor frame (``inv(pose) @ p``). The benchmark flags *moving*
-    points only (SemanticKITTI ids 252–259), so ``Frame.dynamic`` here means moving; the
-    intensity field carries that label, not reflectance, so ``Frame.intensity`` is None.
+    Points are returned in the sensor frame (``inv(pose) @ p``). The benchmark's scans carry
+    its label in ``intensity`` (1 *moving*, 0 other; SemanticKITTI ids 252–259 only), not
+    reflectance: a field holding only 0 and 1 is read as that label (``Frame.moving``) and
+    ``Frame.intensity`` is None; any other values are reflectance. dynmap's own layout adds
+    ``labels/NNNNNN.label`` (SemanticKITTI classes of the PCD's points, in its order; the
+    benchmark ignores the folder): where present, ``Frame.labels`` and the *movable* ground
+    truth ``Frame.dynamic`` come from it.
     """
 
     format = "dmb"
@@ -194,21 +200,45 @@ class DmbReader(DatasetReader):
         xyz = np.stack([fields["x"], fields["y"], fields["z"]], 1).astype(np.float64)
         kept = np.isfinite(xyz).all(1)
         local = (xyz[kept] - pose[:3, 3]) @ pose[:3, :3]  # world → sensor: Rᵀ (p − t)
-        dynamic = None
+        intensity = moving = None
         if "intensity" in fields:
-            dynamic = (fields["intensity"][kept] > 0.5).astype(np.uint8)
+            values = fields["intensity"][kept].astype(np.float32)
+            if np.isin(values, (0.0, 1.0)).all():
+                moving = values.astype(np.uint8)  # the benchmark's label, not reflectance
+            else:
+                intensity = values
+        labels = instances = dynamic = None
+        label_path = self.root / "labels" / f"{scan.stem}.label"
+        if label_path.exists():
+            labels, instances = kitti.read_semantic_label(label_path, num_points=len(kept))
+            labels, instances = labels[kept], instances[kept]
+            try:
+                dynamic = semantickitti_to_dynamic(labels)
+            except ValueError as exc:
+                raise DataError(label_path, str(exc)) from None
         return Frame(index=index, frame_id=scan.stem, points=local.astype(np.float32),
-                     dynamic=dynamic, pose=pose, source=scan,
+                     intensity=intensity, labels=labels, instances=instances,
+                     dynamic=dynamic, moving=moving, pose=pose, source=scan,
                      dropped_points=int((~kept).sum()), kept_mask=None if kept.all() else kept)
 
     def gt_cloud(self) -> tuple[np.ndarray, np.ndarray]:
-        """The benchmark's ground-truth map: (M, 3) float64 world points and (M,) uint8
-        labels (1 dynamic, 0 static)."""
-        fields, _ = read_pcd(self.root / "gt_cloud.pcd")
-        xyz = np.stack([fields["x"], fields["y"], fields["z"]], 1).astype(np.float64)
-        lab = (fields.get("intensity", np.zeros(len(xyz))) > 0.5).astype(np.uint8)
-        ok = np.isfinite(xyz).all(1)
-        return xyz[ok], lab[ok]
+        """The benchmark's ground-truth map (:func:`read_gt_cloud`)."""
+        return read_gt_cloud(self.root / "gt_cloud.pcd")
+
+
+def read_gt_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A Dynamic Map Benchmark ``gt_cloud.pcd``: (M, 3) float64 world points [m] and (M,)
+    uint8 labels (1 dynamic where ``intensity`` is non-zero, as the benchmark's
+    ``cnt_staticAdynamic`` counts them; 0 static). Non-finite points are left out.
+
+    Raises:
+        DataError: the file is missing or unreadable.
+    """
+    fields, _ = read_pcd(path)
+    xyz = np.stack([fields["x"], fields["y"], fields["z"]], 1).astype(np.float64)
+    lab = (fields.get("intensity", np.zeros(len(xyz))) != 0).astype(np.uint8)
+    ok = np.isfinite(xyz).all(1)
+    return xyz[ok], lab[ok]
 
 
 READERS: dict[str, type[DatasetReader]] = {

@@ -19,6 +19,17 @@ Output folder layout (every file is read by :mod:`dynmap.io.kitti`)::
       scene.npz                           boxes (S, A, 8), moving (S, A), lidar_poses (S, 4, 4)
                                           exact, in the poses' world frame (LiDAR of scan 0)
       pictures/scene_top.png, pictures/range_image.png
+
+With ``layout="dmb"`` the drive is written in the Dynamic Map Benchmark's layout instead of
+``sequences/`` and ``kitti_object/`` (:func:`dynmap.io.export.write_dmb_sequence`)::
+
+    OUT/
+      pcd/NNNNNN.pcd          world frame, x y z intensity (intensity = 1 on moving points),
+                              the scan pose in VIEWPOINT
+      gt_cloud.pcd            every point of every scan, intensity 1 = dynamic (moving)
+      labels/NNNNNN.label     SemanticKITTI classes of the PCD points (dynmap's addition: the
+                              movable objective's ground truth)
+      scene.json, scene.npz, pictures/   as above
 """
 
 from __future__ import annotations
@@ -152,7 +163,11 @@ _OWNED_DIRS = ("sequences/00/velodyne", "sequences/00/labels", "sequences/00/ray
                "kitti_object/training/velodyne", "kitti_object/training/label_2",
                "kitti_object/training/calib", "pictures")
 _OWNED_FILES = ("sequences/00/poses.txt", "sequences/00/calib.txt", "sequences/00/times.txt",
-                "scene.json", "scene.npz")
+                "scene.json", "scene.npz", "gt_cloud.pcd")
+#: what the Dynamic Map Benchmark layout adds (replaced with overwrite=True)
+_DMB_DIRS = ("pcd", "labels")
+#: the layouts :func:`simulate` writes
+LAYOUTS = ("semantickitti", "dmb")
 
 
 def _prepare_out(out: Path, overwrite: bool) -> None:
@@ -162,7 +177,7 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
         if not overwrite:
             raise ValueError(f"{out}: output folder is not empty (pass overwrite=True to "
                              "replace a previous simulation there)")
-        for d in _OWNED_DIRS:
+        for d in _OWNED_DIRS + _DMB_DIRS:
             if (out / d).is_dir():
                 shutil.rmtree(out / d)
         for f in _OWNED_FILES:
@@ -183,7 +198,8 @@ def simulate(scene: str, scans: int, seed: int, out: str | Path, *, kitti_object
              pose_noise: PoseNoise | tuple | str | float | None = None,
              sensor: SensorModel | str = "hdl64e", lidar: LidarConfig | None = None,
              save_rays: bool = True, pictures: bool = True, progress: bool = True,
-             overwrite: bool = False, object_every: int = 1) -> SimulationSummary:
+             overwrite: bool = False, object_every: int = 1,
+             layout: str = "semantickitti") -> SimulationSummary:
     """Simulate ``scans`` scans of ``scene`` with ``seed`` and write them under ``out``.
 
     Args:
@@ -201,6 +217,9 @@ def simulate(scene: str, scans: int, seed: int, out: str | Path, *, kitti_object
         progress: show a progress bar.
         overwrite: replace the files of an earlier simulation in ``out``.
         object_every: write a KITTI object frame for every n-th scan.
+        layout: ``semantickitti`` (the sequence and KITTI object frames) or ``dmb`` (the
+            Dynamic Map Benchmark's layout, module docstring; no KITTI object frames and no
+            ``rays/``).
 
     Returns:
         a :class:`SimulationSummary`.
@@ -211,6 +230,10 @@ def simulate(scene: str, scans: int, seed: int, out: str | Path, *, kitti_object
         raise ValueError(f"scans must be >= 1, got {scans}")
     if object_every < 1:
         raise ValueError(f"object_every must be >= 1, got {object_every}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; known: {', '.join(LAYOUTS)}")
+    if layout == "dmb":
+        kitti_object = save_rays = False
     sensor = get_sensor(sensor) if isinstance(sensor, str) else sensor
     noise = PoseNoise.parse(pose_noise)
     out = Path(out)
@@ -274,6 +297,8 @@ def simulate(scene: str, scans: int, seed: int, out: str | Path, *, kitti_object
 
         plot_scene_top_view(world, scene_poses, times, out / "pictures" / "scene_top.png")
         plot_range_image(first_scan, out / "pictures" / "range_image.png")
+    if layout == "dmb":
+        _to_dmb_layout(out)
     seconds = time.perf_counter() - t_start
     return SimulationSummary(
         scene=scene, scans=scans, seed=seed, sensor=sensor.name, out=str(out),
@@ -312,3 +337,14 @@ def _write_scene(out: Path, world, scene: str, seed: int, sensor: SensorModel, r
     atomic_save_npz(out / "scene.npz", boxes=boxes_world, moving=moving,
                     lidar_poses=lidar_poses,
                     instance=np.array([a.instance for a in world.actors], dtype=np.uint16))
+
+
+def _to_dmb_layout(out: Path) -> None:
+    """Rewrite the simulated sequence in ``out`` as the Dynamic Map Benchmark's layout and
+    remove the sequence and the (empty) KITTI object folders."""
+    from dynmap.io.export import write_dmb_sequence
+    from dynmap.io.readers import SemanticKittiReader
+
+    write_dmb_sequence(out, SemanticKittiReader(out / "sequences" / "00"))
+    shutil.rmtree(out / "sequences")
+    shutil.rmtree(out / "kitti_object", ignore_errors=True)
