@@ -22,12 +22,15 @@ that are not static cells of the map (m < 0.5, or never an end cell), the paper'
 78.25 %; always reported with ``static_cells_kept`` = share of ground-truth static cells the
 map keeps, since removing everything would score 100 % on the first alone.
 
-Point figures (the Dynamic Map Benchmark's): every labelled point (0 or 1) counts as *kept*
-when its cell is a static cell of the map (cell membership, the natural test for a voxel map;
-the benchmark's point-distance test with a threshold of one voxel is close to it).
+Point figures by the *cell rule*: every labelled point (0 or 1) counts as *kept* when its
+cell is a static cell of the map (cell membership, the natural test for a voxel map).
 ``SA`` = kept static points / static points, ``DA`` = removed dynamic points / dynamic points,
 ``AA = sqrt(SA · DA)``, ``HA = 2 SA DA / (SA + DA)``, all in percent. Mixed cells do not matter
-here: every point counts on its own.
+here: every point counts on its own. This is *not* the Dynamic Map Benchmark's rule (a point
+is kept when an output point lies within 0.05 m of it), and a one-voxel distance threshold
+is not close to either: at 0.25 m a removed object's points find kept ground or wall points
+within reach and DA falls by 12–21 points on our drives. The benchmark's rule is
+:mod:`dynmap.evaluation.benchmark`.
 
 A figure whose denominator is empty is NaN.
 """
@@ -48,6 +51,7 @@ __all__ = [
     "cell_scores",
     "evaluate_map",
     "ground_truth_cells",
+    "point_figures",
     "point_scores",
 ]
 
@@ -187,7 +191,7 @@ def cell_scores(static_keys, gt: GroundTruthCells) -> tuple[float, float]:
 
 def point_scores(static_keys, points_world, labels, voxel_size: float
                  ) -> tuple[float, float, float, float, int, int]:
-    """Dynamic Map Benchmark figures by cell membership.
+    """SA, DA, AA, HA by the cell rule (cell membership; module docstring).
 
     Returns:
         SA, DA, AA, HA in percent, the number of static and of dynamic points.
@@ -198,11 +202,11 @@ def point_scores(static_keys, points_world, labels, voxel_size: float
     kept = _member(np.floor(pts / v).astype(np.int64), sk)
     n_s = int((lab == 0).sum())
     n_d = int((lab == 1).sum())
-    return (*_point_figures(int((kept & (lab == 0)).sum()), n_s,
+    return (*point_figures(int((kept & (lab == 0)).sum()), n_s,
                             int((~kept & (lab == 1)).sum()), n_d), n_s, n_d)
 
 
-def _point_figures(kept_static: int, n_static: int, removed_dynamic: int,
+def point_figures(kept_static: int, n_static: int, removed_dynamic: int,
                    n_dynamic: int) -> tuple[float, float, float, float]:
     """SA, DA, AA, HA in percent from point counts (NaN where a denominator is empty)."""
     sa = _pct(kept_static, n_static)
@@ -322,7 +326,7 @@ class CellLabelCounts:
         cells, n_sta, n_dyn = self.counts()
         kept = _member(cells, _keys(static_keys, "static_keys"))
         tot_s, tot_d = int(n_sta.sum()), int(n_dyn.sum())
-        sa, da, aa, ha = _point_figures(int(n_sta[kept].sum()), tot_s, int(n_dyn[~kept].sum()),
+        sa, da, aa, ha = point_figures(int(n_sta[kept].sum()), tot_s, int(n_dyn[~kept].sum()),
                                         tot_d)
         return MapScores(removed, kept_cells, len(gt.dynamic), len(gt.static), len(gt.mixed),
                          sa, da, aa, ha, tot_s, tot_d)

@@ -1,0 +1,81 @@
+"""The Dynamic Map Benchmark's point rule against a plain brute-force reference (every
+ground-truth point against every output point), on random and edge inputs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from dynmap.evaluation.benchmark import DMB_THRESHOLD, kept_by_nearest, point_rule_scores
+
+
+def brute_kept(gt, out, threshold):
+    """Kept when the nearest output point is at most ``threshold`` away, point by point."""
+    kept = []
+    for g in gt:
+        best = math.inf
+        for o in out:
+            best = min(best, math.sqrt(sum((float(a) - float(b)) ** 2 for a, b in zip(g, o,
+                                                                                     strict=True))))
+        kept.append(best <= threshold)
+    return np.array(kept, dtype=bool)
+
+
+def brute_scores(gt, labels, out, threshold):
+    kept = brute_kept(gt, out, threshold)
+    s = [k for k, lab in zip(kept, labels, strict=True) if lab == 0]
+    d = [k for k, lab in zip(kept, labels, strict=True) if lab == 1]
+    sa = 100.0 * sum(s) / len(s)
+    da = 100.0 * sum(not k for k in d) / len(d)
+    return sa, da, math.sqrt(sa * da), 2 * sa * da / (sa + da)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_random_clouds_match_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    gt = rng.uniform(-1, 1, (300, 3))
+    labels = rng.integers(0, 3, 300)
+    # outputs: a jittered subset of the ground truth (some within, some beyond 5 cm) and noise
+    pick = rng.random(300) < 0.6
+    out = np.vstack([gt[pick] + rng.normal(0, 0.04, (pick.sum(), 3)),
+                     rng.uniform(-1, 1, (50, 3))])
+    for thr in (DMB_THRESHOLD, 0.02, 0.25):
+        np.testing.assert_array_equal(kept_by_nearest(gt, out, thr), brute_kept(gt, out, thr))
+        got = point_rule_scores(gt, labels, out, thr)
+        want = brute_scores(gt[labels != 2], labels[labels != 2], out, thr)
+        np.testing.assert_allclose([got.SA, got.DA, got.AA, got.HA], want, rtol=1e-12)
+        assert got.n_static_points == int((labels == 0).sum())
+        assert got.n_dynamic_points == int((labels == 1).sum())
+        assert got.output_points == len(out) and got.threshold_m == thr
+
+
+def test_edges():
+    gt = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    labels = np.array([0, 1, 0])
+    # a distance of exactly the threshold is kept (the evaluator removes only beyond it)
+    out = np.array([[0.0, 0, 0.5], [2.0, 0, 0]])
+    np.testing.assert_array_equal(kept_by_nearest(gt, out, 0.5), [True, False, True])
+    np.testing.assert_array_equal(kept_by_nearest(gt, out, 0.5), brute_kept(gt, out, 0.5))
+    # an empty output removes everything: SA 0, DA 100
+    s = point_rule_scores(gt, labels, np.zeros((0, 3)))
+    assert (s.SA, s.DA, s.AA, s.HA, s.output_points) == (0.0, 100.0, 0.0, 0.0, 0)
+    # keeping every ground-truth point: SA 100, DA 0
+    s = point_rule_scores(gt, labels, gt)
+    assert (s.SA, s.DA) == (100.0, 0.0)
+    # no dynamic point: DA undefined
+    s = point_rule_scores(gt, np.zeros(3, int), gt)
+    assert s.SA == 100.0 and math.isnan(s.DA) and math.isnan(s.AA)
+    # an empty ground truth, a tree given once for several ground truths
+    assert kept_by_nearest(np.zeros((0, 3)), out).shape == (0,)
+    tree = cKDTree(out)
+    np.testing.assert_array_equal(kept_by_nearest(gt, None, 0.5, tree=tree),
+                                  [True, False, True])
+    with pytest.raises(ValueError, match="NaN"):
+        kept_by_nearest(np.array([[np.nan, 0, 0]]), out)
+    with pytest.raises(ValueError, match="0 .static., 1 .dynamic. or 2"):
+        point_rule_scores(gt, np.array([0, 1, 5]), out)
+    with pytest.raises(ValueError, match="non-negative"):
+        kept_by_nearest(gt, out, -1.0)
