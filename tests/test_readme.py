@@ -39,7 +39,7 @@ def test_demo_end_to_end_on_a_short_drive(tmp_path):
                                       "--no-progress"])
     assert result.exit_code == 0, result.output
     for name in ("report.md", "report.html", "metrics.json", "comparison.md",
-                 "static_map.ply", "pictures/fig5_dynamic_removal.png",
+                 "static_map.ply", "pictures/fig5_dynamic_removal_movable.png",
                  "pictures/fig4_mean_probability.png"):
         assert (tmp_path / name).exists(), name
     assert "dynmap (predicted p)" in result.output and "OctoMap" in result.output

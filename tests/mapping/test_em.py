@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from mapping_reference import reference_traversal
 
-from dynmap.mapping.em import em_static_map
+from dynmap.mapping.em import em_static_map, fused_static_map
 from dynmap.mapping.grid import CountingGrid, MapConfig
 
 
@@ -26,15 +26,18 @@ def _corridor_scans(n_scans: int = 4, seed: int = 0):
     return scans
 
 
-def _reference_em(scans, cfg, prior, tol, max_iterations, end_beta):
+def _reference_em(scans, cfg, prior, tol, max_iterations, end_beta, beam_priors=None):
+    """``beam_priors``: per scan, one π per point (the fused map's); else ``prior`` for all."""
     beams = []
-    for origin, pts in scans:
-        for x in pts:
+    priors = []
+    for s, (origin, pts) in enumerate(scans):
+        for i, x in enumerate(pts):
             d = x - origin
             if math.sqrt(float(d @ d)) > cfg.max_range:
                 continue
             cells, end = reference_traversal(origin, x, cfg.voxel_size)
             beams.append((cells, end))
+            priors.append(prior if beam_priors is None else beam_priors[s][i])
     e = np.zeros(len(beams))
 
     def build(e):
@@ -53,7 +56,8 @@ def _reference_em(scans, cfg, prior, tol, max_iterations, end_beta):
     for _ in range(max_iterations):
         iterations += 1
         m = {c: a / (a + b) for c, (a, b) in acc.items()}
-        e_new = np.array([prior / (prior + (1 - prior) * m[end]) for _, end in beams])
+        e_new = np.array([pi / (pi + (1 - pi) * m[end])
+                          for (_, end), pi in zip(beams, priors, strict=True)])
         change = float(np.abs(e_new - e).max())
         e = e_new
         acc = build(e)
@@ -123,3 +127,40 @@ def test_em_iteration_limit_and_bad_input():
 def test_em_on_empty_map():
     res = em_static_map(CountingGrid())
     assert res.converged and res.iterations == 1 and len(res.grid.static_cells()) == 0
+
+
+def test_fused_matches_per_beam_reference_with_the_network_prior():
+    """The fused map is EM with π = (1 - p) π_static + p π_movable per beam: checked against
+    the literal per-beam EM where every beam of a cell has the same p (the blob's points
+    p = 0.9, the walls' 0)."""
+    cfg = MapConfig(voxel_size=0.5, max_range=20.0)
+    scans = _corridor_scans()
+    p_of = [np.r_[np.zeros(40), np.full(12, 0.9)] for _ in scans]
+    grid = CountingGrid(cfg)
+    tracked = CountingGrid(cfg.model_copy(update={"track_probability": True}))
+    for (origin, pts), p in zip(scans, p_of, strict=True):
+        grid.insert_world(pts, origin)
+        tracked.insert_world(pts, origin, p=p)
+    res = fused_static_map(grid, tracked, static_prior=0.1, movable_prior=0.6, tol=1e-4,
+                           max_iterations=500)
+    priors = [(1 - p) * 0.1 + p * 0.6 for p in p_of]
+    beams, e_ref, it_ref, acc = _reference_em(scans, cfg, None, 1e-4, 500, False, priors)
+    assert res.converged and res.iterations == it_ref
+    cells = res.grid.to_cells()
+    got = {tuple(k): (a, b) for k, a, b in zip(cells.keys.tolist(), cells.alpha, cells.beta,
+                                                strict=True)}
+    assert set(got) == set(acc)
+    for c, (a, b) in acc.items():
+        assert got[c] == pytest.approx((a, b), abs=1e-4), c
+    ends = np.concatenate([pts for _, pts in scans])
+    assert np.allclose(res.beam_probabilities(ends), e_ref, atol=1e-5)
+    # the network's prior removes more of the moving blob than plain EM, the walls alike
+    plain = em_static_map(grid, prior=0.1, tol=1e-4, max_iterations=500)
+    blob = np.concatenate([pts[40:] for _, pts in scans])
+    fused_m = res.grid.lookup(blob).reflectance
+    plain_m = plain.grid.lookup(blob).reflectance
+    assert (fused_m <= plain_m + 1e-6).all() and (fused_m < plain_m - 1e-3).any()
+    with pytest.raises(ValueError, match="track p"):
+        fused_static_map(grid, grid)
+    with pytest.raises(ValueError, match="movable_prior"):
+        fused_static_map(grid, tracked, movable_prior=1.0)

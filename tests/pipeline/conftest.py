@@ -45,3 +45,11 @@ def tiny_model(tiny_seq, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "run"
     train_run(tiny_run_config(tiny_seq), out, progress=False)
     return out / "best.pt"
+
+
+@pytest.fixture(scope="session")
+def tiny_model_noint(tiny_seq, tmp_path_factory):
+    """best.pt of a 2-epoch run on ``tiny_seq`` whose channels exclude intensity."""
+    out = tmp_path_factory.mktemp("run-noint") / "run"
+    train_run(tiny_run_config(tiny_seq, channels=["rangediff", "height"]), out, progress=False)
+    return out / "best.pt"

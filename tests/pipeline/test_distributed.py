@@ -115,7 +115,7 @@ def test_ray_map_equals_single_process(local_ray, moving_seq, tiny_model, single
     assert m["methods"]["em"]["iterations"] == ref["methods"]["em"]["iterations"]
     # the same files as a single-process run
     for rel in ("static_map.ply", "static_map.pcd", "comparison.md", "config.yaml",
-                "pictures/fig5_dynamic_removal.png", "pictures/static_map_top.png"):
+                "pictures/fig5_dynamic_removal_movable.png", "pictures/static_map_top.png"):
         assert (out / rel).exists(), rel
     assert [f["frame"] for f in m["figures"]] == [f["frame"] for f in ref["figures"]]
     assert len(read_ply(out / "static_map.ply")["x"]) == m["exports"]["ply"]["points"]

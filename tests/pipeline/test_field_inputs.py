@@ -104,5 +104,8 @@ def test_dmb_export_is_read_by_the_dmb_reader(sim32, tmp_path):
     invoke("map", "--data", dmb, "--format", "dmb", "--all-static", "--sensor", "hdl32e",
            "--out", out, "--export", "dmb", "--no-progress")
     m = json.loads((out / "metrics.json").read_text())
-    fields, _ = read_pcd(out / m["exports"]["dmb"]["path"])
-    assert len(fields["x"]) == m["exports"]["dmb"]["points"] > 1000
+    info = m["dmb_outputs"]["files"]["all-static"]
+    assert m["dmb_outputs"]["folder"] == str(dmb)  # beside gt_cloud.pcd, where the benchmark looks
+    fields, _ = read_pcd(dmb / info["path"])
+    assert info["path"] == "dynmap-all-static_output.pcd"
+    assert len(fields["x"]) == info["points"] > 1000

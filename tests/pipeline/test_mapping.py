@@ -40,7 +40,7 @@ def test_map_all_static(tiny_seq, tmp_path):
     fields = read_ply(out / "static_map.ply")
     assert len(fields["x"]) == len(grid.static_cells()) == m["exports"]["ply"]["points"] > 0
     assert (out / "static_map.pcd").exists() and (out / "config.yaml").exists()
-    assert (out / "pictures" / "fig5_dynamic_removal.png").exists()
+    assert (out / "pictures" / "fig5_dynamic_removal_movable.png").exists()
     assert not (out / "checkpoint").exists()  # removed once the run finished
 
 

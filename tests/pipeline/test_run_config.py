@@ -107,8 +107,8 @@ def test_config_file_of_a_training_run(tiny_seq, tmp_path):
 
 
 def test_methods_are_registry_keys():
-    assert METHODS == ("dynmap", "all-static", "em", "oracle", "paper", "paper-static",
-                       "octomap", "dufomap")
+    assert METHODS == ("dynmap", "all-static", "em", "fused", "oracle", "paper",
+                       "paper-static", "octomap", "dufomap")
     assert all(REGISTRY[k].key == k for k in METHODS)
     cfg = make_run_config(data=".", methods=["octomap", "em", "dynmap"])
     methods = build_methods(cfg)
@@ -116,6 +116,12 @@ def test_methods_are_registry_keys():
     assert keys[:2] == ["em", "dynmap"] and "octomap" in keys  # peers after the grid methods
     assert methods.main() == "em"  # the first method with a grid map of its own
     assert set(methods.grids()) == {"all-static", "dynmap"}  # EM reads the all-static grid
+    # fused reads the dynmap grid too: it is built for it, with the dynmap method's settings
+    fused = build_methods(make_run_config(data=".", methods=["fused"]))
+    grids = fused.grids()
+    assert set(grids) == {"all-static", "dynmap"} and grids["dynmap"][1].key == "dynmap"
+    assert grids["dynmap"][0].track_probability and fused.sharing("dynmap") == ["fused"]
+    assert fused.needs_p and fused.main() == "fused"
     with pytest.raises(ValueError, match="unknown method"):
         MapRunConfig(data=".", methods=["slam"])
 

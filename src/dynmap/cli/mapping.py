@@ -49,8 +49,11 @@ CONFIG_OPTIONS: dict[str, tuple[Any, str, str]] = {
     "threads": (int, "threads", ""),
     "poses": (str, "poses", "data or kiss-icp."),
     "topic": (str, "topic", "Needed when the bag has several."),
-    "export": (str, "exports", "Comma-separated: labels, pcd, dmb (the static map's "
-               "points as the Dynamic Map Benchmark's dynmap_output.pcd)."),
+    "export": (str, "exports", "Comma-separated: labels, pcd, dmb (every method's kept "
+               "points as the Dynamic Map Benchmark's <name>_output.pcd)."),
+    "dmb_out": (str, "dmb_folder", ""),
+    "point_threshold": (float, "point_threshold", ""),
+    "model_without_intensity": (str, "model_without_intensity", ""),
 }
 
 #: options that are not configuration: how and where a run goes

@@ -56,7 +56,7 @@ import numpy as np
 
 from dynmap.mapping.grid import CountingGrid
 
-__all__ = ["EMResult", "em_static_map"]
+__all__ = ["EMResult", "em_static_map", "fused_static_map"]
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ class EMResult:
         iterations: E/M rounds run (each one E-step then one M-step).
         converged: whether the largest change of e fell below ``tol``.
         max_change: (iterations,) float64 largest |Δe| of each round.
-        prior: π used.
+        prior: π used (the static prior for :func:`fused_static_map`).
         dynamic_end_beta: whether dynamic beams added e to their end cell's β.
     """
 
@@ -124,6 +124,70 @@ def em_static_map(static_map: CountingGrid, prior: float = 0.1, tol: float = 1e-
     """
     if not 0.0 < prior < 1.0:
         raise ValueError(f"prior must lie in (0, 1), got {prior}")
+    return _em(static_map, lambda ends: float(prior), float(prior), tol, max_iterations,
+               dynamic_end_beta)
+
+
+def fused_static_map(static_map: CountingGrid, probability_map: CountingGrid,
+                     static_prior: float = 0.1, movable_prior: float = 0.5,
+                     tol: float = 1e-4, max_iterations: int = 100) -> EMResult:
+    """EM whose prior comes from the network: the map of the *moving* objective.
+
+    Hähnel et al.'s EM (:func:`em_static_map`) asks of every beam whether the scans' own
+    evidence (other beams passing through its end cell, a low m) says that it hit something
+    that was not there at other times. Here the prior π of that question is not one number
+    but follows the network's probability that the beam hit a movable object: a cell whose
+    end points have mean predicted p̄ gets
+
+        π = (1 - p̄) · static_prior + p̄ · movable_prior,
+
+    so a beam on a car is quickly judged dynamic *where pass-throughs contradict it*, while a
+    beam on a wall needs much more contrary evidence; a parked car that no beam ever passed
+    through keeps m = 1 whatever π (with the original update its cells get no β from
+    dynamic beams), so it stays in the map. One prior per cell (the mean p of the points
+    that ended there) keeps EM a per-cell iteration without per-beam storage; it equals a
+    per-beam prior where the beams of a cell agree on p.
+
+    Args:
+        static_map: the all-static map (p = 0), as for :func:`em_static_map`.
+        probability_map: a map of the same scans with ``track_probability`` on (the dynmap
+            map), from which each end cell's p̄ is read (same voxel size; cells it does not
+            hold get ``static_prior``).
+        static_prior, movable_prior: π at p̄ = 0 and at p̄ = 1, in (0, 1).
+        tol, max_iterations: as for :func:`em_static_map`.
+
+    Raises:
+        ValueError: priors outside (0, 1), a probability map without tracked p or of another
+            voxel size, and what :func:`em_static_map` raises.
+    """
+    for name, v in (("static_prior", static_prior), ("movable_prior", movable_prior)):
+        if not 0.0 < v < 1.0:
+            raise ValueError(f"{name} must lie in (0, 1), got {v}")
+    if not probability_map.config.track_probability:
+        raise ValueError("probability_map must track p (MapConfig.track_probability)")
+    if probability_map.voxel_size != static_map.voxel_size:
+        raise ValueError(f"probability_map has voxel size {probability_map.voxel_size}, the "
+                         f"static map {static_map.voxel_size}")
+
+    def priors(ends: np.ndarray) -> np.ndarray:
+        keys = static_map._cells_at(ends, sort=False).keys
+        idx = probability_map._flat_index(keys)
+        p_mean = np.zeros(len(ends))
+        ok = idx >= 0
+        count = probability_map._end_count[idx[ok]].astype(np.float64)
+        total = probability_map._sum_p[idx[ok]].astype(np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            p_mean[ok] = np.where(count > 0, total / count, 0.0)
+        p_mean = np.clip(p_mean, 0.0, 1.0)
+        return (1.0 - p_mean) * static_prior + p_mean * movable_prior
+
+    return _em(static_map, priors, float(static_prior), tol, max_iterations, False)
+
+
+def _em(static_map: CountingGrid, priors, prior_record: float, tol: float,
+        max_iterations: int, dynamic_end_beta: bool) -> EMResult:
+    """The per-cell EM iteration; ``priors(ends)`` gives π per end cell (flat indices) or
+    one π for all."""
     if not tol > 0.0:
         raise ValueError(f"tol must be positive, got {tol}")
     if max_iterations < 1:
@@ -142,9 +206,10 @@ def em_static_map(static_map: CountingGrid, prior: float = 0.1, tol: float = 1e-
     bt = beta_trav[ends]
     m = n / (n + bt)
     e = np.zeros_like(m)
+    alpha, beta = n, bt
     history = []
     converged = False
-    odds = 1.0 / prior - 1.0
+    odds = 1.0 / np.asarray(priors(ends), dtype=np.float64) - 1.0
     for _ in range(max_iterations):
         e_new = 1.0 / (1.0 + odds * m)                      # E-step
         change = float(np.abs(e_new - e).max()) if len(e) else 0.0
@@ -164,4 +229,4 @@ def em_static_map(static_map: CountingGrid, prior: float = 0.1, tol: float = 1e-
     e_flat = np.full(grid._alpha.shape, np.nan, dtype=np.float32)
     e_flat[ends] = e.astype(np.float32)
     return EMResult(grid, len(history), converged, np.asarray(history, dtype=np.float64),
-                    float(prior), bool(dynamic_end_beta), e_flat)
+                    prior_record, bool(dynamic_end_beta), e_flat)

@@ -1,7 +1,9 @@
 """Find a trained model by name or path and open it with an inference backend.
 
 Names: ``light`` is the model that ships inside the package (``dynmap/data/light.pt`` and its
-export ``light.onnx``); ``adapnet`` is ``dynmap/data/adapnet.pt`` where a user has put it (the
+export ``light.onnx``); ``light-noint`` its counterpart without the intensity channel (where
+installed), which :func:`model_without_intensity` picks for inputs without intensity;
+``adapnet`` is ``dynmap/data/adapnet.pt`` where a user has put it (the
 weights, about 94 MB in float32, are too large to ship; train them with ``dynmap train
 --model adapnet``). Anything else is a path to a checkpoint (``.pt``, e.g. a run's
 ``best.pt``) or an ONNX file.
@@ -21,14 +23,25 @@ from dynmap.errors import DataError
 from dynmap.resources import data_path
 from dynmap.sensors import SENSORS, SensorModel, get_sensor
 
+__all__ = ["BACKENDS", "SHIPPED", "WITHOUT_INTENSITY", "LoadedModel", "model_without_intensity",
+           "open_model", "resolve_model", "sensor_from_meta"]
+
 #: Model names and the file each one means in ``dynmap/data``.
-SHIPPED = {"light": "light.pt", "adapnet": "adapnet.pt"}
+SHIPPED = {"light": "light.pt", "adapnet": "adapnet.pt", "light-noint": "light-noint.pt"}
+#: a shipped model's counterpart whose channels exclude intensity, for inputs that have
+#: none (the Dynamic Map Benchmark's PCDs, whose intensity field holds labels; many bags)
+WITHOUT_INTENSITY = {"light": "light-noint"}
 BACKENDS = ("auto", "onnx", "torch")
 
 TRAIN_HINT = {
     "light": "dynmap train --data SIM/sequences/00 --format semantickitti --model light "
              "--out runs/light, then dynmap export --model runs/light/best.pt "
              "--out src/dynmap/data/light.onnx --half-checkpoint src/dynmap/data/light.pt",
+    "light-noint": "dynmap train --data SIM/sequences/00 --format semantickitti --model "
+                   "light --channels rangediff,height --out runs/light-noint, then dynmap "
+                   "export --model runs/light-noint/best.pt --out "
+                   "src/dynmap/data/light-noint.onnx --half-checkpoint "
+                   "src/dynmap/data/light-noint.pt",
     "adapnet": "dynmap train --data KITTI/object/training --format kitti-object --model "
                "adapnet --device cuda --out runs/adapnet, then copy runs/adapnet/best.pt to "
                "{path} (or pass --model runs/adapnet/best.pt)",
@@ -161,3 +174,23 @@ def _example_height(model: Any, meta: dict[str, Any]) -> int:
     m = tuple(getattr(model, "size_multiple", (16, 16)))[0]
     rows = sensor.rows if sensor is not None else 64
     return max(m, -(-rows // m) * m)
+
+
+def model_without_intensity(name_or_path: str | Path, alternative: str | None = None
+                            ) -> str | None:
+    """The model to use instead of ``name_or_path`` for inputs that carry no intensity.
+
+    Args:
+        name_or_path: the model asked for (it takes an intensity channel).
+        alternative: the user's choice for such inputs; None: the shipped counterpart
+            (:data:`WITHOUT_INTENSITY`) where it is installed.
+
+    Returns:
+        the name or path to open, or None when there is none (the caller warns).
+    """
+    if alternative is not None:
+        return str(alternative)
+    counterpart = WITHOUT_INTENSITY.get(str(name_or_path))
+    if counterpart is not None and data_path(SHIPPED[counterpart]).exists():
+        return counterpart
+    return None

@@ -70,6 +70,8 @@ class Section:
     tables: list[Table] = field(default_factory=list)
     figures: list[tuple[str, str]] = field(default_factory=list)  # (relative path, caption)
     code: list[str] = field(default_factory=list)
+    #: HTML: tables two by two in a row (markdown: one after the other)
+    side_by_side: bool = False
 
 
 def _inline_md_to_html(text: str) -> str:
@@ -86,7 +88,8 @@ color:#222}table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #c
 padding:4px 10px;text-align:right}th{background:#f3f3f3}td:first-child,th:first-child{
 text-align:left}img{max-width:100%;border:1px solid #ddd}figure{margin:1.5em 0}
 figcaption{color:#555;font-size:90%}pre{background:#f6f6f6;padding:1em;overflow:auto;
-font-size:85%}caption{caption-side:bottom;color:#555;font-size:90%;text-align:left}"""
+font-size:85%}caption{caption-side:bottom;color:#555;font-size:90%;text-align:left}
+.row{display:flex;gap:2em;flex-wrap:wrap;align-items:flex-start}.row table{flex:1 1 0}"""
 
 
 def write_report(out_dir: str | Path, title: str, sections: list[Section],
@@ -104,7 +107,12 @@ def write_report(out_dir: str | Path, title: str, sections: list[Section],
             body.append(f"<p>{_inline_md_to_html(para)}</p>")
         for table in sec.tables:
             md += [table.markdown(), ""]
-            body.append(table.html())
+        if sec.side_by_side:
+            for k in range(0, len(sec.tables), 2):
+                body.append('<div class="row">' + "".join(
+                    t.html() for t in sec.tables[k:k + 2]) + "</div>")
+        else:
+            body.extend(t.html() for t in sec.tables)
         for rel, caption in sec.figures:
             md += [f"![{caption}]({rel})", "", f"*{caption}*", ""]
             path = out_dir / rel

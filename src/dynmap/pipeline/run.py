@@ -70,6 +70,8 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
     res.tables.append(r.comparison_table())
     for name, why in r.skipped.items():
         res.text.append(f"`{name}` skipped: {why}")
+    for note in r.notices:
+        res.text.append(f"Note: {note}")
     iou = r.network_iou
     if iou:
         res.text.append(
@@ -77,6 +79,22 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
             f"{iou.iou_static:.3f} / {iou.iou_dynamic:.3f} / {iou.iou_mean:.3f} "
             "(paper, KITTI object, rangeDiff+intensity+height: 0.965 / 0.695 / 0.830).")
     sections.append(res)
+    tables = r.objective_tables()
+    if tables:
+        sections.append(Section(
+            "Both objectives", text=[
+                "A static map can aim at either of two things. **Movable** (the paper's): "
+                "every object that can move is dynamic, parked cars too, so the map should "
+                "leave them out. **Moving** (the Dynamic Map Benchmark's): only what moved "
+                "during the drive is dynamic (SemanticKITTI's moving classes, and the ego "
+                "vehicle's own points), so parked cars belong in the map. Each table scores "
+                "every map under one objective; the benchmark's **point rule** counts a "
+                "labelled point as kept when a point of the map's cleaned cloud lies within "
+                "the threshold, as the benchmark's evaluator does; the **cell rule** when "
+                "its cell is static. `fused` is the map for the moving objective (EM with "
+                "the network's p as each beam's prior); `dynmap` the map for the movable "
+                "one."],
+            tables=tables, side_by_side=True))
     pics = r.pictures
     fig = Section("Pictures")
     for f in r.figures:
@@ -85,9 +103,11 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
     if "mean_probability" in pics:
         fig.figures.append((pics["mean_probability"], "Fig. 4: mean predicted probability per "
                                                       "cell, top view (blue dynamic, red static)"))
-    if "dynamic_removal" in pics:
-        fig.figures.append((pics["dynamic_removal"], "Fig. 5: ground-truth dynamic cells, and "
-                            "per map the dynamic cells it removed (green) and kept (red)"))
+    for objective in ("movable", "moving"):
+        if f"dynamic_removal_{objective}" in pics:
+            fig.figures.append((pics[f"dynamic_removal_{objective}"], f"Fig. 5, {objective} "
+                                "objective: ground-truth dynamic cells, and per map the "
+                                "dynamic cells it removed (green) and kept (red)"))
     if "static_map" in pics:
         fig.figures.append((pics["static_map"], "the static map, top view (max m over height)"))
     sections.append(fig)
@@ -158,6 +178,10 @@ def table_text(results: RunResults | dict[str, Any]) -> str:
     """The comparison table as plain text, and the network's IoU where it was measured."""
     r = _results(results)
     lines = [r.comparison_table().plain()]
+    for table in r.objective_tables():
+        lines += ["", table.caption, table.plain()]
+    for note in r.notices:
+        lines.append(f"note: {note}")
     if r.network_iou:
         iou = r.network_iou
         lines.append(f"network IoU static {iou.iou_static:.3f}  dynamic {iou.iou_dynamic:.3f}  "

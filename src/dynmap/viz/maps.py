@@ -195,7 +195,7 @@ def plot_dynamic_removal(gt: GroundTruthCells, static_maps: Mapping[str, np.ndar
                          path: str | Path | None = None,
                          z_range: tuple[float, float] | None = None,
                          bounds: tuple[float, float, float, float] | None = None,
-                         max_pixels: int = 1600):
+                         max_pixels: int = 1600, objective: str | None = None):
     """The paper's Fig. 5: which ground-truth dynamic cells each map removed.
 
     Panel 1 shows the ground truth (static cells grey, dynamic cells green). One panel per map
@@ -210,6 +210,8 @@ def plot_dynamic_removal(gt: GroundTruthCells, static_maps: Mapping[str, np.ndar
         z_range: only cells whose centre z [m] lies in this range.
         bounds: (x_min, x_max, y_min, y_max) [m] to show, e.g. around the labelled scans;
             None shows everything. Panels are laid out in two columns from three maps on.
+        objective: the objective the ground truth is for (``movable``, ``moving``), named
+            in the first panel's title.
     """
     import matplotlib.colors as mcolors
     from matplotlib.patches import Patch
@@ -259,8 +261,9 @@ def plot_dynamic_removal(gt: GroundTruthCells, static_maps: Mapping[str, np.ndar
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         if share is None:
-            ax.set_title(f"ground truth: {len(dyn)} dynamic cells (green), {len(sta)} static "
-                         f"(grey), rule '{gt.rule}'", fontsize=9, loc="left")
+            what = f"{objective} objective, " if objective else ""
+            ax.set_title(f"ground truth ({what}mixed cells: '{gt.rule}'): {len(dyn)} dynamic "
+                         f"cells (green), {len(sta)} static (grey)", fontsize=9, loc="left")
             handles = [Patch(color=colours[1], label="static (ground truth)"),
                        Patch(color=colours[2], label="dynamic (ground truth)")]
         else:

@@ -180,6 +180,8 @@ def _make_job(index: int, cfg: MapRunConfig, out: Path, opts: RayOptions) -> _Jo
         if cfg.model is None:
             raise ValueError("methods dynmap/paper need --model or --probabilities")
         resolve_model(cfg.model)  # fail here, not in every worker
+    if "fused" in cfg.methods and opts.shards > 1:
+        raise ValueError("method fused reads two whole maps: run it with --shards 1")
     out.mkdir(parents=True, exist_ok=True)
     if cfg.poses == "kiss-icp":
         # odometry is sequential: estimate the poses once here; the workers read the file

@@ -23,10 +23,15 @@ class MapRunConfig(Strict):
     data: str = Field(..., description="Dataset folder.")
     format: str = Field("auto", description="Dataset format (see dynmap.io.readers).")
     methods: list[str] = Field(["dynmap"], description="Maps to build (registry keys: "
-                               "dynmap, all-static, em, oracle, paper, paper-static, octomap, "
-                               "dufomap; see dynmap.pipeline.mapping.methods).")
+                               "dynmap, all-static, em, fused, oracle, paper, paper-static, "
+                               "octomap, dufomap; see dynmap.pipeline.mapping.methods).")
     model: str | None = Field("light", description="Network for the predicted p: light, "
                               "adapnet, or a checkpoint / ONNX path.")
+    model_without_intensity: str | None = Field(
+        None, description="Network for scans without intensity (none, or one constant value; "
+        "the benchmark's PCDs hold labels there) when --model takes intensity: a checkpoint "
+        "/ ONNX path, or 'same' to keep --model; default the shipped counterpart (light -> "
+        "light-noint) where installed, else a warning.")
     probabilities: str | None = Field(
         None, description="Folder of per-scan probabilities (NNNNNN.npy, file order, as "
         "dynmap predict writes them) to use instead of the network.")
@@ -51,7 +56,11 @@ class MapRunConfig(Strict):
     figure_scans: int = Field(2, ge=0, description="Fig. 1 pictures for this many scans.")
     em_prior: float = Field(0.1, gt=0, lt=1, description="EM prior of a dynamic beam.")
     em_tolerance: float = Field(1e-4, gt=0, description="EM convergence tolerance.")
-    em_max_iterations: int = Field(100, ge=1, description="EM iteration limit.")
+    em_max_iterations: int = Field(100, ge=1, description="EM iteration limit (EM and "
+                                   "fused).")
+    fused_movable_prior: float = Field(
+        0.5, gt=0, lt=1, description="Fused map: the EM prior of a beam on a point the "
+        "network calls movable (p = 1); p = 0 gets em_prior, p in between the mix.")
     overlap: bool = Field(True, description="Insert scan k into the maps in a second "
                           "thread while the network works on scan k+1 (same order, so the "
                           "same maps as a sequential run).")
@@ -63,8 +72,16 @@ class MapRunConfig(Strict):
     topic: str | None = Field(None, description="ROS bag: the PointCloud2 topic.")
     exports: list[Literal["labels", "pcd", "dmb"]] = Field(
         [], description="Extra outputs: per-scan SemanticKITTI .label files (labels/), "
-        "per-scan PCD with a p_dynamic field (pcd/), and the static map's kept points in "
-        "the Dynamic Map Benchmark's layout (<method>_output.pcd).")
+        "per-scan PCD with a p_dynamic field (pcd/), and every method's kept scan points "
+        "as the Dynamic Map Benchmark's <name>_output.pcd (dynmap_output.pcd, "
+        "dynmap-<method>_output.pcd for the others).")
+    dmb_folder: str | None = Field(
+        None, description="Folder for the dmb export (default: beside gt_cloud.pcd when "
+        "the data is a benchmark sequence, else the output folder).")
+    point_threshold: float | None = Field(
+        0.05, ge=0, description="The Dynamic Map Benchmark's point rule: a labelled point "
+        "is kept when a kept point of the map lies within this distance [m]; None skips "
+        "the point rule (the cell rule is always scored).")
 
 
     @field_validator("methods")
@@ -75,8 +92,8 @@ class MapRunConfig(Strict):
 
 #: the keys of the method registry (:data:`dynmap.pipeline.mapping.methods.REGISTRY`, which
 #: checks that it registers exactly these); a new method adds its key here and its class there
-METHOD_KEYS = ("dynmap", "all-static", "em", "oracle", "paper", "paper-static", "octomap",
-               "dufomap")
+METHOD_KEYS = ("dynmap", "all-static", "em", "fused", "oracle", "paper", "paper-static",
+               "octomap", "dufomap")
 
 
 def check_method_keys(keys) -> list[str]:

@@ -1,7 +1,7 @@
 """What a mapping run reads: the dataset (with estimated poses where asked), the predictor,
 the sensor and the beam order, opened in one way for every engine (:func:`open_inputs`);
-the scans it uses (:func:`selected_positions`); each scan's ground truth
-(:func:`frame_labels`) and given probabilities (:func:`probability_file`)."""
+the scans it uses (:func:`selected_positions`); each scan's ground truth under each
+objective (:func:`frame_truth`) and given probabilities (:func:`probability_file`)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from dynmap.classes import semantickitti_to_moving
 from dynmap.errors import DataError
 from dynmap.io.dataset import DatasetReader
 from dynmap.io.frame import Frame
@@ -22,7 +23,7 @@ from dynmap.pipeline.mapping.config import MapRunConfig
 from dynmap.pipeline.mapping.methods import REGISTRY
 from dynmap.sensors import SensorModel, get_sensor
 
-__all__ = ["PosedReader", "RunInputs", "frame_labels", "open_inputs", "open_reader",
+__all__ = ["PosedReader", "RunInputs", "choose_model", "frame_truth", "has_intensity", "open_inputs", "open_reader",
            "probability_file", "selected_positions", "with_kiss_icp_poses"]
 
 log = logging.getLogger(__name__)
@@ -87,12 +88,16 @@ class RunInputs:
         sensor: the sensor of the range images: the run's, else the one the data's ring
             field shows, else the model's, else the reader's.
         ordered: project by the KITTI beam order (``cfg.ordered``, ``auto``: the reader's).
+        model: the network opened (after :func:`choose_model`), or None.
+        notices: what the choice of the model told the user.
     """
 
     reader: Any
     predictor: Predictor | None
     sensor: SensorModel
     ordered: bool
+    model: str | None = None
+    notices: list[str] = dataclasses.field(default_factory=list)
 
 
 def needs_network(cfg: MapRunConfig) -> bool:
@@ -122,18 +127,74 @@ def open_inputs(cfg: MapRunConfig, out: Path, *, network: bool | None = None,
         reader = open_reader(cfg, sensor)
     if sensor is None and getattr(reader, "sensor_source", None) == "ring":
         sensor = reader.sensor  # detected from the data's ring field: it beats the model's
+    model, notices = cfg.model, []
     if network and predictor is None:
         if cfg.model is None:
             raise ValueError("methods dynmap/paper need --model or --probabilities")
-        predictor = Predictor(cfg.model, backend=cfg.backend,
-                              device=cfg.device if device is None else device,
-                              threads=cfg.threads if threads is None else threads,
-                              sensor=sensor)
+
+        def open_predictor(name: str) -> Predictor:
+            return Predictor(name, backend=cfg.backend,
+                             device=cfg.device if device is None else device,
+                             threads=cfg.threads if threads is None else threads,
+                             sensor=sensor)
+
+        predictor = open_predictor(cfg.model)
+        if "intensity" in predictor.channels:
+            model, notices = choose_model(cfg, reader)
+            if model != cfg.model:
+                predictor = open_predictor(model)
+                if "intensity" in predictor.channels:
+                    raise DataError(Path(model), "the model for inputs without intensity "
+                                                 "takes an intensity channel itself")
     sensor = sensor or (predictor.sensor if predictor else reader.sensor)
     if cfg.poses == "kiss-icp":
         reader = with_kiss_icp_poses(reader, sensor, Path(out) / "poses_kiss_icp.txt")
     ordered = reader.ordered if cfg.ordered == "auto" else cfg.ordered == "yes"
-    return RunInputs(reader, predictor if network else None, sensor, ordered)
+    return RunInputs(reader, predictor if network else None, sensor, ordered,
+                     model if network else None, notices)
+
+
+def has_intensity(frame: Frame) -> bool:
+    """The frame carries reflectance: an intensity field that is not one constant value
+    (a benchmark PCD's label field is read as a label, never as intensity)."""
+    i = frame.intensity
+    return i is not None and len(i) > 0 and bool(np.ptp(i) > 0)
+
+
+def choose_model(cfg: MapRunConfig, reader: Any) -> tuple[str, list[str]]:
+    """The network for a run whose model takes intensity: the model itself where the
+    frames carry intensity; for frames without it (checked on the first selected scan),
+    ``cfg.model_without_intensity`` or the shipped counterpart whose channels exclude
+    intensity (:func:`dynmap.model.resolve.model_without_intensity`), with a notice; where
+    there is none, the model itself with a loud warning (it will see intensity 0).
+
+    Returns:
+        the model to open, and the notices (also logged).
+    """
+    from dynmap.model.resolve import model_without_intensity
+
+    positions = selected_positions(cfg, len(reader))
+    if not positions or has_intensity(reader[positions[0]]):
+        return cfg.model, []
+    if cfg.model_without_intensity == "same":
+        note = (f"the scans carry no intensity; the model {cfg.model!r} takes an intensity "
+                "channel and sees 0 there (kept: --model-without-intensity same)")
+        log.warning(note)
+        return cfg.model, [note]
+    other = model_without_intensity(cfg.model, cfg.model_without_intensity)
+    if other is None:
+        note = (f"WARNING: the scans carry no intensity (none, or one constant value; a "
+                f"benchmark PCD's intensity field holds labels), but the model "
+                f"{cfg.model!r} takes an intensity channel and no model without one is "
+                "installed: it sees intensity 0 and its probabilities will be poor. Give "
+                "--model-without-intensity CKPT (a model trained with --channels "
+                "rangediff,height), or install the shipped light-noint.")
+        log.warning(note)
+        return cfg.model, [note]
+    note = (f"the scans carry no intensity: using the model {other!r} (channels without "
+            f"intensity) instead of {cfg.model!r}")
+    log.info(note)
+    return other, [note]
 
 
 def selected_positions(cfg: MapRunConfig, n: int) -> list[int]:
@@ -142,16 +203,29 @@ def selected_positions(cfg: MapRunConfig, n: int) -> list[int]:
     return idx[: cfg.max_scans] if cfg.max_scans else idx
 
 
-def frame_labels(frame: Frame) -> np.ndarray | None:
-    """Per-point 0/1/2 ground truth for evaluation: SemanticKITTI/DMB labels, or KITTI
-    boxes (points outside the camera image ignored); None for unlabelled frames."""
+def frame_truth(frame: Frame) -> dict[str, np.ndarray]:
+    """The frame's per-point 0/1/2 ground truth under each objective it has labels for
+    (:mod:`dynmap.classes`):
+
+    * ``movable``: SemanticKITTI labels (movable classes), or KITTI boxes (points outside the
+      camera image ignored);
+    * ``moving``: what the format gives (a benchmark sequence's PCD labels), else derived from
+      SemanticKITTI labels by the benchmark's rule (moving classes and ego points; beyond
+      50 m ignored).
+    """
+    truth: dict[str, np.ndarray] = {}
     if frame.dynamic is not None:
-        return np.asarray(frame.dynamic, dtype=np.uint8)
-    if frame.objects is not None and frame.calib is not None:
+        truth["movable"] = np.asarray(frame.dynamic, dtype=np.uint8)
+    elif frame.objects is not None and frame.calib is not None:
         from dynmap.model.samples import point_labels
 
-        return point_labels(frame)
-    return None
+        truth["movable"] = point_labels(frame)
+    if frame.moving is not None:
+        truth["moving"] = np.asarray(frame.moving, dtype=np.uint8)
+    elif frame.labels is not None:
+        ranges = np.linalg.norm(frame.points.astype(np.float64), axis=1)
+        truth["moving"] = semantickitti_to_moving(frame.labels, ranges)
+    return truth
 
 
 def probability_file(folder: Path, frame: Frame) -> np.ndarray:

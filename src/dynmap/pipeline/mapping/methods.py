@@ -5,6 +5,7 @@
 | `dynmap`       | counting grid with the network's (or given) probabilities              |
 | `all-static`   | the same grid with p = 0: the paper's comparison map                   |
 | `em`           | Hähnel et al.'s EM, started from the all-static map                    |
+| `fused`        | EM with the network's p as each beam's prior: the *moving* objective's |
 | `oracle`       | ground-truth probabilities (p = 1 on movable points): the upper bound  |
 | `paper`        | network probabilities with the paper's exact update (preset `paper`)   |
 | `paper-static` | p = 0 with the paper's exact update                                    |
@@ -59,19 +60,27 @@ class MappedScan:
     Attributes:
         frame: the reader's frame (points in the sensor frame, pose sensor → world).
         result: p per point, range image, normals and no-return directions.
-        labels: (N,) uint8 ground truth 0 static / 1 dynamic / 2 ignore, or None.
+        truth: objective (``movable``, ``moving``) → (N,) uint8 ground truth 0 static /
+            1 dynamic / 2 ignore, for the objectives the frame has labels for.
     """
 
     frame: Frame
     result: ScanResult
-    labels: np.ndarray | None = None
+    truth: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def labels(self) -> np.ndarray | None:
+        """(N,) uint8 ground truth of the movable objective (what the network predicts)."""
+        return self.truth.get("movable")
 
     @property
     def oracle_p(self) -> np.ndarray:
-        """(N,) float32 p = 1 on the ground-truth dynamic points."""
-        if self.labels is None:
+        """(N,) float32 p = 1 on the ground-truth dynamic points (the movable objective's;
+        the moving objective's where the data has only that, e.g. a benchmark sequence)."""
+        labels = self.truth.get("movable", self.truth.get("moving"))
+        if labels is None:
             raise DataError(self.frame.source, "method 'oracle' needs labelled scans")
-        return (self.labels == 1).astype(np.float32)
+        return (labels == 1).astype(np.float32)
 
     def world_no_return(self) -> np.ndarray | None:
         """(K, 3) no-return directions rotated to the world frame, or None."""
@@ -121,6 +130,9 @@ class MapMethod:
     grid_name: ClassVar[str | None] = None
     #: the grid holding its finished map (default: :attr:`grid_name`)
     map_name: ClassVar[str | None] = None
+    #: more grids it reads besides :attr:`grid_name` (built by the methods that name them,
+    #: or for it where none of the run's methods does)
+    reads_grids: ClassVar[tuple[str, ...]] = ()
 
     @property
     def map_grid(self) -> str | None:
@@ -148,14 +160,14 @@ class MapMethod:
         return MethodOutcome(self.key, grid.static_cells(), seconds[self.key],
                              grid.memory_bytes)
 
-    def kept_points(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
-                    frame: Frame) -> np.ndarray:
-        """(M, 3) float64 world points of ``frame`` that the finished map keeps (what the
-        Dynamic Map Benchmark scores): grid methods keep a point whose cell's m reaches the
-        static threshold."""
+    def kept_mask(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
+                  frame: Frame, world: np.ndarray) -> np.ndarray:
+        """(N,) bool: which points of ``frame`` (``world``: its (N, 3) world points) the
+        finished map keeps, i.e. its cleaned point cloud (what the Dynamic Map Benchmark
+        scores). Grid methods keep a point whose cell is static (m at the threshold or
+        above)."""
         grid = grids[self.map_grid]
-        world = frame.world_points()
-        return world[grid.lookup(world).reflectance >= grid.config.static_threshold]
+        return grid.lookup(world).reflectance >= grid.config.static_threshold
 
 
 class DynmapMethod(MapMethod):
@@ -233,6 +245,36 @@ def em_outcome(static: GridCells, seconds: float, memory_bytes: float, iteration
         extra={"iterations": iterations, "converged": converged})
 
 
+class FusedMethod(MapMethod):
+    """The map of the *moving* objective (only what moved leaves the map): Hähnel et al.'s EM
+    on the all-static grid with the network's probabilities as each beam's prior
+    (:func:`dynmap.mapping.em.fused_static_map`): the network says *what could move*, the
+    scans' own pass-throughs say *whether it did*. A parked car that no beam ever passed
+    through stays; a car that drove off, whose cells later beams crossed, leaves faster
+    than with plain EM. Reads the dynmap grid's per-cell mean p (the dynmap grid is built
+    for it where the run has no ``dynmap`` method); its map is added to the run state's
+    grids as ``fused``."""
+
+    key, label, needs_p = "fused", "fused (EM, network prior)", True
+    grid_name, map_name, reads_grids = "all-static", "fused", ("dynmap",)
+
+    def outcome(self, grids, seconds, frames_again) -> MethodOutcome:
+        from dynmap.mapping.em import fused_static_map
+
+        t = time.perf_counter()
+        res = fused_static_map(grids["all-static"], grids["dynmap"],
+                               static_prior=self.cfg.em_prior,
+                               movable_prior=self.cfg.fused_movable_prior,
+                               tol=self.cfg.em_tolerance,
+                               max_iterations=self.cfg.em_max_iterations)
+        seconds[self.key] += time.perf_counter() - t
+        grids["fused"] = res.grid
+        out = em_outcome(res.grid.static_cells(), seconds[self.key], res.grid.memory_bytes,
+                         res.iterations, res.converged)
+        out.key = self.key
+        return out
+
+
 class _PeerMethod(MapMethod):
     """A peer mapping system (:mod:`dynmap.mapping.peers`); skipped where not installed."""
 
@@ -271,10 +313,10 @@ class OctoMapMethod(_PeerMethod):
         return MethodOutcome(self.key, _keys_only(self.peer.static_cells()), seconds[self.key],
                              self.peer.memory_bytes)
 
-    def kept_points(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
-                    frame: Frame) -> np.ndarray:
-        world = frame.world_points()
-        return world[_in_cells(world, outcome.static.keys, self.peer.voxel_size)]
+    def kept_mask(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
+                  frame: Frame, world: np.ndarray) -> np.ndarray:
+        """OctoMap's own classification: a point is kept when its leaf is occupied."""
+        return _in_cells(world, outcome.static.keys, self.peer.voxel_size)
 
 
 class DufoMapMethod(_PeerMethod):
@@ -293,10 +335,12 @@ class DufoMapMethod(_PeerMethod):
         t = time.perf_counter()
         self.peer.finish()
         keys = []
+        self._static_points: dict[int, np.ndarray] = {}
         for frame in frames_again():
             world = frame.world_points()
-            lab = self.peer.dynamic_labels(world, frame.pose)
-            keys.append(np.unique(np.floor(world[lab == 0] / self.peer.voxel_size)
+            static = self.peer.dynamic_labels(world, frame.pose) == 0
+            self._static_points[frame.index] = static  # its own labels, for kept_mask
+            keys.append(np.unique(np.floor(world[static] / self.peer.voxel_size)
                                   .astype(np.int64), axis=0))
         static = np.unique(np.concatenate(keys), axis=0) if keys else np.zeros((0, 3),
                                                                               np.int64)
@@ -304,10 +348,13 @@ class DufoMapMethod(_PeerMethod):
         return MethodOutcome(self.key, _keys_only(static), seconds[self.key],
                              float("nan"), note="memory not reported by dufomap")
 
-    def kept_points(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
-                    frame: Frame) -> np.ndarray:
-        world = frame.world_points()
-        return world[self.peer.dynamic_labels(world, frame.pose) == 0]
+    def kept_mask(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
+                  frame: Frame, world: np.ndarray) -> np.ndarray:
+        """DUFOMap's own point labels (``segment``): its static points are kept."""
+        cached = getattr(self, "_static_points", {}).get(frame.index)
+        if cached is not None and len(cached) == len(world):
+            return cached
+        return self.peer.dynamic_labels(world, frame.pose) == 0
 
 
 def _in_cells(points_world: np.ndarray, cells: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -320,8 +367,8 @@ def _in_cells(points_world: np.ndarray, cells: np.ndarray, voxel_size: float) ->
 
 #: every method, by registry key, in the order the peers are reported
 REGISTRY: dict[str, type[MapMethod]] = {cls.key: cls for cls in (
-    DynmapMethod, AllStaticMethod, EMMethod, OracleMethod, PaperMethod, PaperStaticMethod,
-    OctoMapMethod, DufoMapMethod)}
+    DynmapMethod, AllStaticMethod, EMMethod, FusedMethod, OracleMethod, PaperMethod,
+    PaperStaticMethod, OctoMapMethod, DufoMapMethod)}
 METHODS = tuple(REGISTRY)
 if METHODS != METHOD_KEYS:  # the configuration accepts exactly the registered keys
     raise ImportError(f"method registry {METHODS} and MapRunConfig's keys {METHOD_KEYS} differ")
@@ -375,11 +422,19 @@ class MethodSet:
         return [m for m in self if m.sequential]
 
     def grids(self) -> dict[str, tuple[MapConfig, MapMethod]]:
-        """Grid name → (settings, the first method that names it, which decides its p)."""
+        """Grid name → (settings, the first method that names it, which decides its p);
+        a grid only read by a method (:attr:`MapMethod.reads_grids`) is owned by the
+        registered method that names it."""
         out: dict[str, tuple[MapConfig, MapMethod]] = {}
         for m in self.grid_methods:
             if m.grid_name is not None and m.grid_name not in out:
                 out[m.grid_name] = (m.grid_config(), m)
+        for m in self.grid_methods:
+            for name in m.reads_grids:
+                if name not in out:
+                    owner = next(cls for cls in REGISTRY.values() if cls.grid_name == name
+                                 and cls.map_name is None)(m.cfg)
+                    out[name] = (owner.grid_config(), owner)
         return out
 
     def new_grids(self) -> dict[str, CountingGrid]:
@@ -387,8 +442,10 @@ class MethodSet:
         return {name: CountingGrid(cfg) for name, (cfg, _) in self.grids().items()}
 
     def sharing(self, grid_name: str) -> list[str]:
-        """Keys of the methods charged for inserting into ``grid_name``."""
-        return [m.key for m in self.grid_methods if m.grid_name == grid_name]
+        """Keys of the methods charged for inserting into ``grid_name`` (those that build it
+        or read it)."""
+        return [m.key for m in self.grid_methods
+                if m.grid_name == grid_name or grid_name in m.reads_grids]
 
     def charge(self, seconds: dict[str, float], dt: float, *, needs_p: bool = False) -> None:
         """Add ``dt`` seconds of shared per-scan work to the methods that use it: the

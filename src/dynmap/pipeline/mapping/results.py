@@ -4,6 +4,15 @@ that writes a run's files (:func:`write_results`): ``maps/``, ``static_map.ply``
 the Dynamic Map Benchmark export, the pictures, ``comparison.md``/``.csv`` and
 ``metrics.json``, each once.
 
+Every map is scored under each objective the labels allow (``movable``: the paper's, parked
+cars are dynamic; ``moving``: the Dynamic Map Benchmark's, only what moved) and by two
+rules: the **cell rule** (a point is kept when its cell is static; with the paper's cell
+figures) and the benchmark's **point rule** (kept when an output point lies within
+``point_threshold``, 0.05 m; :mod:`~dynmap.pipeline.mapping.benchmark`). ``metrics.json``
+holds all of them under ``methods.<key>.objectives.<objective>.cell_rule`` /
+``.point_rule``; the flat figures of a method (and of the run's main method at the top)
+are the movable objective by the cell rule, as before.
+
 The engines hand :func:`write_results` the finished :class:`~dynmap.pipeline.mapping.state.
 RunState` and every method's :class:`~dynmap.pipeline.mapping.methods.MethodOutcome`; where
 the maps are (whole grids in this process, or shard files written by Ray tasks) is a
@@ -23,6 +32,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_serializer
 
+from dynmap.classes import OBJECTIVES
+from dynmap.evaluation.benchmark import PointRuleScores
 from dynmap.evaluation.map_metrics import MapScores
 from dynmap.io.atomic import atomic_write_text
 from dynmap.io.frame import Frame
@@ -57,8 +68,53 @@ class _Record(BaseModel):
         return {k: v for k, v in data.items() if not (v is None and k in self._omit)}
 
 
+class CellRuleMetrics(_Record):
+    """One objective by the cell rule: the paper's cell figures and SA/DA/AA/HA of the points
+    whose cells the map keeps (percent; None where a denominator is empty)."""
+
+    rule: str = "cell"
+    dynamic_cells_removed: float | None = None
+    static_cells_kept: float | None = None
+    n_dynamic_cells: int
+    n_static_cells: int
+    n_mixed_cells: int
+    SA: float | None = None
+    DA: float | None = None
+    AA: float | None = None
+    HA: float | None = None
+    n_static_points: int
+    n_dynamic_points: int
+
+
+class PointRuleMetrics(_Record):
+    """One objective by the Dynamic Map Benchmark's point rule (percent)."""
+
+    rule: str = "point"
+    threshold_m: float
+    ground_truth: str = Field(description="gt_cloud.pcd (the benchmark sequence's, every "
+                              "point of it) or scans (the run's labelled scan points).")
+    SA: float | None = None
+    DA: float | None = None
+    AA: float | None = None
+    HA: float | None = None
+    n_static_points: int
+    n_dynamic_points: int
+    output_points: int
+
+
+class ObjectiveMetrics(_Record):
+    """A map under one objective, by each rule that could be applied."""
+
+    _omit = frozenset({"cell_rule", "point_rule"})
+
+    cell_rule: CellRuleMetrics | None = None
+    point_rule: PointRuleMetrics | None = None
+
+
 class MethodMetrics(_Record):
-    """One method's figures (percent; NaN where a denominator is empty), time and memory."""
+    """One method's figures (percent; NaN where a denominator is empty), time and memory.
+    The flat figures are the movable objective by the cell rule; ``objectives`` has every
+    objective by both rules."""
 
     _omit = frozenset({*MapScores.__dataclass_fields__, "iterations", "converged"})
 
@@ -78,6 +134,7 @@ class MethodMetrics(_Record):
     note: str = ""
     iterations: int | None = None
     converged: bool | None = None
+    objectives: dict[str, ObjectiveMetrics] = Field(default_factory=dict)
 
 
 class StageStats(_Record):
@@ -99,6 +156,13 @@ class ExportInfo(_Record):
     path: str | None = None
     points: int | None = None
     skipped: str | None = None
+
+
+class DmbOutputs(_Record):
+    """The ``--export dmb`` files: one ``<name>_output.pcd`` per method in ``folder``."""
+
+    folder: str
+    files: dict[str, ExportInfo]
 
 
 class FigureInfo(_Record):
@@ -124,7 +188,8 @@ class RunResults(_Record):
     and ``ray`` only for runs on Ray.
     """
 
-    _omit = frozenset({*FIGURES, "stream_scans_per_second", "sharded_maps", "ray"})
+    _omit = frozenset({*FIGURES, "stream_scans_per_second", "sharded_maps", "ray",
+                       "dmb_outputs", "model"})
 
     scans: int
     labelled_scans: int
@@ -137,6 +202,11 @@ class RunResults(_Record):
     pipeline_ms_per_scan: PipelineRate
     peak_rss_MB: float
     exports: dict[str, ExportInfo]
+    dmb_outputs: DmbOutputs | None = None
+    model: str | None = Field(None, description="The network that gave p (after the "
+                              "automatic choice for inputs without intensity).")
+    notices: list[str] = Field(default_factory=list, description="What the run chose for "
+                               "the user or could not do (read before the figures).")
     pictures: dict[str, str]
     figures: list[FigureInfo]
     dynamic_cells_removed: float | None = None
@@ -187,7 +257,43 @@ class RunResults(_Record):
                 "AA %", "HA %", "ms / scan", "map MB"]
         keys = ["method", *FIGURES, "ms_per_scan", "map_MB"]
         return Table(cols, [[r[k] for k in keys] for r in self.comparison_rows()],
-                     formats={c: "{:.1f}" for c in cols[1:]})
+                     formats={c: "{:.1f}" for c in cols[1:]},
+                     caption="Movable objective (parked cars are dynamic), cell rule.")
+
+    def objective_tables(self) -> list:
+        """Per rule (the benchmark's point rule, then the cell rule) and per objective
+        (movable, moving) a table of every method's SA/DA/AA/HA: the figures of
+        ``objectives`` where any method has them, in that order."""
+        from dynmap.pipeline.report import Table
+
+        tables = []
+        for rule, name in (("point_rule", "the benchmark's point rule"),
+                           ("cell_rule", "the cell rule")):
+            for objective in OBJECTIVES:
+                rows, extra = [], ""
+                for key, m in self.methods.items():
+                    scores = getattr(m.objectives.get(objective, ObjectiveMetrics()), rule)
+                    if scores is None:
+                        continue
+                    rows.append([method_label(key),
+                                 *[_fmt(getattr(scores, f)) for f in ("SA", "DA", "AA", "HA")]])
+                    if rule == "point_rule":
+                        extra = (f" {scores.threshold_m:g} m, ground truth: "
+                                 f"{scores.ground_truth}.")
+                    else:
+                        extra = (f" {scores.n_static_points} static, {scores.n_dynamic_points}"
+                                 " dynamic points.")
+                if rows:
+                    cols = ["method", "SA %", "DA %", "AA %", "HA %"]
+                    tables.append(Table(cols, rows, formats={c: "{:.1f}" for c in cols[1:]},
+                                        caption=f"{OBJECTIVE_TITLES[objective]}, {name}."
+                                        + extra))
+        return tables
+
+
+#: how the report names the objectives
+OBJECTIVE_TITLES = {"movable": "Movable objective (the paper: parked cars leave the map)",
+                    "moving": "Moving objective (the benchmark: only what moved leaves)"}
 
 
 def _fmt(x: float | None, digits: int = 1) -> float | None:
@@ -203,21 +309,38 @@ def peak_rss_mb() -> float:
 
 
 def score_outcomes(state: RunState, outcomes: dict[str, MethodOutcome],
-                   mixed: str) -> dict[str, MapScores | None]:
-    """Every method's figures against the run's ground truth (None without labels): the one
-    place maps are scored, whatever built them."""
-    if not state.labelled_scans:
-        return {k: None for k in outcomes}
-    gt = state.gt.ground_truth(mixed)
-    return {k: state.gt.evaluate(o.static.keys, gt=gt) for k, o in outcomes.items()}
+                   mixed: str) -> dict[str, dict[str, MapScores]]:
+    """Every method's figures by the cell rule against the run's ground truth, per objective
+    that has labels (method key → objective → scores; empty without labels): the one place
+    maps are scored by their cells, whatever built them."""
+    scores: dict[str, dict[str, MapScores]] = {k: {} for k in outcomes}
+    for objective, counts in state.gt.items():
+        if not state.labelled(objective):
+            continue
+        gt = counts.ground_truth(mixed)
+        for k, o in outcomes.items():
+            scores[k][objective] = counts.evaluate(o.static.keys, gt=gt)
+    return scores
 
 
-def _method_metrics(outcome: MethodOutcome, scores: MapScores | None, scans: int
+def _method_metrics(outcome: MethodOutcome, scores: dict[str, MapScores],
+                    points: dict[str, tuple[PointRuleScores, str]], scans: int
                     ) -> MethodMetrics:
-    return MethodMetrics(**(scores.as_dict() if scores is not None else {}),
+    objectives = {}
+    for obj in OBJECTIVES:
+        cell = scores.get(obj)
+        point = points.get(obj)
+        if cell is None and point is None:
+            continue
+        objectives[obj] = ObjectiveMetrics(
+            cell_rule=None if cell is None else CellRuleMetrics(**cell.as_dict()),
+            point_rule=None if point is None else PointRuleMetrics(
+                ground_truth=point[1], **point[0].as_dict()))
+    movable = scores.get("movable")
+    return MethodMetrics(**(movable.as_dict() if movable is not None else {}),
                          seconds_per_scan=outcome.seconds / max(scans, 1),
                          map_MB=outcome.memory_bytes / 1e6, note=outcome.note,
-                         **outcome.extra)
+                         objectives=objectives, **outcome.extra)
 
 
 # ----------------------------------------------------------------------------- maps
@@ -282,14 +405,17 @@ def write_results(out: Path, cfg: MapRunConfig, methods: MethodSet, state: RunSt
                   outcomes: dict[str, MethodOutcome], store: MapStore, scans: int,
                   frames_again: Callable[[], Iterable[Frame]], *,
                   stream_scans_per_second: float | None = None,
-                  ray: dict[str, Any] | None = None) -> RunResults:
+                  ray: dict[str, Any] | None = None, model: str | None = None,
+                  notices: list[str] | None = None) -> RunResults:
     """Score every outcome and write every file of a finished run (module docstring).
 
     Args:
         scans: the number of scans the run selected.
-        frames_again: the selected frames once more (the Dynamic Map Benchmark export).
-        stream_scans_per_second, ray: recorded as they are.
+        frames_again: the selected frames once more (the point rule and the Dynamic Map
+            Benchmark export).
+        stream_scans_per_second, ray, model, notices: recorded as they are.
     """
+    notices = list(notices or [])
     scores = score_outcomes(state, outcomes, cfg.mixed_cells)
     main = methods.main()
     main_grid = methods.methods[main].map_grid if main is not None else None
@@ -300,22 +426,24 @@ def write_results(out: Path, cfg: MapRunConfig, methods: MethodSet, state: RunSt
             path = out / f"static_map{suffix}"
             exports[suffix[1:]] = ExportInfo(path=path.name,
                                              points=store.export_static_map(path, main_grid))
-    if "dmb" in cfg.exports and main is not None:
-        exports["dmb"] = export_dmb(out, methods, state, outcomes, main, store, frames_again)
+    points, dmb = _point_outputs(out, cfg, methods, state, outcomes, store, frames_again,
+                                 scans, notices)
     pictures = map_pictures(out, cfg, state, outcomes, main, main_grid, store)
     per_scan = state.timer.per_scan_total([s for s in PIPELINE_STAGES
                                            if s in state.timer.samples])
-    main_scores = scores.get(main) if main is not None else None
+    main_scores = scores.get(main, {}).get("movable") if main is not None else None
     results = RunResults(
         scans=scans, labelled_scans=state.labelled_scans, dropped_points=state.dropped_points,
         main_method=main,
         network_iou=state.iou.as_dict() if state.iou.confusion.sum() else None,
-        methods={k: _method_metrics(o, scores[k], state.scans) for k, o in outcomes.items()},
+        methods={k: _method_metrics(o, scores[k], points.get(k, {}), state.scans)
+                 for k, o in outcomes.items()},
         skipped=methods.skipped, timing_ms=state.timer.summary(),
         pipeline_ms_per_scan=PipelineRate(
             median=float(np.median(per_scan) * 1e3) if len(per_scan) else None,
             p95=float(np.percentile(per_scan, 95) * 1e3) if len(per_scan) else None),
-        peak_rss_MB=peak_rss_mb(), exports=exports, pictures=pictures,
+        peak_rss_MB=peak_rss_mb(), exports=exports, dmb_outputs=dmb, model=model,
+        notices=notices, pictures=pictures,
         figures=[FigureInfo(**f) for _, f in sorted(state.figures, key=lambda kf: kf[0])],
         **({f: getattr(main_scores, f) for f in FIGURES} if main_scores is not None else {}),
         stream_scans_per_second=stream_scans_per_second, sharded_maps=sharded, ray=ray)
@@ -323,22 +451,61 @@ def write_results(out: Path, cfg: MapRunConfig, methods: MethodSet, state: RunSt
     return results
 
 
-def export_dmb(out: Path, methods: MethodSet, state: RunState,
-               outcomes: dict[str, MethodOutcome], main: str, store: MapStore,
-               frames_again: Callable[[], Iterable[Frame]]) -> ExportInfo:
-    """The scan points the main method's static map keeps, world frame, as the Dynamic Map
-    Benchmark's ``dynmap_output.pcd`` (its evaluator matches them to ``gt_cloud.pcd``)."""
-    from dynmap.io.export import write_dmb_output
+def dmb_output_folder(cfg: MapRunConfig, out: Path) -> Path:
+    """Where ``--export dmb`` writes: ``cfg.dmb_folder`` if given, else beside the data's
+    ``gt_cloud.pcd`` (a benchmark sequence, where the benchmark's evaluator looks), else the
+    run's output folder."""
+    if cfg.dmb_folder is not None:
+        return Path(cfg.dmb_folder)
+    data = Path(cfg.data)
+    return data if (data / "gt_cloud.pcd").is_file() else out
 
-    method = methods.methods[main]
-    if method.map_grid is not None and store.grid(method.map_grid) is None:
-        log.warning("the dmb export needs the whole map in one process: not written with "
-                    "shards > 1")
-        return ExportInfo(skipped="not available with shards > 1")
-    kept = [method.kept_points(state.grids, outcomes[main], frame) for frame in frames_again()]
-    points = np.concatenate(kept) if kept else np.zeros((0, 3))
-    path = write_dmb_output(out, points, "dynmap")
-    return ExportInfo(path=path.name, points=int(len(points)))
+
+def _point_outputs(out: Path, cfg: MapRunConfig, methods: MethodSet, state: RunState,
+                   outcomes: dict[str, MethodOutcome], store: MapStore,
+                   frames_again: Callable[[], Iterable[Frame]], scans: int,
+                   notices: list[str]) -> tuple[dict, DmbOutputs | None]:
+    """The benchmark's side of a run (:mod:`~dynmap.pipeline.mapping.benchmark`): the point
+    rule's figures (method key → objective → (scores, ground truth's source)) and the
+    ``--export dmb`` files, from one pass over the selected scans."""
+    from dynmap.pipeline.mapping.benchmark import (
+        collect_point_outputs,
+        read_benchmark_truth,
+        score_point_rule,
+        write_dmb_outputs,
+    )
+
+    export = "dmb" in cfg.exports
+    score = cfg.point_threshold is not None and state.labelled_scans > 0
+    if not (export or score) or not outcomes:
+        return {}, None
+    whole = [m.map_grid for m in methods.grid_methods if m.key in outcomes]
+    if any(g is not None and store.grid(g) is None for g in whole):
+        why = "the point rule and the dmb export need whole maps in one process (shards > 1)"
+        log.warning(why)
+        notices.append(why)
+        return {}, None
+    outputs = collect_point_outputs(methods, state.grids, outcomes, frames_again())
+    dmb = None
+    if export:
+        folder = dmb_output_folder(cfg, out)
+        files = write_dmb_outputs(folder, outputs)
+        dmb = DmbOutputs(folder=str(folder), files={
+            k: ExportInfo(path=path.name, points=n) for k, (path, n) in files.items()})
+    if not score:
+        return {}, dmb
+    gt_cloud = read_benchmark_truth(cfg.data)
+    if gt_cloud is not None and scans < len(list(_scan_files(cfg.data))):
+        note = (f"the benchmark scores every point of gt_cloud.pcd, but this run used {scans} "
+                "of the sequence's scans: points of the others count as removed unless a kept "
+                "point lies near them (moving objective, point rule)")
+        log.warning(note)
+        notices.append(note)
+    return score_point_rule(outputs, cfg.point_threshold, gt_cloud), dmb
+
+
+def _scan_files(data: str) -> list[Path]:
+    return sorted((Path(data) / "pcd").glob("*.pcd"))
 
 
 def map_pictures(out: Path, cfg: MapRunConfig, state: RunState,
@@ -366,10 +533,12 @@ def map_pictures(out: Path, cfg: MapRunConfig, state: RunState,
             plot_mean_probability_top_view(cells.keys, cells.mean_probability, v,
                                            cells.end_count, out / rel)
             pics["mean_probability"] = rel
-    if state.labelled_scans:
-        gt = state.gt.ground_truth(cfg.mixed_cells)
-        rel = "pictures/fig5_dynamic_removal.png"
+    for objective in OBJECTIVES:
+        if not state.labelled(objective):
+            continue
+        gt = state.gt[objective].ground_truth(cfg.mixed_cells)
+        rel = f"pictures/fig5_dynamic_removal_{objective}.png"
         plot_dynamic_removal(gt, {method_label(k): o.static.keys for k, o in outcomes.items()},
-                             out / rel)
-        pics["dynamic_removal"] = rel
+                             out / rel, objective=objective)
+        pics[f"dynamic_removal_{objective}"] = rel
     return pics

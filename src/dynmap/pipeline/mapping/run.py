@@ -31,7 +31,7 @@ from dynmap.model.predictor import Predictor, ScanResult
 from dynmap.pipeline.mapping.config import MapRunConfig
 from dynmap.pipeline.mapping.inputs import (
     RunInputs,
-    frame_labels,
+    frame_truth,
     open_inputs,
     probability_file,
     selected_positions,
@@ -102,7 +102,7 @@ class ScanStep:
         with state.timer("normals"):
             result.add_geometry(self.cfg.no_return_beams)
         self.methods.charge(state.method_seconds, time.perf_counter() - t)
-        return MappedScan(frame, result, frame_labels(frame) if self.labels else None)
+        return MappedScan(frame, result, frame_truth(frame) if self.labels else {})
 
     def project(self, frame: Frame, state: RunState | None = None) -> ScanResult:
         """The frame's range image without the network (p = 0)."""
@@ -287,6 +287,7 @@ def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress:
 
     outcomes = methods.outcomes(state.grids, state.method_seconds, frames_again)
     results = write_results(out, cfg, methods, state, outcomes, GridStore(state.grids),
-                            len(positions), frames_again, stream_scans_per_second=stream)
+                            len(positions), frames_again, stream_scans_per_second=stream,
+                            model=inputs.model, notices=inputs.notices)
     shutil.rmtree(ckpt, ignore_errors=True)
     return results.metrics()

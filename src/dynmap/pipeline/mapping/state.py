@@ -1,15 +1,15 @@
 """The state of a mapping run: everything a checkpoint holds and everything chunks of a run
 sum to (:class:`RunState`).
 
-It is a sum over scans: the counters, the ground truth per cell
-(:class:`~dynmap.evaluation.map_metrics.CellLabelCounts`), the network's IoU confusion
+It is a sum over scans: the counters, the ground truth per cell under each objective
+(movable, moving; :class:`~dynmap.evaluation.map_metrics.CellLabelCounts`), the network's IoU confusion
 matrix, every method's seconds and the grids of the grid methods (α and β are sums over
 beams). So one process checkpoints it (:meth:`RunState.save` / :meth:`RunState.load`) and
 the Ray engine sums the states of chunks (:meth:`RunState.merge`, the grids as
 :class:`~dynmap.mapping.parts.GridPart` s). The peers' state lives in C++ objects and is not
 part of it (they are fed the finished scans again on resume).
 
-Checkpoint folder: ``<name>.npz`` per grid, ``ground_truth.npz``, and ``state.json``
+Checkpoint folder: ``<name>.npz`` per grid, ``ground_truth_<objective>.npz``, and ``state.json``
 (counters, timings, figures, the run's config), written last, so that it names a complete
 checkpoint; every file is written atomically.
 """
@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dynmap.classes import OBJECTIVES
 from dynmap.evaluation.iou import IoUAccumulator
 from dynmap.evaluation.map_metrics import CellLabelCounts
 from dynmap.io.atomic import atomic_save_npz, atomic_write_text
@@ -47,9 +48,11 @@ class RunState:
         first: index (among the run's selected scans) of the first scan this state covers;
             states are merged in this order (every stage's per-scan samples are concatenated
             in the same order, so a scan's stages stay aligned).
-        scans, labelled_scans, dropped_points: counters.
-        gt: labelled points per cell.
-        iou: the network's (or the given probabilities') confusion matrix on labelled points.
+        scans, labelled_scans, dropped_points: counters (a scan is labelled when it has
+            ground truth under either objective).
+        gt: objective (movable, moving) → labelled points per cell.
+        iou: the network's (or the given probabilities') confusion matrix on the points
+            labelled for the movable objective (what the network predicts).
         method_seconds: each method's own work [s].
         timer: per-stage seconds, one sample per scan.
         grids: grid name → counting grid (empty in merged Ray states: grids travel apart).
@@ -61,7 +64,7 @@ class RunState:
     scans: int = 0
     labelled_scans: int = 0
     dropped_points: int = 0
-    gt: CellLabelCounts = None  # type: ignore[assignment]
+    gt: dict[str, CellLabelCounts] = None  # type: ignore[assignment]
     iou: IoUAccumulator = field(default_factory=IoUAccumulator)
     method_seconds: dict[str, float] = field(default_factory=dict)
     timer: StageTimer = field(default_factory=StageTimer)
@@ -70,7 +73,7 @@ class RunState:
 
     def __post_init__(self) -> None:
         if self.gt is None:
-            self.gt = CellLabelCounts(self.voxel_size)
+            self.gt = {obj: CellLabelCounts(self.voxel_size) for obj in OBJECTIVES}
 
     @classmethod
     def new(cls, cfg: MapRunConfig, methods: MethodSet, first: int = 0) -> RunState:
@@ -81,16 +84,18 @@ class RunState:
     # -- per scan
 
     def add(self, scan: MappedScan, score_p: bool) -> None:
-        """Count one mapped scan; with labels, add its ground truth and (``score_p``: the
-        run has probabilities) the IoU of its p."""
+        """Count one mapped scan; with labels, add its ground truth under each objective it
+        has and (``score_p``: the run has probabilities) the IoU of its p."""
         self.scans += 1
         self.dropped_points += scan.frame.dropped_points
-        labels = scan.labels
-        if labels is None:
+        if not scan.truth:
             return
         self.labelled_scans += 1
-        self.gt.add(scan.frame.world_points(), labels)
-        if score_p:
+        world = scan.frame.world_points()
+        for objective, labels in scan.truth.items():
+            self.gt[objective].add(world, labels)
+        labels = scan.truth.get("movable")
+        if score_p and labels is not None:
             keep = labels != 2
             if scan.result.p_image is not None:
                 # points outside the image get no prediction: leave them out of the IoU
@@ -107,9 +112,10 @@ class RunState:
         folder.mkdir(parents=True, exist_ok=True)
         for name, grid in self.grids.items():
             save_map(folder / f"{name}.npz", grid)
-        cells, n_sta, n_dyn = self.gt.counts()
-        atomic_save_npz(folder / "ground_truth.npz", cells=cells, n_static=n_sta,
-                        n_dynamic=n_dyn)
+        for objective, gt in self.gt.items():
+            cells, n_sta, n_dyn = gt.counts()
+            atomic_save_npz(folder / f"ground_truth_{objective}.npz", cells=cells,
+                            n_static=n_sta, n_dynamic=n_dyn)
         state = {"next_position": next_position, "scans": self.scans,
                  "labelled_scans": self.labelled_scans, "dropped_points": self.dropped_points,
                  "confusion": self.iou.confusion.tolist(),
@@ -146,9 +152,10 @@ class RunState:
         out = cls.new(cfg, methods)
         for name in out.grids:
             out.grids[name] = load_map(folder / f"{name}.npz")
-        gt = np.load(folder / "ground_truth.npz")
-        out.gt = CellLabelCounts.from_counts(cfg.mapping.voxel_size, gt["cells"],
-                                             gt["n_static"], gt["n_dynamic"])
+        for objective in out.gt:
+            gt = np.load(folder / f"ground_truth_{objective}.npz")
+            out.gt[objective] = CellLabelCounts.from_counts(
+                cfg.mapping.voxel_size, gt["cells"], gt["n_static"], gt["n_dynamic"])
         out.scans = state["scans"]
         out.labelled_scans = state["labelled_scans"]
         out.dropped_points = state["dropped_points"]
@@ -160,6 +167,10 @@ class RunState:
         return out, int(state["next_position"])
 
     # -- chunks
+
+    def labelled(self, objective: str) -> bool:
+        """Whether any scan had ground truth under ``objective``."""
+        return bool(len(self.gt[objective].counts()[0]))
 
     def take_grid_parts(self, shards: int = 1) -> list[dict[str, GridPart]]:
         """Remove the grids from this state and return them as flat parts, split by block
@@ -180,7 +191,8 @@ class RunState:
             raise ValueError("merge grids as GridParts (RunState.take_grid_parts)")
         states = sorted(states, key=lambda s: s.first)
         out = cls(states[0].voxel_size, first=states[0].first,
-                  gt=CellLabelCounts.merge([s.gt for s in states]))
+                  gt={obj: CellLabelCounts.merge([s.gt[obj] for s in states])
+                      for obj in states[0].gt})
         for s in states:
             out.scans += s.scans
             out.labelled_scans += s.labelled_scans

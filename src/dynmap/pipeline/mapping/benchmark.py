@@ -1,0 +1,125 @@
+"""A run's side of the Dynamic Map Benchmark: every method's cleaned point cloud (the scan
+points its finished map keeps), written as ``<name>_output.pcd`` where the benchmark's
+evaluator looks (``--export dmb``), and scored by the benchmark's point rule
+(:mod:`dynmap.evaluation.benchmark`) under each objective.
+
+Ground truth of the point rule, per objective: the run's labelled scan points; for the
+*moving* objective the sequence's ``gt_cloud.pcd`` where the data is a benchmark sequence
+(what the benchmark scores: every point of it, whatever scans the run used).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dynmap.classes import IGNORE, OBJECTIVES
+from dynmap.evaluation.benchmark import PointRuleScores, point_rule_scores
+from dynmap.io.frame import Frame
+from dynmap.mapping.grid import CountingGrid
+from dynmap.pipeline.mapping.inputs import frame_truth
+from dynmap.pipeline.mapping.methods import MethodOutcome, MethodSet
+
+__all__ = ["PointOutputs", "collect_point_outputs", "dmb_file_stem", "read_benchmark_truth",
+           "score_point_rule", "write_dmb_outputs"]
+
+log = logging.getLogger(__name__)
+
+
+def dmb_file_stem(key: str) -> str:
+    """The benchmark name of a method's output: ``dynmap`` for dynmap's own map,
+    ``dynmap-<key>`` for the others, so that dynmap's runs of the peers never overwrite the
+    files of the benchmark's own OctoMap or DUFOMap (``octomap_output.pcd``, …) in the same
+    folder, and no two methods share a file."""
+    return "dynmap" if key == "dynmap" else f"dynmap-{key}"
+
+
+@dataclass
+class PointOutputs:
+    """The selected scans' points, their ground truth and what each method keeps.
+
+    Attributes:
+        world: (P, 3) float32 every point of the scans, stacked in scan order, world frame [m].
+        truth: objective → (P,) uint8 0 static / 1 dynamic / 2 ignore (also where a scan had
+            no labels for it); only objectives with a labelled point.
+        kept: method key → (P,) bool, the points its finished map keeps.
+    """
+
+    world: np.ndarray
+    truth: dict[str, np.ndarray] = field(default_factory=dict)
+    kept: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def cloud(self, key: str) -> np.ndarray:
+        """(K, 3) float32 the cleaned point cloud of method ``key``."""
+        return self.world[self.kept[key]]
+
+
+def collect_point_outputs(methods: MethodSet, grids: dict[str, CountingGrid],
+                          outcomes: dict[str, MethodOutcome],
+                          frames: Iterable[Frame]) -> PointOutputs:
+    """Every method's kept points of ``frames`` (one pass over the scans)."""
+    world, kept = [], {k: [] for k in outcomes}
+    truth: dict[str, list[np.ndarray]] = {obj: [] for obj in OBJECTIVES}
+    for frame in frames:
+        pts = frame.world_points()
+        world.append(pts.astype(np.float32))
+        labels = frame_truth(frame)
+        for obj in OBJECTIVES:
+            truth[obj].append(labels.get(obj, np.full(len(pts), IGNORE, np.uint8)))
+        for key in outcomes:
+            kept[key].append(np.asarray(methods.methods[key].kept_mask(
+                grids, outcomes[key], frame, pts), dtype=bool))
+    cat = (lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype))
+    out = PointOutputs(np.concatenate(world) if world else np.zeros((0, 3), np.float32))
+    for obj, parts in truth.items():
+        labels = cat(parts, np.uint8)
+        if (labels != IGNORE).any():
+            out.truth[obj] = labels
+    out.kept = {k: cat(v, bool) for k, v in kept.items()}
+    return out
+
+
+def write_dmb_outputs(folder: Path, outputs: PointOutputs) -> dict[str, tuple[Path, int]]:
+    """``<stem>_output.pcd`` per method in ``folder`` (:func:`dmb_file_stem`); method key →
+    (path, points)."""
+    from dynmap.io.export import write_dmb_output
+
+    folder.mkdir(parents=True, exist_ok=True)
+    written = {}
+    for key in outputs.kept:
+        cloud = outputs.cloud(key)
+        written[key] = (write_dmb_output(folder, cloud, dmb_file_stem(key)), len(cloud))
+    return written
+
+
+def read_benchmark_truth(data: str | Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """``gt_cloud.pcd`` of a benchmark sequence folder (points, labels), or None."""
+    from dynmap.io.readers import read_gt_cloud
+
+    path = Path(data) / "gt_cloud.pcd"
+    return read_gt_cloud(path) if path.is_file() else None
+
+
+def score_point_rule(outputs: PointOutputs, threshold: float,
+                     gt_cloud: tuple[np.ndarray, np.ndarray] | None = None,
+                     workers: int = 1) -> dict[str, dict[str, tuple[PointRuleScores, str]]]:
+    """Method key → objective → (the point rule's figures, the ground truth's source:
+    ``gt_cloud.pcd`` or ``scans``). One KD-tree per method serves both objectives."""
+    from scipy.spatial import cKDTree
+
+    truths: dict[str, tuple[np.ndarray, np.ndarray, str]] = {
+        obj: (outputs.world, labels, "scans") for obj, labels in outputs.truth.items()}
+    if gt_cloud is not None:
+        truths["moving"] = (gt_cloud[0], gt_cloud[1], "gt_cloud.pcd")
+    scores: dict[str, dict[str, tuple[PointRuleScores, str]]] = {}
+    for key in outputs.kept:
+        cloud = outputs.cloud(key).astype(np.float64)
+        tree = cKDTree(cloud) if len(cloud) else None
+        scores[key] = {obj: (point_rule_scores(pts, labels, cloud, threshold, tree=tree,
+                                               workers=workers), source)
+                       for obj, (pts, labels, source) in truths.items()}
+    return scores
