@@ -73,13 +73,12 @@ def collect_point_outputs(methods: MethodSet, grids: dict[str, CountingGrid],
         for key in outcomes:
             kept[key].append(np.asarray(methods.methods[key].kept_mask(
                 grids, outcomes[key], frame, pts), dtype=bool))
-    cat = (lambda parts, dtype: np.concatenate(parts) if parts else np.zeros(0, dtype))
     out = PointOutputs(np.concatenate(world) if world else np.zeros((0, 3), np.float32))
     for obj, parts in truth.items():
-        labels = cat(parts, np.uint8)
+        labels = np.concatenate(parts) if parts else np.zeros(0, np.uint8)
         if (labels != IGNORE).any():
             out.truth[obj] = labels
-    out.kept = {k: cat(v, bool) for k, v in kept.items()}
+    out.kept = {k: np.concatenate(v) if v else np.zeros(0, bool) for k, v in kept.items()}
     return out
 
 

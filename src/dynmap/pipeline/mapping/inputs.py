@@ -23,8 +23,9 @@ from dynmap.pipeline.mapping.config import MapRunConfig
 from dynmap.pipeline.mapping.methods import REGISTRY
 from dynmap.sensors import SensorModel, get_sensor
 
-__all__ = ["PosedReader", "RunInputs", "choose_model", "frame_truth", "has_intensity", "open_inputs", "open_reader",
-           "probability_file", "selected_positions", "with_kiss_icp_poses"]
+__all__ = ["PosedReader", "RunInputs", "choose_model", "frame_truth", "has_intensity",
+           "open_inputs", "open_reader", "probability_file", "selected_positions",
+           "with_kiss_icp_poses"]
 
 log = logging.getLogger(__name__)
 

@@ -2,8 +2,8 @@
 sum to (:class:`RunState`).
 
 It is a sum over scans: the counters, the ground truth per cell under each objective
-(movable, moving; :class:`~dynmap.evaluation.map_metrics.CellLabelCounts`), the network's IoU confusion
-matrix, every method's seconds and the grids of the grid methods (α and β are sums over
+(movable, moving; :class:`~dynmap.evaluation.map_metrics.CellLabelCounts`), the network's IoU
+confusion matrix, every method's seconds and the grids of the grid methods (α and β are sums over
 beams). So one process checkpoints it (:meth:`RunState.save` / :meth:`RunState.load`) and
 the Ray engine sums the states of chunks (:meth:`RunState.merge`, the grids as
 :class:`~dynmap.mapping.parts.GridPart` s). The peers' state lives in C++ objects and is not
