@@ -8,6 +8,7 @@ import pytest
 from dynmap.evaluation.map_metrics import ground_truth_cells
 from dynmap.mapping.grid import CountingGrid, MapConfig
 from dynmap.viz.maps import (
+    data_bounds,
     plot_dynamic_removal,
     plot_mean_probability_top_view,
     plot_static_map_top_view,
@@ -28,8 +29,71 @@ def test_top_view_raster_max_and_mean():
     big, _ = top_view_raster(np.array([[0, 0, 0], [999, 0, 0]]), np.ones(2), 0.5,
                              max_pixels=100)
     assert max(big.shape) <= 101
+    # "top": the value of the highest cell of the column, whatever the order of the cells
+    for order in ([0, 1, 2, 3], [3, 2, 1, 0], [1, 3, 0, 2]):
+        img, _ = top_view_raster(keys[order], vals[order], 0.5, "top")
+        assert img[4, 4] == 0.9 and img[5, 6] == 0.4
+    low_top = np.array([0.9, 0.1, 0.2, 0.4])  # the highest cell of column (0, 0) has 0.1
+    img, _ = top_view_raster(keys, low_top, 0.5, "top")
+    assert img[4, 4] == pytest.approx(0.1)
     with pytest.raises(ValueError, match="reduce"):
         top_view_raster(keys, vals, 0.5, "median")
+
+
+def test_mean_probability_picture_shows_the_highest_occupied_cell(tmp_path):
+    """A car's roof (p = 1) over the ground beside it (p = 0): the column is the roof's,
+    not an average; cells without end points are not occupied and do not count."""
+    from dynmap.viz import maps
+
+    seen = {}
+    real = maps.top_view_raster
+
+    def spy(keys, values, voxel_size, reduce="max", **kw):
+        seen["reduce"], seen["n"] = reduce, len(keys)
+        return real(keys, values, voxel_size, reduce, **kw)
+
+    keys = np.array([[0, 0, 0], [0, 0, 6], [0, 0, 9], [3, 0, 0]])
+    mean_p = np.array([0.0, 1.0, np.nan, 0.0])
+    counts = np.array([30, 10, 0, 5])
+    import unittest.mock as mock
+
+    with mock.patch.object(maps, "top_view_raster", spy):
+        fig = plot_mean_probability_top_view(keys, mean_p, 0.5, counts)
+    assert seen == {"reduce": "top", "n": 3}  # the unoccupied cell is left out
+    img = fig.axes[0].images[0].get_array()
+    assert np.nanmax(img) == 1.0 and np.nanmin(img) == 0.0
+
+
+def test_pictures_are_cropped_to_the_data():
+    rng = np.random.default_rng(1)
+    scene = rng.integers(-160, 320, (20000, 3))  # cells of -40..80 m at 0.25 m
+    far = np.array([[-400, 0, 0], [400, 380, 0]])  # two isolated far returns (±100 m)
+    lo_x, hi_x, lo_y, hi_y = data_bounds([scene, far], 0.25, margin=3.0)
+    assert -44 < lo_x < -39 and 79 < hi_x < 84 and -44 < lo_y < -39 and 79 < hi_y < 84
+    assert data_bounds([np.zeros((0, 3))], 0.25) is None
+
+
+def test_text_is_readable_in_the_report(tmp_path):
+    """Every text of the written PNGs shows at 9 pt or more in report.html."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+    import matplotlib.pyplot as plt
+
+    from dynmap.viz.style import MIN_POINTS, displayed_points, save_readable
+
+    for width, tight in ((20.0, False), (6.0, False), (14.0, True)):
+        fig, ax = plt.subplots(figsize=(width, 4))
+        ax.plot([0, 1], [0, 1])
+        ax.set_title("a title", fontsize=6)
+        ax.legend(["a line"], fontsize=5)
+        ax.set_xlabel("x [m]", fontsize=4)
+        texts = [t for t in fig.findobj(matplotlib.text.Text) if t.get_text().strip()]
+        save_readable(fig, tmp_path / "f.png", dpi=100, tight=tight)
+        png_width = mpimg.imread(tmp_path / "f.png").shape[1]
+        smallest = min(displayed_points(t.get_fontsize(), 100, png_width) for t in texts)
+        assert smallest >= MIN_POINTS - 1e-6, (width, tight, smallest)
 
 
 def test_pictures_are_written(tmp_path):
@@ -56,3 +120,27 @@ def test_pictures_are_written(tmp_path):
         img = mpimg.imread(tmp_path / name)
         assert img.shape[0] > 200 and img.shape[1] > 200
         assert img[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_fig1_no_data_has_its_own_colour(tmp_path):
+    """Pixels without a return are light grey, never the colour of p = 0 (or of range 0)."""
+    from matplotlib.colors import to_rgba
+
+    from dynmap.viz import range_image
+    from dynmap.viz.evaluation import NO_DATA
+
+    rng = np.full((8, 32), 10.0)
+    prob = np.zeros((8, 32))
+    valid = np.ones((8, 32), bool)
+    valid[2:5, 10:20] = False
+    plt, fig, axes = range_image._figure(32, 8, panels=2)
+    range_image._show(axes[0], rng, valid, "range", fig)
+    range_image._show(axes[1], prob, valid, "probability", fig, vmin=0.0, vmax=1.0)
+    for ax in axes:
+        im = ax.images[0]
+        rgba = im.to_rgba(im.get_array())
+        assert np.allclose(rgba[3, 15], to_rgba(NO_DATA))  # no data
+        assert not np.allclose(rgba[0, 0], to_rgba(NO_DATA))  # p = 0 / a return
+    plt.close(fig)
+    range_image.save_range_and_probability_png(tmp_path / "f1.png", rng, prob, valid)
+    assert (tmp_path / "f1.png").stat().st_size > 1000

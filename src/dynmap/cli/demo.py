@@ -18,7 +18,7 @@ def demo(
     model: str = typer.Option("light", help="Network: light (ships with dynmap), adapnet, or "
                               "a checkpoint path."),
     methods: str = typer.Option(
-        "dynmap,all-static,em,oracle,paper,paper-static,octomap,dufomap",
+        "dynmap,all-static,em,fused,oracle,paper,paper-static,octomap,dufomap",
         help="Maps to build and compare (see `dynmap compare --help`)."),
     progress: bool = typer.Option(True, help="Show progress bars."),
 ) -> None:

@@ -278,8 +278,9 @@ def compare(
     data: Path = typer.Option(None, help=_DATA_HELP),
     model: str = typer.Option("light", help="Network for the predicted p."),
     methods: str = typer.Option(
-        "dynmap,all-static,em,oracle,paper,paper-static,octomap,dufomap",
-        help="Comma-separated: dynmap, all-static, em, oracle (needs labels), paper, "
+        "dynmap,all-static,em,fused,oracle,paper,paper-static,octomap,dufomap",
+        help="Comma-separated: dynmap, all-static, em, fused (EM with the network's p as "
+             "prior: the map of the moving objective), oracle (needs labels), paper, "
              "paper-static, octomap, dufomap (peers are skipped when not installed)."),
     **options: Any,
 ) -> None:
@@ -297,13 +298,14 @@ def run(
     data: Path = typer.Option(None, help=_DATA_HELP),
     model: str = typer.Option("light", help="Network: light (ships with dynmap), adapnet, or "
                               "a checkpoint / ONNX path."),
-    baselines: bool = typer.Option(False, help="Also build the all-static and EM maps (and "
-                                   "OctoMap/DUFOMap where installed) for comparison."),
+    baselines: bool = typer.Option(False, help="Also build the all-static, EM and fused maps "
+                                   "(and OctoMap/DUFOMap where installed) for comparison."),
     **options: Any,
 ) -> None:
     """The whole pipeline: stream the scans once through projection, the network,
     back-projection and map insertion; write the static map and its exports, per-scan
     probabilities (probabilities/NNNNNN.npy), metrics.json (network IoU and map figures
     where labels exist), and report.md / report.html with pictures and per-stage timing."""
-    names = ["dynmap"] + (["all-static", "em", "octomap", "dufomap"] if baselines else [])
+    names = ["dynmap"] + (["all-static", "em", "fused", "octomap", "dufomap"] if baselines
+                          else [])
     _run_command(options, out, data, model, names, "baselines", save_probabilities=True)

@@ -101,15 +101,22 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
         fig.figures.append((f.path, f"Fig. 1: range image of scan {f.frame} (blue near, "
                                     "red far) and the predicted dynamic probability"))
     if "mean_probability" in pics:
-        fig.figures.append((pics["mean_probability"], "Fig. 4: mean predicted probability per "
-                                                      "cell, top view (blue dynamic, red static)"))
+        fig.figures.append((pics["mean_probability"], "Fig. 4: mean predicted probability of the "
+                            "highest occupied cell per column, top view (blue dynamic, red "
+                            "static)"))
     for objective in ("movable", "moving"):
         if f"dynamic_removal_{objective}" in pics:
             fig.figures.append((pics[f"dynamic_removal_{objective}"], f"Fig. 5, {objective} "
                                 "objective: ground-truth dynamic cells, and per map the "
                                 "dynamic cells it removed (green) and kept (red)"))
     if "static_map" in pics:
-        fig.figures.append((pics["static_map"], "the static map, top view (max m over height)"))
+        fig.figures.append((pics["static_map"], "the static map, top view (largest occupancy "
+                                                "ratio m = α/(α+β) per column)"))
+    scene = _scene_top_view(cfg, out)
+    if scene is not None:
+        fig.figures.insert(0, (scene, "the simulated drive from above (dynmap simulate): the "
+                                      "trajectory, the static world, the parked and the "
+                                      "moving objects"))
     sections.append(fig)
     if r.timing_ms:
         sections.append(Section("Speed", text=[
@@ -120,6 +127,24 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
     sections.append(Section("Configuration", code=[yaml.safe_dump(
         cfg.model_dump(mode="json"), sort_keys=False)]))
     return write_report(out, title, sections)
+
+
+def _scene_top_view(cfg: MapRunConfig, out: Path) -> str | None:
+    """The simulator's top view of the drive (``pictures/scene_top.png`` beside a simulated
+    benchmark sequence, or two levels above a simulated SemanticKITTI sequence), copied into
+    ``out/pictures``; None for data that was not simulated."""
+    import shutil
+
+    data = Path(cfg.data)
+    for folder in (data, *data.parents[:2]):
+        src = folder / "pictures" / "scene_top.png"
+        if src.is_file() and (folder / "scene.json").is_file():
+            rel = "pictures/scene_top.png"
+            (out / "pictures").mkdir(parents=True, exist_ok=True)
+            if src.resolve() != (out / rel).resolve():
+                shutil.copyfile(src, out / rel)
+            return rel
+    return None
 
 
 def run_pipeline(cfg: MapRunConfig, out: str | Path, resume: bool = False,
@@ -135,8 +160,8 @@ def run_pipeline(cfg: MapRunConfig, out: str | Path, resume: bool = False,
     return metrics
 
 
-DEMO_METHODS = ["dynmap", "all-static", "em", "oracle", "paper", "paper-static", "octomap",
-                "dufomap"]
+DEMO_METHODS = ["dynmap", "all-static", "em", "fused", "oracle", "paper", "paper-static",
+                "octomap", "dufomap"]
 
 
 def run_demo(out: str | Path, scans: int = 80, seed: int = 7, model: str = "light",

@@ -2,7 +2,10 @@
 
 Every picture looks down the z axis of the world frame: x to the right, y up, in metres. A
 pixel covers one cell column (or several, when a large map would give an image wider than
-``max_pixels``); what a column shows is said per function.
+``max_pixels``); what a column shows is said per function. Pictures are cropped to where the
+data is (:func:`data_bounds`: the few far, isolated cells a 120 m sensor leaves at the edges
+would otherwise shrink the scene to a corner) and saved with text readable in the report
+(:func:`dynmap.viz.style.save_readable`).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from dynmap.evaluation.map_metrics import GroundTruthCells
 from dynmap.mapping.grid import GridCells, pack_keys
 
 __all__ = [
+    "data_bounds",
     "plot_dynamic_removal",
     "plot_mean_probability_top_view",
     "plot_static_map_top_view",
@@ -57,6 +61,19 @@ class _Raster:
         return row * self.shape[1] + col
 
 
+def data_bounds(keys_list: list[np.ndarray], voxel_size: float, quantile: float = 0.002,
+                margin: float = 3.0) -> tuple[float, float, float, float] | None:
+    """(x_min, x_max, y_min, y_max) [m] holding all but the outermost ``quantile`` of the
+    cells on each side (per axis), widened by ``margin`` [m]; None without cells."""
+    ks = [np.asarray(k) for k in keys_list if len(k)]
+    if not ks:
+        return None
+    xy = (np.concatenate(ks)[:, :2].astype(np.float64) + 0.5) * voxel_size
+    lo = np.quantile(xy, quantile, axis=0) - margin
+    hi = np.quantile(xy, 1.0 - quantile, axis=0) + margin
+    return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
+
+
 def top_view_raster(keys, values, voxel_size: float, reduce: str = "max",
                     weights=None, max_pixels: int = 2000):
     """Project per-cell values to a top-view image.
@@ -65,7 +82,8 @@ def top_view_raster(keys, values, voxel_size: float, reduce: str = "max",
         keys: (M, 3) integer cells.
         values: (M,) values per cell.
         voxel_size: cell edge [m].
-        reduce: ``"max"`` (largest value in the column) or ``"mean"`` (weighted mean).
+        reduce: ``"max"`` (largest value in the column), ``"mean"`` (weighted mean) or
+            ``"top"`` (the value of the highest cell in the column: what is seen from above).
         weights: (M,) weights for ``"mean"`` (default 1).
         max_pixels: longest image side; larger maps put several cell columns in one pixel.
 
@@ -87,6 +105,13 @@ def top_view_raster(keys, values, voxel_size: float, reduce: str = "max",
             tmp = np.full(img.shape, -np.inf)
             np.maximum.at(tmp, idx[ok], val[ok])
             img = np.where(np.isfinite(tmp), tmp, np.nan)
+        elif reduce == "top":
+            ok = np.isfinite(val)
+            pix, z, v = idx[ok], k[ok, 2], val[ok]
+            order = np.lexsort((z, pix))  # by pixel, then height: the last of a pixel is top
+            pix, v = pix[order], v[order]
+            last = np.r_[pix[1:] != pix[:-1], True] if len(pix) else np.zeros(0, bool)
+            img[pix[last]] = v[last]
         elif reduce == "mean":
             w = np.ones(len(k)) if weights is None else np.asarray(weights, dtype=np.float64)
             ok = np.isfinite(val) & (w > 0)
@@ -95,18 +120,15 @@ def top_view_raster(keys, values, voxel_size: float, reduce: str = "max",
             with np.errstate(invalid="ignore", divide="ignore"):
                 img = np.where(den > 0, num / den, np.nan)
         else:
-            raise ValueError(f"reduce must be 'max' or 'mean', got {reduce!r}")
+            raise ValueError(f"reduce must be 'max', 'mean' or 'top', got {reduce!r}")
     return img.reshape(r.shape), r.extent
 
 
 def _finish(fig, path: str | Path | None):
     if path is not None:
-        import matplotlib.pyplot as plt
+        from dynmap.viz.style import save_readable
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=130)
-        plt.close(fig)  # written: release it (long runs draw many)
+        save_readable(fig, path, dpi=130)  # written and closed (long runs draw many)
     return fig
 
 
@@ -131,48 +153,61 @@ def _select(keys: np.ndarray, voxel_size: float, z_range, bounds=None) -> np.nda
 def plot_static_map_top_view(cells: GridCells, voxel_size: float,
                              path: str | Path | None = None, title: str = "static map",
                              z_range: tuple[float, float] | None = None,
-                             max_pixels: int = 2000):
-    """Top view of a static map: per column the largest reflectance m of its cells.
+                             max_pixels: int = 2000,
+                             bounds: tuple[float, float, float, float] | None = None):
+    """Top view of a static map: per column the largest occupancy ratio m = α/(α+β) of its
+    cells (the map's own value, not LiDAR reflectance).
 
     Args:
         cells: the static cells (``CountingGrid.static_cells()``).
         voxel_size: cell edge [m].
         path: PNG to write, or None.
         z_range: only cells whose centre z [m] lies in this range (e.g. to hide canopies).
+        bounds: (x_min, x_max, y_min, y_max) [m] to show; default :func:`data_bounds`.
 
     Returns:
         the matplotlib figure.
     """
     plt = _plt()
-    keep = _select(cells.keys, voxel_size, z_range)
+    bounds = bounds or data_bounds([cells.keys], voxel_size)
+    keep = _select(cells.keys, voxel_size, z_range, bounds)
     img, extent = top_view_raster(cells.keys[keep], cells.reflectance[keep], voxel_size, "max",
                                   max_pixels=max_pixels)
     return _raster_figure(plt, img, extent, "viridis", (0.5, 1.0),
-                          f"{title} ({int(keep.sum())} cells, {voxel_size} m), max over height",
-                          "reflectance m = α / (α + β)", path, background="white")
+                          f"{title}: {int(keep.sum())} cells of {voxel_size} m, largest m "
+                          "per column", "occupancy ratio m = α / (α + β)", path,
+                          background="white")
 
 
 def plot_mean_probability_top_view(keys, mean_p, voxel_size: float, counts=None,
                                    path: str | Path | None = None,
-                                   title: str = "mean predicted probability per cell",
+                                   title: str = "mean predicted probability per cell, "
+                                                "highest occupied cell per column",
                                    z_range: tuple[float, float] | None = None,
-                                   max_pixels: int = 2000):
-    """Top view of the mean predicted dynamic probability (paper Fig. 4).
-
-    A column shows the mean p of all end points in its cells (cells weighted by their end
-    counts when ``counts`` is given). Dynamic (p near 1) is blue, static red, as in the paper.
+                                   max_pixels: int = 2000,
+                                   bounds: tuple[float, float, float, float] | None = None):
+    """Top view of the mean predicted dynamic probability (paper Fig. 4), drawn from what
+    the map holds: per column the highest occupied cell (one that end points fell in), with
+    the mean p of its end points, i.e. the surface seen from above (a car's roof, not the
+    average of its roof and the ground beside it). Dynamic (p near 1) is blue, static red,
+    as in the paper.
 
     Args:
-        keys: (M, 3) cells holding end points; mean_p: (M,) their mean p; counts: (M,) points.
+        keys: (M, 3) cells; mean_p: (M,) the mean p of their end points (NaN: none);
+        counts: (M,) their end points (cells without any are not occupied and left out).
+        z_range: only cells whose centre z [m] lies in this range (a slice).
+        bounds: (x_min, x_max, y_min, y_max) [m] to show; default :func:`data_bounds`.
     """
     plt = _plt()
     k = np.asarray(keys).astype(np.int64)
-    keep = _select(k, voxel_size, z_range)
-    w = None if counts is None else np.asarray(counts, dtype=np.float64)[keep]
-    img, extent = top_view_raster(k[keep], np.asarray(mean_p)[keep], voxel_size, "mean",
-                                  weights=w, max_pixels=max_pixels)
+    p = np.asarray(mean_p, dtype=np.float64)
+    occupied = np.isfinite(p) if counts is None else np.asarray(counts) > 0
+    k, p = k[occupied], p[occupied]
+    bounds = bounds or data_bounds([k], voxel_size)
+    keep = _select(k, voxel_size, z_range, bounds)
+    img, extent = top_view_raster(k[keep], p[keep], voxel_size, "top", max_pixels=max_pixels)
     return _raster_figure(plt, img, extent, "coolwarm_r", (0.0, 1.0), title,
-                          "mean p(dynamic) of the end points", path)
+                          "mean p(dynamic) of the cell's end points", path)
 
 
 def _raster_figure(plt, img, extent, cmap: str, limits: tuple[float, float], title: str,
@@ -209,7 +244,8 @@ def plot_dynamic_removal(gt: GroundTruthCells, static_maps: Mapping[str, np.ndar
         path: PNG to write, or None.
         z_range: only cells whose centre z [m] lies in this range.
         bounds: (x_min, x_max, y_min, y_max) [m] to show, e.g. around the labelled scans;
-            None shows everything. Panels are laid out in two columns from three maps on.
+            None: :func:`data_bounds` of the ground truth. Panels are laid out in two
+            columns from three maps on.
         objective: the objective the ground truth is for (``movable``, ``moving``), named
             in the first panel's title.
     """
@@ -220,6 +256,7 @@ def plot_dynamic_removal(gt: GroundTruthCells, static_maps: Mapping[str, np.ndar
     v = gt.voxel_size
     maps = {name: np.asarray(k).astype(np.int64).reshape(-1, 3) for name, k in
             static_maps.items()}
+    bounds = bounds or data_bounds([gt.dynamic, gt.static], v)
     maps = {name: k[_select(k, v, z_range, bounds)] for name, k in maps.items()}
     dyn = gt.dynamic[_select(gt.dynamic, v, z_range, bounds)]
     sta = gt.static[_select(gt.static, v, z_range, bounds)]
@@ -262,12 +299,13 @@ def plot_dynamic_removal(gt: GroundTruthCells, static_maps: Mapping[str, np.ndar
         ax.set_ylabel("y [m]")
         if share is None:
             what = f"{objective} objective, " if objective else ""
-            ax.set_title(f"ground truth ({what}mixed cells: '{gt.rule}'): {len(dyn)} dynamic "
-                         f"cells (green), {len(sta)} static (grey)", fontsize=9, loc="left")
+            ax.set_title(f"ground truth ({what}mixed cells: '{gt.rule}'):\n{len(dyn)} "
+                         f"dynamic cells (green), {len(sta)} static (grey)", fontsize=9,
+                         loc="left")
             handles = [Patch(color=colours[1], label="static (ground truth)"),
                        Patch(color=colours[2], label="dynamic (ground truth)")]
         else:
-            ax.set_title(f"{name}: {share:.2f} % of dynamic cells removed", fontsize=9,
+            ax.set_title(f"{name}:\n{share:.2f} % of dynamic cells removed", fontsize=9,
                          loc="left")
             handles = [Patch(color=colours[1], label="static map"),
                        Patch(color=colours[2], label="dynamic, removed"),

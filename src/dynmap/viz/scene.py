@@ -27,6 +27,7 @@ from dynmap.sim.objects import (  # noqa: E402
 )
 from dynmap.sim.shapes import BOX, CYLINDER, ELLIPSOID  # noqa: E402
 from dynmap.sim.world import World  # noqa: E402
+from dynmap.viz.style import save_readable  # noqa: E402
 
 GROUND_COLOURS = {40: "#8c8c8c", 44: "#a9a9a9", 48: "#d8d2c4", 49: "#9a9a9a", 60: "#ffffff",
                   72: "#cfe3b5"}
@@ -120,8 +121,7 @@ def plot_scene_top_view(world: World, sensor_poses: np.ndarray, times: np.ndarra
         Patch(color=GROUND_COLOURS[72], label="terrain"),
     ]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=9)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save_readable(fig, path, dpi=110, tight=True)
     return path
 
 
@@ -160,6 +160,5 @@ def plot_range_image(scan: SimScan, path: str | Path) -> Path:
     axes[1].set_xticks(ticks - 0.5)
     axes[1].set_xticklabels([f"{180 - 360 * t / W:.0f}°" for t in ticks])
     axes[1].set_xlabel("azimuth (column; 0° = forward, +90° = left)")
-    fig.savefig(path, dpi=100, bbox_inches="tight")
-    plt.close(fig)
+    save_readable(fig, path, dpi=100, tight=True)
     return path

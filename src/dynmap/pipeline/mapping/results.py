@@ -485,7 +485,13 @@ def _point_outputs(out: Path, cfg: MapRunConfig, methods: MethodSet, state: RunS
         log.warning(why)
         notices.append(why)
         return {}, None
-    outputs = collect_point_outputs(methods, state.grids, outcomes, frames_again())
+    here = {k: o for k, o in outcomes.items() if k in methods.methods}
+    if len(here) < len(outcomes):  # on Ray the peers ran in their own task and are gone
+        why = (f"no point rule or dmb export for {', '.join(sorted(set(outcomes) - set(here)))}"
+               ": their maps lived in another process")
+        log.warning(why)
+        notices.append(why)
+    outputs = collect_point_outputs(methods, state.grids, here, frames_again())
     dmb = None
     if export:
         folder = dmb_output_folder(cfg, out)
