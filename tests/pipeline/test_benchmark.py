@@ -123,11 +123,15 @@ def test_a_second_run_writes_elsewhere_when_told(drive, tiny_model_noint, tmp_pa
 
 @pytest.fixture(scope="module")
 def tiny_dmb(tiny_seq, tmp_path_factory):
-    """The tiny VLP-16 sequence in the benchmark's layout (no reflectance in its PCDs)."""
-    from dynmap.pipeline.convert import convert_to_dmb
-
+    """The tiny VLP-16 sequence in the benchmark's layout (no reflectance in its PCDs),
+    written by ``dynmap convert``."""
     out = tmp_path_factory.mktemp("tinydmb") / "seq"
-    convert_to_dmb(tiny_seq, out)
+    printed = invoke("convert", "--data", tiny_seq, "--out", out)
+    assert "scans: 4" in printed and (out / "gt_cloud.pcd").exists()
+    assert sorted(p.name for p in (out / "labels").iterdir()) == \
+        sorted(p.name.replace(".pcd", ".label") for p in (out / "pcd").iterdir())
+    again = runner.invoke(app, ["convert", "--data", str(tiny_seq), "--out", str(out)])
+    assert again.exit_code == 1 and "already holds" in again.output  # never overwritten
     return out
 
 
