@@ -54,9 +54,10 @@ def test_compare_every_method(tiny_seq, tiny_model, tmp_path):
     text = invoke("compare", "--data", tiny_seq, "--model", tiny_model, "--out", out,
                   "--backend", "torch", "--no-progress")
     m = json.loads((out / "metrics.json").read_text())
-    assert set(m["methods"]) == {"dynmap", "all-static", "em", "oracle", "paper",
+    assert set(m["methods"]) == {"dynmap", "all-static", "em", "fused", "oracle", "paper",
                                  "paper-static", "octomap", "dufomap"}
-    for label in ("dynmap (predicted p)", "EM (Hähnel et al.)", "OctoMap", "DUFOMap"):
+    for label in ("dynmap (predicted p)", "EM (Hähnel et al.)", "fused (EM, network prior)",
+                  "OctoMap", "DUFOMap"):
         assert label in text and label in (out / "comparison.md").read_text()
     # ground-truth probabilities remove every dynamic cell; p = 0 removes fewer
     assert m["methods"]["oracle"]["dynamic_cells_removed"] == 100.0
