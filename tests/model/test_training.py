@@ -13,12 +13,14 @@ from torch.utils.data import DataLoader
 
 import tiny_lidar
 from dynmap.io.readers import open_dataset
+from dynmap.model.insert import InsertConfig
 from dynmap.model.samples import point_labels
 from dynmap.model.training import (
     ScanImages,
     ScanSet,
     TrainConfig,
     Trainer,
+    TrainingScans,
     masked_cross_entropy,
     parse_class_weights,
 )
@@ -130,7 +132,7 @@ def test_scan_images_split_between_processes_and_workers(seq):
     train, _ = _sets(seq, train=(0, 1, 2, 3), val=())
     cfg = _cfg().sample_config(use_rings=True)
     parts = [ScanImages(train, cfg, 0, None, None, rank=r, world=3) for r in range(3)]
-    orders = [p.scan_order() for p in parts]
+    orders = [[k for _, k, _ in p.scan_order()] for p in parts]
     assert all(len(o) == 2 for o in orders)  # 4 scans padded to 6 for 3 processes
     assert set(sum(orders, [])) == {0, 1, 2, 3}
     data = ScanImages(train, cfg, 0, None, None, shuffle_buffer=5)
@@ -175,3 +177,161 @@ def test_class_weights_parsing():
         TrainConfig(class_weights="heavy")
     with pytest.raises(ValueError):
         TrainConfig(channels=["range", "colour"])
+
+
+def _mixed(seq, share=0.5):
+    r = open_dataset(seq, "semantickitti", sensor=VLP16)
+    main = ScanSet(r, point_labels, VLP16, "semantic", True, [0, 1], name="main")
+    other = ScanSet(r, point_labels, VLP16, "semantic", True, [1, 2, 3], name="other")
+    return TrainingScans([main, other], [None, share])
+
+
+def test_mixed_sources_walk_through_the_mixed_source_before_repeating(seq):
+    mix = _mixed(seq, share=1.0)  # 2 main scans per epoch -> 2 of the other's 3 per epoch
+    assert mix.per_epoch() == [2, 2] and len(mix) == 4
+    drawn = []
+    for epoch in range(6):
+        items = mix.epoch_items(seed=5, epoch=epoch)
+        assert [k for j, k, _ in items if j == 0] == [0, 1]  # the main set: all, every epoch
+        drawn += [k for j, k, _ in items if j == 1]
+    # 12 draws from 3 scans: every cycle of 3 holds each scan once
+    for c in range(4):
+        assert sorted(drawn[3 * c:3 * c + 3]) == [0, 1, 2]
+    assert mix.epoch_items(5, 3) == mix.epoch_items(5, 3)
+    assert mix.epoch_items(5, 3) != mix.epoch_items(6, 3)
+    big = _mixed(seq, share=3.0)  # 6 draws per epoch from 3 scans: each twice, told apart
+    items = [(k, o) for j, k, o in big.epoch_items(0, 0) if j == 1]
+    assert sorted(items) == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    with pytest.raises(ValueError, match="every scan"):
+        TrainingScans(mix.sources, [0.5, None])
+    with pytest.raises(ValueError, match="> 0"):
+        TrainingScans(mix.sources, [None, 0.0])
+
+
+def test_mixed_training_sees_every_source_with_its_own_images(seq):
+    mix = _mixed(seq, share=0.5)  # 2 main + 1 other per epoch
+    cfg = _cfg(epochs=1)
+    data = ScanImages(mix, cfg.sample_config(use_rings=True), 0, None, None, shuffle_buffer=0)
+    per = cfg.sample_config(use_rings=True).images_per_scan
+    assert len([y for _, y in data]) == 3 * per
+    order = data.scan_order()
+    assert sorted((j, k) for j, k, _ in order)[:2] == [(0, 0), (0, 1)]
+    # the main source's images are seeded as without mixing: the same tensors
+    single = ScanImages(mix.main, cfg.sample_config(use_rings=True), 0, None, None,
+                        shuffle_buffer=0)
+    a = {float(x.sum()) for x, _ in single}
+    b = {float(x.sum()) for x, _ in data}
+    assert a <= b and len(b) > len(a)
+    t = Trainer(cfg, mix)
+    t.fit()
+    assert t.history[0]["images"] == 3 * per
+    sources = t.meta()["training_sources"]
+    assert [s["name"] for s in sources] == ["main", "other"]
+    assert [s["per_epoch"] for s in sources] == [2, 1]
+
+
+def test_training_with_inserted_objects_is_seeded_and_resumes_exactly(tmp_path):
+    """Object insertion on: the bank comes from the training scans only, a scan's images do
+    not depend on when they are made, and a resumed run ends as an uninterrupted one."""
+    root = tiny_lidar.write_kitti_object(tmp_path / "training", 4, seed=3)
+    reader = open_dataset(root, "kitti-object", sensor=VLP16)
+    train = ScanSet(reader, point_labels, VLP16, "boxes", True, [0, 1, 2])
+    insert = InsertConfig(enabled=True, probability=1.0, range_bands_m=[(5.0, 20.0)],
+                          range_band_weights=[1.0])
+    cfg = _cfg(epochs=2, insert=insert)
+    full = Trainer(cfg, train)
+    bank = full.insertion.bank
+    assert len(bank) > 0 and {o.source for o in bank.objects} <= {0, 1, 2}
+    data = full.data
+    data.set_epoch(0)
+    a = [y for _, y in data]
+    b = [y for _, y in data]
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    plain = ScanImages(train, full.sample_config, cfg.seed, full.means, full.stds)
+    plain.set_epoch(0)
+    dyn_plain = sum(int((y == 1).sum()) for _, y in plain)
+    assert sum(int((y == 1).sum()) for y in a) > dyn_plain  # objects were inserted
+    full.fit()
+    saved = {}
+
+    def kill_after_first(tr, rec):
+        saved["ckpt"] = _snapshot(tr.checkpoint())
+        raise Killed
+
+    with pytest.raises(Killed):
+        Trainer(cfg, train).fit(on_epoch_end=kill_after_first)
+    resumed = Trainer(cfg, train, state=saved["ckpt"])
+    resumed.fit()
+    for k, v in full.net.state_dict().items():
+        assert torch.equal(v, resumed.net.state_dict()[k]), k
+    assert saved["ckpt"]["meta"]["train_config"]["insert"]["enabled"] is True
+
+
+def test_init_from_starts_with_the_checkpoints_weights_and_normalisation(seq, tmp_path):
+    from dynmap.model.checkpoint import save_checkpoint
+
+    train, _ = _sets(seq, train=(0, 1), val=())
+    first = Trainer(_cfg(epochs=1), train)
+    first.fit()
+    ckpt = tmp_path / "pre.pt"
+    save_checkpoint(ckpt, first.net, first.meta())
+    other, _ = _sets(seq, train=(2, 3), val=())
+    tuned = Trainer(_cfg(epochs=1, init_from=str(ckpt), seed=4), other)
+    for (k, a), b in zip(first.net.state_dict().items(), tuned.net.state_dict().values(),
+                         strict=True):
+        assert torch.equal(a, b), k
+    np.testing.assert_array_equal(tuned.means, first.means)
+    np.testing.assert_array_equal(tuned.stds, first.stds)
+    fresh = Trainer(_cfg(epochs=1), other)
+    assert not np.array_equal(fresh.means, first.means)  # other scans, other statistics
+    tuned.fit()
+    assert tuned.meta()["init_from"] == str(ckpt)
+    with pytest.raises(ValueError, match="channels"):
+        Trainer(_cfg(epochs=1, init_from=str(ckpt), channels=["range"]), other)
+    with pytest.raises(ValueError, match="network"):
+        Trainer(_cfg(epochs=1, init_from=str(ckpt), model_kwargs={"widths": [8, 8, 8, 16]}),
+                other)
+
+
+def _iou_loss_reference(probs, target, ignore=2):
+    """Mean over present classes of 1 − IoU of the hard (one-hot) prediction, plain loops."""
+    pred = probs.argmax(1).ravel().tolist()
+    lab = target.ravel().tolist()
+    out = []
+    for c in range(probs.shape[1]):
+        tp = sum(1 for p, t in zip(pred, lab, strict=True) if t != ignore and p == c and t == c)
+        fp = sum(1 for p, t in zip(pred, lab, strict=True) if t != ignore and p == c and t != c)
+        fn = sum(1 for p, t in zip(pred, lab, strict=True) if t == c and p != c)
+        if tp + fn:
+            out.append(1 - tp / (tp + fp + fn))
+    return float(np.mean(out)) if out else 0.0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_lovasz_softmax_is_one_minus_iou_for_one_hot_predictions(seed):
+    from dynmap.model.training import lovasz_softmax
+
+    g = torch.Generator().manual_seed(seed)
+    target = torch.randint(0, 3, (2, 4, 6), generator=g)  # 2 = ignore
+    if seed == 0:
+        target[target == 1] = 0  # one class absent
+    # one-hot logits: softmax within e-80 of the argmax
+    pred = torch.randint(0, 2, (2, 4, 6), generator=g)
+    logits = 80.0 * F.one_hot(pred, 2).permute(0, 3, 1, 2).double()
+    got = float(lovasz_softmax(logits.double(), target))
+    want = _iou_loss_reference(torch.softmax(logits.double(), 1).numpy(), target.numpy())
+    assert got == pytest.approx(want, abs=1e-9)
+    soft = torch.randn(2, 2, 4, 6, generator=g, requires_grad=True)
+    loss = lovasz_softmax(soft, target)
+    loss.backward()
+    assert soft.grad is not None and torch.isfinite(soft.grad).all()
+    all_ignored = torch.full((1, 2, 2), 2)
+    assert float(lovasz_softmax(torch.zeros(1, 2, 2, 2), all_ignored)) == 0.0
+
+
+def test_training_with_the_lovasz_loss_runs(seq):
+    train, val = _sets(seq)
+    t = Trainer(_cfg(epochs=1, loss="cross-entropy+lovasz"), train, val)
+    hist = t.fit()
+    assert np.isfinite(hist[0]["loss"]) and t.meta()["train_config"]["loss"] == \
+        "cross-entropy+lovasz"

@@ -81,6 +81,11 @@ def test_compare_exports_every_method_and_the_benchmark_rule_agrees(drive, tiny_
     assert theirs.read_bytes() == before
     assert m["dmb_outputs"]["folder"] == str(drive)
     assert set(m["dmb_outputs"]["files"]) == set(METHODS)
+    # one file per method beside gt_cloud.pcd, and the benchmark's own one left as it was
+    assert sorted(p.name for p in drive.glob("*_output.pcd")) == \
+        sorted([f"{STEMS[k]}_output.pcd" for k in METHODS] + [theirs.name])
+    gt = read_pcd(drive / "gt_cloud.pcd")[0]
+    assert 0 < np.count_nonzero(gt["intensity"]) < len(gt["intensity"])  # both kinds scored
     table = printed_table(output, "Moving objective (the benchmark: only what moved leaves), "
                                   "the benchmark's point rule")
     from dynmap.pipeline.mapping.methods import method_label
@@ -94,6 +99,7 @@ def test_compare_exports_every_method_and_the_benchmark_rule_agrees(drive, tiny_
         want = evaluate_like_the_benchmark(drive, STEMS[key])
         got = m["methods"][key]["objectives"]["moving"]["point_rule"]
         assert got["ground_truth"] == "gt_cloud.pcd" and got["threshold_m"] == 0.05
+        assert np.isfinite(want).all()
         np.testing.assert_allclose([got[f] for f in ("SA", "DA", "AA", "HA")], want,
                                    rtol=1e-9)
         np.testing.assert_allclose(table[method_label(key)], np.round(want, 1), atol=0.051)
@@ -148,11 +154,17 @@ def test_model_without_intensity_is_chosen_for_the_benchmark_pcds(tiny_dmb, tiny
     m = json.loads((tmp_path / "a" / "metrics.json").read_text())
     assert m["model"] == str(tiny_model_noint) and "carry no intensity" in m["notices"][0]
     assert "carry no intensity" in out
-    # none available: the model itself, with a loud warning
-    out = invoke("map", *common, "--model", tiny_model, "--out", tmp_path / "b")
-    m = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    # none available: refused, naming the scan and the channel, before any map is built
+    refused = runner.invoke(app, [str(a) for a in ("map", *common, "--model", tiny_model,
+                                                   "--out", tmp_path / "b")])
+    assert refused.exit_code == 1 and "000000.pcd" in refused.output
+    assert "intensity channel" in refused.output and not (tmp_path / "b" / "maps").exists()
+    # ... or, asked for, the model itself fed zeros, with a loud warning in metrics.json
+    invoke("map", *common, "--model", tiny_model, "--missing-intensity", "zeros", "--out",
+           tmp_path / "z")
+    m = json.loads((tmp_path / "z" / "metrics.json").read_text())
     assert m["model"] == str(tiny_model) and m["notices"][0].startswith("WARNING")
-    assert "WARNING: the scans carry no intensity" in out
+    assert "fed zeros" in m["notices"][0]
     # the registry's counterpart of a shipped name, where it is installed
     shipped = tmp_path / "data"
     shipped.mkdir()

@@ -7,6 +7,7 @@ import pytest
 
 from dynmap.classes import SEMANTICKITTI_MOVABLE, SEMANTICKITTI_MOVING_OF
 from dynmap.sensors import HDL32E, HDL64E, OS1_128, VLP16, SensorModel
+from dynmap.sim.calibration import KITTI_HDL64E_ELEVATIONS
 from dynmap.sim.camera import boxes_to_sensor
 from dynmap.sim.lidar import (
     PIXEL_BLOCKED,
@@ -66,10 +67,12 @@ def test_full_scan_is_kitti_like(full_scan):
     r = np.linalg.norm(s.points, axis=1)
     np.testing.assert_allclose(r, s.pixel_range[s.ring, s.column], rtol=1e-5)
     # the projection conventions find every point's beam: column from azimuth, row from
-    # elevation (SensorModel's row boundaries)
+    # elevation (the row boundaries of a SensorModel with the simulated lasers' elevations,
+    # KITTI's measured ones for the HDL-64E)
     np.testing.assert_array_equal(columns_from_azimuth(s.points, HDL64E.cols), s.column)
     el = np.arctan2(s.points[:, 2], np.hypot(s.points[:, 0], s.points[:, 1]))
-    bounds = HDL64E.row_boundaries_rad()
+    np.testing.assert_allclose(np.degrees(s.elevations), KITTI_HDL64E_ELEVATIONS)
+    bounds = SensorModel("sim", tuple(np.degrees(s.elevations))).row_boundaries_rad()
     row = np.searchsorted(-bounds, -el) - 1
     np.testing.assert_array_equal(row, s.ring)
     assert r.min() >= HDL64E.min_range and r.max() <= HDL64E.max_range
@@ -135,6 +138,8 @@ def test_labels_agree_with_geometry_street(street, t):
     scan = simulate_scan(street, t, index=int(t * 10), seed=1, sensor=HDL64E_1024)
     _labels_agree_with_boxes(street, scan)
     assert (scan.labels >= 252).any() and np.isin(scan.labels, [10]).any()
+    far = np.linalg.norm(scan.points, axis=1) > 30.0
+    assert (np.isin(scan.labels, MOVABLE) & far).sum() > 20  # objects beyond 30 m are seen
 
 
 def test_same_seed_same_scan_other_seed_other_noise(lot):
@@ -184,3 +189,19 @@ def test_kitti_column_order():
     az8 = SensorModel("x", (0.0,), cols=8).azimuth_of_column(np.arange(8))
     # columns 3..0 look from just left of ahead round to the back, 7..4 from the back to ahead
     assert kitti_column_order(az8).tolist() == [3, 2, 1, 0, 7, 6, 5, 4]
+
+
+def test_two_builds_of_a_street_give_the_same_scan():
+    """Seeded end to end: two worlds built from the same seed (lazily built car meshes,
+    leaf clusters, furniture, road wear, cached placements) give the same scan, bytes and
+    labels; another seed gives another world."""
+    a = simulate_scan(build_scene("street", seed=4, duration=3.0), 2.0, index=20, seed=4,
+                      sensor=HDL64E_1024)
+    world = build_scene("street", seed=4, duration=3.0)
+    world.primitives_at(0.0)  # fill the caches first: the result must not depend on it
+    b = simulate_scan(world, 2.0, index=20, seed=4, sensor=HDL64E_1024)
+    for f in ("points", "intensity", "labels", "instances", "pixel_state", "pose"):
+        assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), f
+    c = simulate_scan(build_scene("street", seed=5, duration=3.0), 2.0, index=20, seed=4,
+                      sensor=HDL64E_1024)
+    assert a.points.shape != c.points.shape or not np.array_equal(a.points, c.points)

@@ -17,14 +17,38 @@ TRAINING_OPTIONS = {
     "augment": "augment", "origin_shifts": "origin_shifts",
     "augment_per_image": "augment_per_image", "crop_width": "crop_width",
     "model_kwargs": "model_kwargs",
+    "insert_objects": "insert",  # --insert-objects sets insert.enabled
+    "init_from": "init_from", "loss": "loss",
 }
 #: CLI option name -> field of TrainRunConfig
 RUN_OPTIONS = {name: name for name in (
     "data", "format", "val_data", "val_split", "train_list", "val_list", "max_scans",
-    "max_val_scans", "sensor", "ordered", "box_grow")}
+    "max_val_scans", "sensor", "ordered", "box_grow", "box_region", "box_uncertain", "mix")}
+RUN_OPTIONS["mix_synthetic"] = "mix"
 #: options that are not configuration
 NON_CONFIG_OPTIONS = ("out", "model_arg", "resume", "progress", "config")
 _MAY_CHANGE_ON_RESUME = {"device", "workers", "threads"}
+
+
+def _mix_sources(values: list[str] | None, bank: bool = True) -> list[dict]:
+    """``PATH`` or ``PATH:RATIO`` items → MixSource dicts (format detected from the folder)."""
+    from dynmap.io.readers import detect_format
+
+    out = []
+    for item in values or []:
+        path, ratio = item, None
+        head, sep, tail = item.rpartition(":")
+        if sep and head:
+            try:
+                path, ratio = head, float(tail)
+            except ValueError:
+                path, ratio = item, None
+        fmt = detect_format(path)
+        if fmt not in ("kitti-object", "semantickitti"):
+            fail(f"--mix {item}: training needs labelled data (kitti-object or semantickitti), "
+                 f"the folder looks like {fmt!r}")
+        out.append({"data": path, "format": fmt, "ratio": ratio, "bank": bank})
+    return out
 
 
 def _model_args(values: list[str] | None) -> dict | None:
@@ -63,6 +87,18 @@ def train(
     model_arg: list[str] = typer.Option(None, "--model-arg", help="Extra network argument "
                                         "KEY=VALUE, repeatable, e.g. --model-arg "
                                         "widths=[8,16,32,64] for a smaller light net."),
+    init_from: Path = typer.Option(None, "--init-from", help="Start from this checkpoint's "
+                                   "weights and channel normalisation (fine-tuning, e.g. a "
+                                   "model pretrained on the synthetic world); same network "
+                                   "and channels."),
+    mix: list[str] = typer.Option(None, "--mix", help="Another labelled dataset to mix into "
+                                  "the training, as PATH (every scan every epoch) or "
+                                  "PATH:RATIO (RATIO × as many scans per epoch as the main "
+                                  "data has, e.g. sim/train:0.5 for the synthetic world beside "
+                                  "real KITTI labels); repeatable. Format detected per folder."),
+    mix_synthetic: list[str] = typer.Option(None, "--mix-synthetic", help="As --mix, for "
+                                            "simulated data: its objects stay out of the bank "
+                                            "of real objects that --insert-objects copies."),
     val_data: Path = typer.Option(None, help="Separate validation folder (same format). "
                                   "Default: hold out the last --val-split of --data."),
     val_split: float = typer.Option(None, help="Share of the scans (the last ones, so "
@@ -80,6 +116,9 @@ def train(
     lr: float = typer.Option(None, help="Initial learning rate of Adam; decays polynomially "
                              "(power 0.9) to 0 at the last step. (default: 1e-3)"),
     weight_decay: float = typer.Option(None, help="L2 weight decay. (default: 5e-4)"),
+    loss: str = typer.Option(None, help="cross-entropy (the paper) or cross-entropy+lovasz "
+                             "(plus the Lovász-softmax surrogate of 1 − IoU). "
+                             "(default: cross-entropy)"),
     class_weights: str = typer.Option(None, help="Loss weights of static/dynamic: none, auto "
                                       "(inverse pixel frequency) or two numbers 'w0,w1'. "
                                       "(default: none)"),
@@ -109,6 +148,18 @@ def train(
                                 "(default: auto)"),
     box_grow: float = typer.Option(None, help="Grow KITTI boxes by this much in length and "
                                    "width, in metres. (default: 0.4)"),
+    box_region: str = typer.Option(None, help="Points KITTI boxes label: image (those in the "
+                                   "camera image, as the paper) or columns (also the ground "
+                                   "below the image, between its left and right edges). "
+                                   "(default: image)"),
+    box_uncertain: str = typer.Option(None, help="Misc boxes and DontCare regions: static (as "
+                                      "the paper) or ignore (left out of the loss). "
+                                      "(default: static)"),
+    insert_objects: bool = typer.Option(
+        None, "--insert-objects/--no-insert-objects", help="Insert simulated vehicles, "
+        "people and cyclists and real objects cut from the other training scans into the "
+        "training scans, ray-cast along their own beams (training.insert in config.yaml "
+        "holds the settings). (default: --no-insert-objects)"),
     workers: int = typer.Option(None, help="Data-loader worker processes making the images "
                                 "(0 = in the training process). (default: 0)"),
     threads: int = typer.Option(None, help="Torch CPU threads. On a machine whose cores are "
@@ -130,14 +181,15 @@ def train(
     from dynmap.errors import DataError
     from dynmap.io.readers import detect_format
     from dynmap.model.samples import parse_channels
-    from dynmap.pipeline.train import TrainRunConfig, load_run_config, train_run
+    from dynmap.pipeline.train import MixSource, TrainRunConfig, load_run_config, train_run
 
     given = dict(model=model, epochs=epochs, batch_size=batch_size, lr=lr,
-                 weight_decay=weight_decay, class_weights=class_weights, seed=seed,
+                 weight_decay=weight_decay, class_weights=class_weights, seed=seed, loss=loss,
                  device=device, workers=workers, threads=threads, normalize=normalize,
                  augment=augment,
                  origin_shifts=origin_shifts, augment_per_image=augment_per_image,
-                 crop_width=crop_width, model_kwargs=_model_args(model_arg))
+                 crop_width=crop_width, model_kwargs=_model_args(model_arg),
+                 init_from=None if init_from is None else str(init_from))
     try:
         if channels is not None:
             given["channels"] = list(parse_channels(channels))
@@ -146,7 +198,8 @@ def train(
                    train_list=None if train_list is None else str(train_list),
                    val_list=None if val_list is None else str(val_list), max_scans=max_scans,
                    max_val_scans=max_val_scans, sensor=sensor, ordered=ordered,
-                   box_grow=box_grow)
+                   box_grow=box_grow, box_region=box_region, box_uncertain=box_uncertain,
+                   mix=(_mix_sources(mix) + _mix_sources(mix_synthetic, bank=False)) or None)
         training = {k: v for k, v in given.items() if v is not None}
         run = {k: v for k, v in run.items() if v is not None}
         if config is not None and not resume:
@@ -155,9 +208,13 @@ def train(
             training = {**base.training.model_dump(), **training}
         if resume:
             saved = load_run_config(out)
-            diff = [k for k, v in run.items() if getattr(saved, k) != v]
+            diff = [k for k, v in run.items() if getattr(saved, k) != v and k != "mix"]
+            if "mix" in run and [MixSource(**m) for m in run["mix"]] != saved.mix:
+                diff.append("mix")
             diff += [k for k, v in training.items() if k not in _MAY_CHANGE_ON_RESUME
                      and getattr(saved.training, TRAINING_OPTIONS[k]) != v]
+            if insert_objects is not None and saved.training.insert.enabled != insert_objects:
+                diff.append("insert_objects")
             if diff:
                 fail(f"--resume continues {out} with its saved configuration; these options "
                      f"differ from it: {', '.join(sorted(diff))}")
@@ -173,6 +230,8 @@ def train(
             if run["format"] not in ("kitti-object", "semantickitti"):
                 fail(f"training needs labelled data: --format kitti-object or semantickitti "
                      f"(the folder looks like {run['format']!r})")
+            if insert_objects is not None:
+                training["insert"] = {"enabled": insert_objects}
             cfg = TrainRunConfig(**run, training=training)
             summary = train_run(cfg, out, progress=progress)
     except ValidationError as exc:
@@ -180,6 +239,10 @@ def train(
                                             for e in exc.errors()))
     except (DataError, ValueError) as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        from dynmap.cli.mapping import interrupted
+
+        interrupted(out, out / "last.pt", f"dynmap train --out {out} --resume")
     if not summary["main"]:
         return
     best = summary["best_epoch"]

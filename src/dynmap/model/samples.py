@@ -40,6 +40,12 @@ at the scale the paper used them, and costs a quarter of augmenting the 2048-wid
 Pixels an augmentation uncovers at the window's edges become *ignore*, not data from beyond
 the window.
 
+**Inserted objects** (optional, :mod:`dynmap.model.insert`): given an
+:class:`~dynmap.model.insert.Insertion`, the scan's points first get synthetic and real
+objects ray-cast into them along the scan's own beams (with their labels, and rings where the
+scan has them), and all 20 images are made from the augmented scan. Its random generator is
+drawn from the one passed in, so a scan's insertion is as reproducible as its images.
+
 **Seeding.** Everything random comes from the ``numpy.random.Generator`` passed in; the
 training loop seeds one per (seed, epoch, scan), so a scan's 20 images do not depend on the
 order scans are visited in, the number of data-loader workers, or the number of GPUs.
@@ -49,8 +55,10 @@ from __future__ import annotations
 
 import dataclasses
 import struct
+from collections.abc import Hashable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -73,6 +81,9 @@ from dynmap.model.window import (
 )
 from dynmap.projection import RangeImage, estimate_elevation_table, project_scan
 from dynmap.sensors import SensorModel
+
+if TYPE_CHECKING:
+    from dynmap.model.insert import Insertion
 
 __all__ = ["LABEL_KINDS", "VIEWS", "Sample", "SampleConfig", "ViewInput", "channel_sums",
            "check_channels", "label_kind", "make_crop", "matched_sensor", "means_stds",
@@ -178,11 +189,13 @@ def label_kind(frame: Frame) -> str | None:
 
 
 def point_labels(frame: Frame, image_size: tuple[int, int] = KITTI_IMAGE_SIZE,
-                 grow: float = 0.4) -> np.ndarray:
+                 grow: float = 0.4, region: str = "image",
+                 uncertain: str = "static") -> np.ndarray:
     """(N,) uint8 per-point labels 0/1/2 of a frame.
 
     KITTI object frames: grown movable boxes are dynamic, points outside the camera image
-    ``image_size`` (width, height) ignore (:func:`dynmap.model.labels.kitti_point_labels`).
+    ``image_size`` (width, height) ignore; ``region`` and ``uncertain`` as in
+    :func:`dynmap.model.labels.kitti_point_labels`.
     SemanticKITTI frames: the reader's ``dynamic`` labels (movable classes 1, 0/1 ignore).
 
     Raises:
@@ -192,7 +205,8 @@ def point_labels(frame: Frame, image_size: tuple[int, int] = KITTI_IMAGE_SIZE,
     if kind == "boxes":
         if frame.calib is None:
             raise ValueError(f"{frame.source}: object labels without a calibration")
-        return kitti_point_labels(frame.points, frame.objects, frame.calib, image_size, grow)
+        return kitti_point_labels(frame.points, frame.objects, frame.calib, image_size, grow,
+                                  region=region, uncertain=uncertain)
     if kind == "semantic":
         if frame.dynamic is not None:
             return np.asarray(frame.dynamic, dtype=np.uint8)
@@ -250,7 +264,8 @@ def _crop_sample(ri: RangeImage, channels: tuple[str, ...], labels_full: np.ndar
 
 def scan_samples(points: np.ndarray, intensity: np.ndarray | None, labels: np.ndarray,
                  sensor: SensorModel, view: str, config: SampleConfig,
-                 rng: np.random.Generator, ring: np.ndarray | None = None) -> list[Sample]:
+                 rng: np.random.Generator, ring: np.ndarray | None = None,
+                 insertion: Insertion | None = None, scan_key: Hashable = None) -> list[Sample]:
     """The ``config.images_per_scan`` training images of one scan (module docstring).
 
     Args:
@@ -259,12 +274,18 @@ def scan_samples(points: np.ndarray, intensity: np.ndarray | None, labels: np.nd
         labels: (N,) uint8 per-point labels 0/1/2 (:func:`point_labels`).
         sensor: image geometry.
         view: ``camera``, ``random`` or ``full``.
-        rng: the only source of randomness (origins, windows, augmentations).
+        rng: the only source of randomness (origins, windows, augmentations, insertions).
         ring: (N,) beam indices for the ordered path of the original image, or None.
+        insertion: objects to insert into the scan before projecting it, or None.
+        scan_key: the scan's key in the insertion's bank (its own objects are not used).
     """
     labels = np.asarray(labels)
     if labels.shape != (len(points),):
         raise ValueError(f"labels must be ({len(points)},), got {labels.shape}")
+    if insertion is not None:
+        ins = insertion.apply(points, intensity, ring, labels, sensor,
+                              np.random.default_rng(int(rng.integers(1 << 63))), scan_key)
+        points, intensity, ring, labels = ins.points, ins.intensity, ins.ring, ins.labels
     width = config.width(sensor)
     origins = np.concatenate([np.zeros((1, 3)), shifted_origins(
         rng, config.origin_shifts, config.shift_radius)])

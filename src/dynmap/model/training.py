@@ -24,7 +24,9 @@ No file I/O: the pipeline (:mod:`dynmap.pipeline.train`) reads scans through a
   and applied by :class:`~dynmap.model.predict.TorchPredictor` / ``OnnxPredictor``.
 * **Data:** :class:`ScanImages`, an ``IterableDataset`` that yields each scan's 20 images
   (:func:`dynmap.model.samples.scan_samples`), generated on the fly and seeded by (seed,
-  epoch, scan), mixed across scans by a small shuffle buffer. Scans are split between
+  epoch, scan), mixed across scans by a small shuffle buffer. With ``insert.enabled``
+  objects are inserted into the scans first (:mod:`dynmap.model.insert`; real ones from a
+  bank cut out of the training scans, :func:`scan_set_bank`). Scans are split between
   processes exactly as ``DistributedSampler`` splits them (it is used to draw the order) and
   then between data-loader workers.
 * **Validation:** per-class IoU on *points* after back-projection (every point gets its
@@ -45,7 +47,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -61,8 +63,10 @@ from dynmap.evaluation.iou import IoUAccumulator
 from dynmap.io.frame import Frame
 from dynmap.model import build_model
 from dynmap.model.augment import AugmentConfig
-from dynmap.model.checkpoint import FORMAT, VERSION, to_plain
+from dynmap.model.checkpoint import FORMAT, VERSION, load_checkpoint, to_plain
+from dynmap.model.insert import InsertConfig, Insertion
 from dynmap.model.labels import pixel_labels
+from dynmap.model.object_bank import ObjectBank, build_object_bank, labelled_scan_from_frame
 from dynmap.model.predict import TorchPredictor, normalize_channels
 from dynmap.model.samples import (
     SampleConfig,
@@ -92,7 +96,8 @@ class TrainConfig(Strict):
     weight_decay: float = Field(5e-4, ge=0, description="L2 weight decay.")
     class_weights: str = Field("none", description="none, auto (inverse frequency) or w0,w1.")
     seed: int = Field(0, description="Seed of the weights, data order and augmentations.")
-    device: str = Field("cpu", description="cpu, cuda, cuda:N or auto.")
+    device: str = Field("cpu", pattern=r"^(cpu|auto|cuda(:\d+)?)$",
+                        description="cpu, cuda, cuda:N or auto.")
     workers: int = Field(0, ge=0, description="Data-loader worker processes.")
     threads: int | None = Field(None, ge=1, description="Torch CPU threads (None: torch's "
                                 "default, one per core).")
@@ -107,6 +112,17 @@ class TrainConfig(Strict):
                                    "default a quarter of the sensor's columns (512 of 2048).")
     shuffle_buffer: int = Field(40, ge=0, description="Images mixed across scans.")
     val_every: int = Field(1, ge=1, description="Validate every n epochs (and after the last).")
+    insert: InsertConfig = Field(default_factory=InsertConfig,
+                                 description="Objects inserted into the training scans "
+                                             "(off unless insert.enabled).")
+    loss: Literal["cross-entropy", "cross-entropy+lovasz"] = Field(
+        "cross-entropy", description="Cross entropy over labelled pixels (the paper), or plus "
+        "the Lovász-softmax loss, a convex surrogate of 1 − IoU (Berman et al. 2018) that "
+        "weighs the rare dynamic class by what it does to its IoU.")
+    init_from: str | None = Field(
+        None, description="A checkpoint whose weights and channel normalisation start this "
+        "run (fine-tuning, e.g. of a model pretrained on the synthetic world); its network, "
+        "network arguments and channels must be this run's.")
 
     @field_validator("channels")
     @classmethod
@@ -169,6 +185,11 @@ class ScanSet:
         kind: ``"boxes"`` (camera view) or ``"semantic"`` (360°).
         ordered: the scans are in KITTI beam order (the ordered path applies).
         indices: which of ``frames`` belong to the set (default all).
+        verify_rings: beams recovered from the point order that look wrong (a scan cropped
+            to the camera's view) fall back to the unordered path
+            (:func:`dynmap.projection.ring_problem`).
+        name: how the set is called in logs and checkpoints (e.g. its folder).
+        bank: its labelled objects join the bank of real objects for insertion.
     """
 
     frames: Sequence
@@ -177,6 +198,9 @@ class ScanSet:
     kind: str
     ordered: bool = False
     indices: list[int] | None = None
+    verify_rings: bool = True
+    name: str = ""
+    bank: bool = True
 
     def __post_init__(self) -> None:
         if self.indices is None:
@@ -192,9 +216,104 @@ class ScanSet:
         labels (N,) uint8."""
         frame = self.frames[self.indices[k]]
         labels = np.asarray(self.labeler(frame), dtype=np.uint8)
-        ring = scan_rings(frame.points, self.sensor, frame.ring, self.ordered) \
-            if use_rings else None
+        ring = scan_rings(frame.points, self.sensor, frame.ring, self.ordered,
+                          self.verify_rings) if use_rings else None
         return frame.points, frame.intensity, ring, labels
+
+
+@dataclass
+class TrainingScans:
+    """The training scans of a run: one or more :class:`ScanSet` sources mixed per epoch.
+
+    A source with share ``None`` contributes every scan to every epoch (the real labelled
+    data, usually); a source with share ``r`` contributes ``round(r · n)`` scans per epoch,
+    where ``n`` is the number of scans of the every-epoch sources, walking through the
+    source in seeded random order across the epochs (so a large synthetic set is seen
+    evenly, a little each epoch, and every scan before any repeats). Each source keeps its
+    own labels and view (camera window for boxes, random windows for 360° labels).
+
+    Attributes:
+        sources: the scan sets; the first one's sensor, kind and ordering describe the model.
+        shares: per source, None or the ratio above (> 0).
+    """
+
+    sources: list[ScanSet]
+    shares: list[float | None]
+
+    def __post_init__(self) -> None:
+        if not self.sources or len(self.sources) != len(self.shares):
+            raise ValueError("need one share (None or a ratio) per training source")
+        if self.shares[0] is not None:
+            raise ValueError("the first training source contributes every scan (share None)")
+        for src, share in zip(self.sources, self.shares, strict=True):
+            if share is not None and not share > 0:
+                raise ValueError(f"a mixing ratio must be > 0, got {share}")
+            if len(src) == 0:
+                raise ValueError(f"training source {src.name or '?'} holds no scans")
+
+    @classmethod
+    def single(cls, scans: ScanSet) -> TrainingScans:
+        return cls([scans], [None])
+
+    @property
+    def main(self) -> ScanSet:
+        return self.sources[0]
+
+    def per_epoch(self) -> list[int]:
+        """Scans each source contributes to one epoch."""
+        n = sum(len(s) for s, r in zip(self.sources, self.shares, strict=True) if r is None)
+        return [len(s) if r is None else max(1, round(r * n))
+                for s, r in zip(self.sources, self.shares, strict=True)]
+
+    def epoch_items(self, seed: int, epoch: int) -> list[tuple[int, int, int]]:
+        """(source, position in the source, occurrence) of the scans of ``epoch``, grouped by
+        source; occurrence counts how often that scan came earlier in the same epoch."""
+        items: list[tuple[int, int, int]] = []
+        for j, (src, share, count) in enumerate(zip(self.sources, self.shares,
+                                                    self.per_epoch(), strict=True)):
+            if share is None:
+                items += [(j, k, 0) for k in range(len(src))]
+                continue
+            n, start = len(src), epoch * count
+            seen: dict[int, int] = {}
+            for pos in range(start, start + count):
+                cycle, at = divmod(pos, n)
+                k = int(np.random.default_rng([seed, 7, j, cycle]).permutation(n)[at])
+                items.append((j, k, seen.get(k, 0)))
+                seen[k] = seen.get(k, 0) + 1
+        return items
+
+    def __len__(self) -> int:
+        return sum(self.per_epoch())
+
+    def describe(self) -> list[dict]:
+        """Plain description of the sources (for checkpoints and logs)."""
+        return [{"name": s.name, "kind": s.kind, "scans": len(s), "share": r,
+                 "per_epoch": c}
+                for s, r, c in zip(self.sources, self.shares, self.per_epoch(), strict=True)]
+
+
+def scan_key(source: int, index: int) -> Hashable:
+    """The identity of a training scan: its frame index in the main source, (source, frame
+    index) in a mixed-in one (so a scan never receives its own objects from the bank)."""
+    return index if source == 0 else (source, index)
+
+
+def scan_set_bank(scans: ScanSet | TrainingScans, config: InsertConfig) -> ObjectBank:
+    """The bank of real objects of the training scans: every source whose ``bank`` flag is
+    set (simulated sources are left out: their objects come in as synthetic insertions)."""
+    if isinstance(scans, ScanSet):
+        scans = TrainingScans.single(scans)
+    items = []
+    for j, src in enumerate(scans.sources):
+        if not src.bank:
+            continue
+        for k in range(len(src)):
+            points, intensity, ring, labels = src.load(k, True)
+            frame = src.frames[src.indices[k]]
+            items.append(labelled_scan_from_frame(frame, labels, ring,
+                                                  key=scan_key(j, src.indices[k])))
+    return build_object_bank(items, scans.main.sensor, **config.bank_options())
 
 
 class ScanImages(IterableDataset):
@@ -206,26 +325,40 @@ class ScanImages(IterableDataset):
     data-loader workers; a shuffle buffer of ``shuffle_buffer`` images mixes scans.
     """
 
-    def __init__(self, scans: ScanSet, config: SampleConfig, seed: int,
+    def __init__(self, scans: ScanSet | TrainingScans, config: SampleConfig, seed: int,
                  means: np.ndarray | None, stds: np.ndarray | None, rank: int = 0,
-                 world: int = 1, shuffle_buffer: int = 40) -> None:
+                 world: int = 1, shuffle_buffer: int = 40,
+                 insertion: Insertion | None = None) -> None:
         super().__init__()
+        if isinstance(scans, ScanSet):
+            scans = TrainingScans.single(scans)
         self.scans, self.config, self.seed = scans, config, int(seed)
+        self.insertion = insertion
         self.means, self.stds = means, stds
         self.rank, self.world = rank, world
         self.shuffle_buffer = shuffle_buffer
-        self.view = view_for(scans.kind, training=True)
+        self.views = [view_for(s.kind, training=True) for s in scans.sources]
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
-    def scan_order(self) -> list[int]:
-        """This process's scans (positions in the set) for the current epoch."""
-        sampler = DistributedSampler(range(len(self.scans)), num_replicas=self.world,
+    def scan_order(self) -> list[tuple[int, int, int]]:
+        """This process's scans (source, position, occurrence) for the current epoch."""
+        items = self.scans.epoch_items(self.seed, self.epoch)
+        sampler = DistributedSampler(range(len(items)), num_replicas=self.world,
                                      rank=self.rank, shuffle=True, seed=self.seed)
         sampler.set_epoch(self.epoch)
-        return list(sampler)
+        return [items[i] for i in sampler]
+
+    def scan_rng(self, source: int, k: int, occurrence: int) -> np.random.Generator:
+        """The generator of one scan's images: keyed by (seed, epoch, frame index), plus the
+        source and occurrence for mixed-in sources (the main source's key is unchanged)."""
+        index = self.scans.sources[source].indices[k]
+        key = [self.seed, self.epoch, index]
+        if source or occurrence:
+            key += [source, occurrence]
+        return np.random.default_rng(key)
 
     def batches(self, batch_size: int, workers: int) -> int:
         """Number of batches a DataLoader with ``workers`` yields per epoch."""
@@ -245,11 +378,13 @@ class ScanImages(IterableDataset):
             order = order[info.id::info.num_workers]
         mix = np.random.default_rng([self.seed, self.epoch, self.rank, wid, 99])
         buf: list[tuple[torch.Tensor, torch.Tensor]] = []
-        for k in order:
-            points, intensity, ring, labels = self.scans.load(k, self.config.use_rings)
-            rng = np.random.default_rng([self.seed, self.epoch, self.scans.indices[k]])
-            for s in scan_samples(points, intensity, labels, self.scans.sensor, self.view,
-                                  self.config, rng, ring):
+        for j, k, occurrence in order:
+            source = self.scans.sources[j]
+            points, intensity, ring, labels = source.load(k, self.config.use_rings)
+            rng = self.scan_rng(j, k, occurrence)
+            for s in scan_samples(points, intensity, labels, source.sensor, self.views[j],
+                                  self.config, rng, ring, self.insertion,
+                                  scan_key(j, source.indices[k])):
                 x = normalize_channels(s.channels, self.means, self.stds)
                 buf.append((torch.from_numpy(np.ascontiguousarray(x)),
                             torch.from_numpy(s.labels.astype(np.int64))))
@@ -259,6 +394,22 @@ class ScanImages(IterableDataset):
                 yield buf.pop()
         mix.shuffle(buf)
         yield from buf
+
+
+def training_statistics(scans: TrainingScans, channels: Sequence[str], seed: int,
+                        crop_width: int | None = None, rank: int = 0, world: int = 1
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`scan_statistics` over the scans of the first epoch (every source in its
+    share), this process's part (every ``world``-th scan from ``rank``)."""
+    sums = np.zeros((len(channels), 3))
+    counts = np.zeros(3, dtype=np.int64)
+    items = scans.epoch_items(seed, 0)[rank::world]
+    for j, src in enumerate(scans.sources):
+        positions = [k for s, k, occurrence in items if s == j and occurrence == 0]
+        if positions:
+            a, b = scan_statistics(src, channels, crop_width, True, positions)
+            sums, counts = sums + a, counts + b
+    return sums, counts
 
 
 def scan_statistics(scans: ScanSet, channels: Sequence[str], crop_width: int | None = None,
@@ -275,6 +426,8 @@ def scan_statistics(scans: ScanSet, channels: Sequence[str], crop_width: int | N
     view = view_for(scans.kind, training=False)
     sums = np.zeros((len(channels), 3))
     counts = np.zeros(3, dtype=np.int64)
+    if not len(scans):
+        return sums, counts
     for k in (range(len(scans)) if positions is None else positions):
         points, intensity, ring, labels = scans.load(k, use_rings)
         vi = view_input(points, intensity, scans.sensor, tuple(channels), view, ring,
@@ -381,6 +534,43 @@ def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor,
     return total / denom.clamp_min(1e-12)
 
 
+def _lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
+    """Gradient of the Lovász extension of the Jaccard loss w.r.t. sorted errors (Berman et
+    al. 2018, Alg. 1): the Jaccard loss increments along the sorted ground truth."""
+    gts = gt_sorted.sum()
+    intersection = gts - gt_sorted.cumsum(0)
+    union = gts + (1.0 - gt_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    if len(jaccard) > 1:
+        jaccard[1:] = jaccard[1:] - jaccard[:-1]
+    return jaccard
+
+
+def lovasz_softmax(logits: torch.Tensor, target: torch.Tensor, ignore: int = 2) -> torch.Tensor:
+    """Lovász-softmax loss over the labelled pixels of a batch (Berman, Rannen Triki and
+    Blaschko, CVPR 2018): the convex surrogate of 1 − IoU, per class, averaged over the
+    classes present. For one-hot probabilities it equals the mean of 1 − IoU_c exactly.
+
+    Args:
+        logits: (N, C, H, W); target: (N, H, W) int64 labels, ``ignore`` left out.
+    """
+    probs = torch.softmax(logits, 1).permute(0, 2, 3, 1).reshape(-1, logits.shape[1])
+    labels = target.reshape(-1)
+    keep = labels != ignore
+    probs, labels = probs[keep], labels[keep]
+    losses = []
+    for c in range(probs.shape[1]):
+        fg = (labels == c).to(probs.dtype)
+        if fg.sum() == 0:
+            continue
+        errors = (fg - probs[:, c]).abs()
+        errors_sorted, order = torch.sort(errors, descending=True)
+        losses.append(torch.dot(errors_sorted, _lovasz_grad(fg[order])))
+    if not losses:
+        return logits.sum() * 0.0
+    return torch.stack(losses).mean()
+
+
 @dataclass
 class EpochRecord:
     """What one epoch did (plain numbers, for the history)."""
@@ -416,10 +606,15 @@ class Trainer:
         ctx: distributed context (default: a single process).
         state: a checkpoint from :meth:`checkpoint` to resume from (its statistics are reused;
             the configuration must be the one it was trained with).
+        bank: real objects for ``config.insert`` (default: built from ``train`` when
+            insertion is on and takes bank objects).
     """
 
-    def __init__(self, config: TrainConfig, train: ScanSet, val: ScanSet | None = None,
-                 ctx: DistContext | None = None, state: dict | None = None) -> None:
+    def __init__(self, config: TrainConfig, train: ScanSet | TrainingScans,
+                 val: ScanSet | None = None, ctx: DistContext | None = None,
+                 state: dict | None = None, bank: ObjectBank | None = None) -> None:
+        if isinstance(train, ScanSet):
+            train = TrainingScans.single(train)
         self.config = config
         self.ctx = ctx or DistContext()
         self.device = resolve_device(config.device, self.ctx)
@@ -431,6 +626,9 @@ class Trainer:
         torch.manual_seed(config.seed)
         kwargs = {"seed": config.seed, **config.model_kwargs}
         self.net = build_model(config.model, len(self.channels), **kwargs).to(self.device)
+        init_meta = None
+        if config.init_from is not None and state is None:
+            init_meta = self._init_from(config.init_from)
         self.model: nn.Module = self.net
         if self.ctx.distributed:
             from torch.nn.parallel import DistributedDataParallel
@@ -450,10 +648,21 @@ class Trainer:
             self.class_counts = np.asarray(meta["class_counts"], dtype=np.int64)
         else:
             self._compute_statistics()
+            if init_meta is not None:  # the pretrained weights expect their normalisation
+                self.means = np.asarray(init_meta["means"], dtype=np.float64)
+                self.raw_stds = np.asarray(init_meta["channel_stds"], dtype=np.float64)
+                self.stds = (np.asarray(init_meta["stds"], dtype=np.float64)
+                             if init_meta.get("stds") else None)
         w = parse_class_weights(config.class_weights, self.class_counts)
         self.class_weights = None if w is None else torch.as_tensor(w, device=self.device)
+        self.insertion = None
+        if config.insert.enabled:
+            if bank is None and config.insert.synthetic_share < 1:
+                bank = scan_set_bank(train, config.insert)
+            self.insertion = Insertion(config.insert, bank)
         self.data = ScanImages(train, self.sample_config, config.seed, self.means, self.stds,
-                               self.ctx.rank, self.ctx.world, config.shuffle_buffer)
+                               self.ctx.rank, self.ctx.world, config.shuffle_buffer,
+                               self.insertion)
         self.batches_per_epoch = self.data.batches(config.batch_size, config.workers)
         self.total_iters = max(1, config.epochs * self.batches_per_epoch)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr,
@@ -463,12 +672,29 @@ class Trainer:
         if state is not None:
             self._load(state)
 
+    def _init_from(self, path: str) -> dict:
+        """Copy the weights of checkpoint ``path`` into the network; returns its meta."""
+        net, meta = load_checkpoint(path)
+        mine = {k: v for k, v in self.net.model_kwargs.items() if k != "seed"}
+        theirs = {k: v for k, v in net.model_kwargs.items() if k != "seed"}
+        if net.model_name != self.config.model or mine != theirs:
+            raise ValueError(f"init_from {path}: a {net.model_name} {theirs} network, this run "
+                             f"trains {self.config.model} {mine}")
+        if list(meta.get("channels", [])) != list(self.channels):
+            raise ValueError(f"init_from {path}: channels {meta.get('channels')}, this run "
+                             f"{list(self.channels)}")
+        if (meta.get("stds") is None) != (self.config.normalize == "mean"):
+            raise ValueError(f"init_from {path}: normalised otherwise than this run "
+                             f"({self.config.normalize})")
+        self.net.load_state_dict(net.state_dict())
+        return meta
+
     # -- statistics
 
     def _compute_statistics(self) -> None:
-        positions = range(self.ctx.rank, len(self.train_set), self.ctx.world)
-        sums, counts = scan_statistics(self.train_set, self.channels, self.config.crop_width,
-                                       True, positions)
+        sums, counts = training_statistics(self.train_set, self.channels, self.config.seed,
+                                           self.config.crop_width, self.ctx.rank,
+                                           self.ctx.world)
         sums = _all_sum(sums, self.ctx, self.device)
         counts = _all_sum(counts, self.ctx, self.device)
         mean, std = means_stds(sums)
@@ -499,6 +725,8 @@ class Trainer:
             y = y.to(self.device, non_blocking=True)
             logits = self.model(x)
             loss = masked_cross_entropy(logits, y, self.class_weights)
+            if self.config.loss == "cross-entropy+lovasz":
+                loss = loss + lovasz_softmax(logits, y)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
@@ -564,7 +792,8 @@ class Trainer:
 
     def meta(self) -> dict:
         """What inference needs beside the weights (plain values)."""
-        s = self.train_set.sensor
+        main = self.train_set.main
+        s = main.sensor
         return {
             "channels": list(self.channels), "means": self.means.tolist(),
             "stds": None if self.stds is None else self.stds.tolist(),
@@ -572,12 +801,14 @@ class Trainer:
             "sensor": {"name": s.name, "elevations_deg": list(map(float, s.elevations_deg)),
                        "cols": s.cols, "mount_height": s.mount_height,
                        "max_range": s.max_range, "min_range": s.min_range},
-            "ordered": bool(self.train_set.ordered), "label_kind": self.train_set.kind,
+            "ordered": bool(main.ordered), "label_kind": main.kind,
+            "training_sources": self.train_set.describe(),
             "crop_width": self.sample_config.width(s),
             "class_counts": self.class_counts.tolist(),
             "class_weights": None if self.class_weights is None
             else self.class_weights.cpu().tolist(),
             "train_config": self.config.model_dump(mode="json"), "epoch": self.epoch,
+            "init_from": self.config.init_from,
             "best_epoch": self.best_epoch,
             "last": self.history[-1] if self.history else None,
         }

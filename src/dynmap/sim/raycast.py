@@ -4,7 +4,9 @@ Acceleration: a uniform 2D grid over the xy plane; each cell lists the primitive
 footprint overlaps it and the highest point among them. A ray walks the cells it crosses in
 order (2D Amanatides & Woo traversal), tests the cell's primitives (each at most once per ray,
 by stamping) and stops as soon as its nearest hit lies before the next cell, when it rises
-above everything, or at the ground plane. Porous primitives (foliage, fences) let a ray pass
+above everything, or at the ground plane. Members of a :data:`~dynmap.sim.shapes.GROUP` are
+not in the grid: the group's box is, and a ray that meets the box is tested against every
+member. Porous primitives (foliage, fences) let a ray pass
 with their porosity as probability, decided by a hash of (seed, ray, primitive) so a scan is
 reproducible and independent of evaluation order.
 
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from dynmap.sim.shapes import BOX, CYLINDER, ELLIPSOID, PrimitiveSet
+from dynmap.sim.shapes import BOX, CYLINDER, ELLIPSOID, GROUP, TRIANGLE, PrimitiveSet
 
 HIT_NONE, HIT_GROUND = -1, -2
 _EPS = 1e-12
@@ -56,6 +58,9 @@ def _grid_kernel(bounds, zmax, x0, y0, cell, nx, ny):
     lo = np.empty((n, 2), dtype=np.int64)
     hi = np.empty((n, 2), dtype=np.int64)
     for p in range(n):
+        if bounds[p, 0] != bounds[p, 0]:  # NaN: not in the grid (a group member)
+            lo[p, 0], lo[p, 1], hi[p, 0], hi[p, 1] = 0, 0, -1, -1
+            continue
         ix0 = max(0, min(nx - 1, int(math.floor((bounds[p, 0] - x0) / cell))))
         iy0 = max(0, min(ny - 1, int(math.floor((bounds[p, 1] - y0) / cell))))
         ix1 = max(0, min(nx - 1, int(math.floor((bounds[p, 2] - x0) / cell))))
@@ -88,10 +93,17 @@ def build_grid(prims: PrimitiveSet, cell: float = 2.0, margin: float = 1.0) -> G
                     np.full(1, -np.inf), -np.inf)
     b = prims.xy_bounds()
     z = prims.z_bounds()[:, 1]
-    x0 = float(np.floor((b[:, 0].min() - margin) / cell) * cell)
-    y0 = float(np.floor((b[:, 1].min() - margin) / cell) * cell)
-    nx = int(np.ceil((b[:, 2].max() + margin - x0) / cell))
-    ny = int(np.ceil((b[:, 3].max() + margin - y0) / cell))
+    # group members are reached through their group: give them an empty footprint
+    members = prims.group_members()
+    b[members] = np.nan
+    z[members] = -np.inf
+    if members.all():
+        raise ValueError("every primitive is a group member")
+    b_top = b[~members]
+    x0 = float(np.floor((b_top[:, 0].min() - margin) / cell) * cell)
+    y0 = float(np.floor((b_top[:, 1].min() - margin) / cell) * cell)
+    nx = int(np.ceil((b_top[:, 2].max() + margin - x0) / cell))
+    ny = int(np.ceil((b_top[:, 3].max() + margin - y0) / cell))
     start, items, cell_zmax = _grid_kernel(b, z, x0, y0, float(cell), nx, ny)
     return Grid(x0, y0, float(cell), nx, ny, start, items, cell_zmax, float(z.max()))
 
@@ -99,34 +111,34 @@ def build_grid(prims: PrimitiveSet, cell: float = 2.0, margin: float = 1.0) -> G
 # ----------------------------------------------------------------------------- intersections
 
 
-@njit(cache=True)
-def _hit_box(ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _slab_entry(o, d, h, a, t_near, t_far, axis, sign):
+    """Clip (t_near, t_far) to slab ``a`` (|o + t d| <= h) and remember which slab the ray
+    entered last (its axis and the outward sign of that face)."""
+    if abs(d) < _EPS:
+        if abs(o) > h:
+            return np.inf, -np.inf, axis, sign
+        return t_near, t_far, axis, sign
+    t1 = (-h - o) / d
+    t2 = (h - o) / d
+    if t1 > t2:
+        t1, t2 = t2, t1
+    if t1 > t_near:
+        t_near, axis, sign = t1, a, (-1.0 if d > 0 else 1.0)
+    return t_near, min(t_far, t2), axis, sign
+
+
+@njit(cache=True, inline="always")
+def _hit_box(ox, oy, oz, dx, dy, dz, P, m, t_min):
     """Entry distance and outward normal of a ray hitting a yawed box, inf if none."""
-    c, s = q[6], q[7]
-    px, py, pz = ox - q[0], oy - q[1], oz - q[2]
-    lo = (c * px + s * py, -s * px + c * py, pz)
-    ld = (c * dx + s * dy, -s * dx + c * dy, dz)
-    t_near, t_far = -np.inf, np.inf
-    axis, sign = -1, 0.0
-    for a in range(3):
-        h = q[3 + a]
-        if abs(ld[a]) < _EPS:
-            if abs(lo[a]) > h:
-                return np.inf, 0.0, 0.0, 0.0
-            continue
-        t1 = (-h - lo[a]) / ld[a]
-        t2 = (h - lo[a]) / ld[a]
-        if t1 > t2:
-            t1, t2 = t2, t1
-        if t1 > t_near:
-            t_near = t1
-            axis = a
-            sign = -1.0 if ld[a] > 0 else 1.0
-        if t2 < t_far:
-            t_far = t2
-        if t_near > t_far:
-            return np.inf, 0.0, 0.0, 0.0
-    if t_near <= t_min or axis < 0:
+    c, s = P[m, 6], P[m, 7]
+    px, py, pz = ox - P[m, 0], oy - P[m, 1], oz - P[m, 2]
+    t_near, t_far, axis, sign = _slab_entry(c * px + s * py, c * dx + s * dy, P[m, 3], 0,
+                                            -np.inf, np.inf, -1, 0.0)
+    t_near, t_far, axis, sign = _slab_entry(-s * px + c * py, -s * dx + c * dy, P[m, 4], 1,
+                                            t_near, t_far, axis, sign)
+    t_near, t_far, axis, sign = _slab_entry(pz, dz, P[m, 5], 2, t_near, t_far, axis, sign)
+    if t_near > t_far or t_near <= t_min or axis < 0:
         return np.inf, 0.0, 0.0, 0.0
     if axis == 0:
         return t_near, sign * c, sign * s, 0.0
@@ -135,11 +147,11 @@ def _hit_box(ox, oy, oz, dx, dy, dz, q, t_min):
     return t_near, 0.0, 0.0, sign
 
 
-@njit(cache=True)
-def _hit_cylinder(ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _hit_cylinder(ox, oy, oz, dx, dy, dz, P, m, t_min):
     """Entry distance and normal of a ray hitting a vertical capped cylinder, inf if none."""
-    px, py = ox - q[0], oy - q[1]
-    z0, z1, r = q[2], q[3], q[4]
+    px, py = ox - P[m, 0], oy - P[m, 1]
+    z0, z1, r = P[m, 2], P[m, 3], P[m, 4]
     best, bnx, bny, bnz = np.inf, 0.0, 0.0, 0.0
     a = dx * dx + dy * dy
     if a > _EPS:
@@ -162,12 +174,12 @@ def _hit_cylinder(ox, oy, oz, dx, dy, dz, q, t_min):
     return best, bnx, bny, bnz
 
 
-@njit(cache=True)
-def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, m, t_min):
     """Entry distance and normal of a ray hitting a yawed ellipsoid, inf if none."""
-    c, s = q[6], q[7]
-    a, b, cz = q[3], q[4], q[5]
-    px, py, pz = ox - q[0], oy - q[1], oz - q[2]
+    c, s = P[m, 6], P[m, 7]
+    a, b, cz = P[m, 3], P[m, 4], P[m, 5]
+    px, py, pz = ox - P[m, 0], oy - P[m, 1], oz - P[m, 2]
     ux, uy, uz = (c * px + s * py) / a, (-s * px + c * py) / b, pz / cz
     vx, vy, vz = (c * dx + s * dy) / a, (-s * dx + c * dy) / b, dz / cz
     qa = vx * vx + vy * vy + vz * vz
@@ -186,15 +198,70 @@ def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, q, t_min):
     return t, wx / norm, wy / norm, gz / norm
 
 
-@njit(cache=True)
-def _hit(kind, ox, oy, oz, dx, dy, dz, q, t_min):
+@njit(cache=True, inline="always")
+def _hit_triangle(ox, oy, oz, dx, dy, dz, P, m, t_min):
+    """Distance and normal (facing the ray) of a ray hitting a triangle from either side
+    (Moller-Trumbore), inf if none."""
+    e1x, e1y, e1z, e2x, e2y, e2z = P[m, 3], P[m, 4], P[m, 5], P[m, 6], P[m, 7], P[m, 8]
+    px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    if abs(det) < 1e-14:  # the ray runs in the triangle's plane
+        return np.inf, 0.0, 0.0, 0.0
+    inv = 1.0 / det
+    tx, ty, tz = ox - P[m, 0], oy - P[m, 1], oz - P[m, 2]
+    u = (tx * px + ty * py + tz * pz) * inv
+    if u < 0.0 or u > 1.0:
+        return np.inf, 0.0, 0.0, 0.0
+    qx, qy, qz = ty * e1z - tz * e1y, tz * e1x - tx * e1z, tx * e1y - ty * e1x
+    v = (dx * qx + dy * qy + dz * qz) * inv
+    if v < 0.0 or u + v > 1.0:
+        return np.inf, 0.0, 0.0, 0.0
+    t = (e2x * qx + e2y * qy + e2z * qz) * inv
+    if t <= t_min:
+        return np.inf, 0.0, 0.0, 0.0
+    nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if nx * dx + ny * dy + nz * dz > 0.0:
+        norm = -norm
+    return t, nx / norm, ny / norm, nz / norm
+
+
+@njit(cache=True, inline="always")
+def _slab(o, d, h, t_near, t_far):
+    """Clip the interval (t_near, t_far) to one slab |o + t d| <= h of a box."""
+    if abs(d) < _EPS:
+        if abs(o) > h:
+            return np.inf, -np.inf
+        return t_near, t_far
+    t1 = (-h - o) / d
+    t2 = (h - o) / d
+    if t1 > t2:
+        t1, t2 = t2, t1
+    return max(t_near, t1), min(t_far, t2)
+
+
+@njit(cache=True, inline="always")
+def _box_interval(ox, oy, oz, dx, dy, dz, P, m):
+    """(t_enter, t_leave) of a ray's line through a yawed box; t_enter > t_leave if it
+    misses (t may be negative: the box lies partly behind the origin)."""
+    c, s = P[m, 6], P[m, 7]
+    px, py, pz = ox - P[m, 0], oy - P[m, 1], oz - P[m, 2]
+    t_near, t_far = _slab(c * px + s * py, c * dx + s * dy, P[m, 3], -np.inf, np.inf)
+    t_near, t_far = _slab(-s * px + c * py, -s * dx + c * dy, P[m, 4], t_near, t_far)
+    return _slab(pz, dz, P[m, 5], t_near, t_far)
+
+
+@njit(cache=True, inline="always")
+def _hit(kind, ox, oy, oz, dx, dy, dz, P, m, t_min):
     if kind == BOX:
-        return _hit_box(ox, oy, oz, dx, dy, dz, q, t_min)
+        return _hit_box(ox, oy, oz, dx, dy, dz, P, m, t_min)
     if kind == CYLINDER:
-        return _hit_cylinder(ox, oy, oz, dx, dy, dz, q, t_min)
+        return _hit_cylinder(ox, oy, oz, dx, dy, dz, P, m, t_min)
     if kind == ELLIPSOID:
-        return _hit_ellipsoid(ox, oy, oz, dx, dy, dz, q, t_min)
-    return np.inf, 0.0, 0.0, 0.0
+        return _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, m, t_min)
+    if kind == TRIANGLE:
+        return _hit_triangle(ox, oy, oz, dx, dy, dz, P, m, t_min)
+    return np.inf, 0.0, 0.0, 0.0  # a GROUP is never hit itself
 
 
 @njit(cache=True)
@@ -224,6 +291,50 @@ def hash_u01_reference(seed: int, ray: int, prim: int) -> float:
 
 
 # ----------------------------------------------------------------------------- traversal
+
+
+@njit(cache=True, inline="always")
+def _test_one(m, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min, best_t, best,
+              bnx, bny, bnz):
+    """Test ray ``i`` against primitive ``m`` (not a group); keep the nearer hit."""
+    t, hx, hy, hz = _hit(kind[m], ox, oy, oz, dx, dy, dz, params, m, t_min)
+    if t < best_t and not (porosity[m] > 0.0 and _hash_u01(seed, i, m) < porosity[m]):
+        return t, m, hx, hy, hz
+    return best_t, best, bnx, bny, bnz
+
+
+@njit(cache=True, inline="always")
+def _meets_box(ox, oy, oz, dx, dy, dz, P, m, t_min, best_t):
+    ta, tb = _box_interval(ox, oy, oz, dx, dy, dz, P, m)
+    return not (ta > tb or tb <= t_min or ta >= best_t)
+
+
+@njit(cache=True, inline="always")
+def _test(p, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min, best_t, best,
+          bnx, bny, bnz):
+    """Test ray ``i`` against grid item ``p``: a primitive, or a group (two levels deep)
+    whose members are only tested when the ray meets its box before the best hit."""
+    if kind[p] != GROUP:
+        return _test_one(p, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min,
+                         best_t, best, bnx, bny, bnz)
+    if not _meets_box(ox, oy, oz, dx, dy, dz, params, p, t_min, best_t):
+        return best_t, best, bnx, bny, bnz
+    m, last = p + 1, p + 1 + int(params[p, 8])
+    while m < last:
+        if kind[m] == GROUP:
+            n_sub = int(params[m, 8])
+            if _meets_box(ox, oy, oz, dx, dy, dz, params, m, t_min, best_t):
+                for mm in range(m + 1, m + 1 + n_sub):
+                    best_t, best, bnx, bny, bnz = _test_one(
+                        mm, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min,
+                        best_t, best, bnx, bny, bnz)
+            m += 1 + n_sub
+        else:
+            best_t, best, bnx, bny, bnz = _test_one(
+                m, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min, best_t,
+                best, bnx, bny, bnz)
+            m += 1
+    return best_t, best, bnx, bny, bnz
 
 
 @njit(cache=True)
@@ -291,11 +402,9 @@ def _cast_kernel(origins, dirs, t_min, t_max, ground_z, use_ground, kind, params
                         if stamp[p] == i:
                             continue
                         stamp[p] = i
-                        t, hx, hy, hz = _hit(kind[p], ox, oy, oz, dx, dy, dz, params[p], t_min)
-                        if t < best_t:
-                            if porosity[p] > 0.0 and _hash_u01(seed, i, p) < porosity[p]:
-                                continue
-                            best_t, best, bnx, bny, bnz = t, p, hx, hy, hz
+                        best_t, best, bnx, bny, bnz = _test(
+                            p, kind, params, porosity, seed, i, ox, oy, oz, dx, dy, dz, t_min,
+                            best_t, best, bnx, bny, bnz)
                 if best_t <= t_exit or t_exit >= t1:
                     break
                 if tnx < tny:
@@ -397,7 +506,7 @@ def _box_ray_counts(origin, dirs, t_max, boxes, hit_range, grow, entered, seen, 
             dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
             if dx * ux + dy * uy + dz * uz < cos_cone:
                 continue
-            t, _, _, _ = _hit_box(origin[0], origin[1], origin[2], dx, dy, dz, q, 0.0)
+            t, _, _, _ = _hit_box(origin[0], origin[1], origin[2], dx, dy, dz, boxes, b, 0.0)
             r = hit_range[i]
             if t < t_max:
                 entered[b] += 1
@@ -507,6 +616,20 @@ def _ref_hit(kind: int, o: np.ndarray, d: np.ndarray, q: np.ndarray, t_min: floa
             return math.inf, None
         g = rot.T @ ((u + t * v) / r)
         return t, g / np.linalg.norm(g)
+    if kind == TRIANGLE:
+        # o + t d = v0 + u e1 + v e2, solved as a 3x3 linear system
+        v0, e1, e2 = q[0:3], q[3:6], q[6:9]
+        m = np.column_stack([-d, e1, e2])
+        if abs(np.linalg.det(m)) < 1e-14:
+            return math.inf, None
+        t, u, v = np.linalg.solve(m, o - v0)
+        if u < 0 or v < 0 or u + v > 1 or t <= t_min:
+            return math.inf, None
+        n = np.cross(e1, e2)
+        n /= np.linalg.norm(n)
+        return t, (-n if n @ d > 0 else n)
+    if kind == GROUP:
+        return math.inf, None  # only its members can be hit
     raise ValueError(f"unknown primitive kind {kind}")
 
 
@@ -533,3 +656,44 @@ def cast_rays_reference(origins: np.ndarray, dirs: np.ndarray, prims: PrimitiveS
         if best != HIT_NONE:
             out_t[i], out_hit[i], out_n[i] = best_t, best, best_n
     return RayHits(out_t, out_hit, out_n)
+
+
+# ----------------------------------------------------------------------------- posed shapes
+
+
+@dataclass(frozen=True, eq=False)
+class PlacedShape:
+    """A shape at any rigid pose: its primitives stay in their own frame, rays are turned
+    into it (so pitch and roll work too, which primitives placed by yaw cannot do).
+
+    Attributes:
+        prims: the shape's primitives in its own frame (for an object of
+            :mod:`dynmap.sim.objects`: origin at the bottom centre of its box, x forward).
+        pose: (4, 4) float64 rigid transform from the shape's frame to the frame the rays
+            are given in (e.g. object -> sensor).
+        grid: acceleration grid over ``prims`` (built once).
+    """
+
+    prims: PrimitiveSet
+    pose: np.ndarray
+    grid: Grid
+
+    @staticmethod
+    def at(prims: PrimitiveSet, pose: np.ndarray) -> PlacedShape:
+        """Place ``prims`` at ``pose`` ((4, 4) rigid transform; checked)."""
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3),
+                                                   atol=1e-6) \
+                or not np.allclose(pose[3], [0, 0, 0, 1]) or np.linalg.det(pose[:3, :3]) < 0:
+            raise ValueError("pose must be a (4, 4) rigid transform (rotation and translation)")
+        return PlacedShape(prims, pose, build_grid(prims, cell=1.0))
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, *, t_max: float = 200.0,
+             t_min: float = 1e-6, seed: int = 0) -> RayHits:
+        """First hit of every ray with the shape (no ground), rays and normals in the pose's
+        target frame; ``hit`` indexes ``prims``, distances are the same in both frames."""
+        origins, dirs = _check_rays(origins, dirs)
+        R, t = self.pose[:3, :3], self.pose[:3, 3]
+        local = cast_rays((origins - t) @ R, dirs @ R, self.prims, grid=self.grid,
+                          t_max=t_max, t_min=t_min, ground_z=None, seed=seed)
+        return RayHits(local.t, local.hit, local.normal @ R.T)

@@ -9,14 +9,22 @@ parameters, in the scene frame. An actor counts as *moving* at time t when its s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from dynmap.classes import SEMANTICKITTI_MOVING_OF
+from dynmap.sim.materials import material_table
 from dynmap.sim.objects import ObjectModel
-from dynmap.sim.shapes import CYLINDER, GroundPatch, PrimitiveSet, ground_properties
-from dynmap.sim.trajectory import Motion, pose_matrix
+from dynmap.sim.shapes import (
+    CYLINDER,
+    TRIANGLE,
+    GroundPatch,
+    PrimitiveSet,
+    ground_properties,
+    ground_texture,
+)
+from dynmap.sim.trajectory import Motion, Stationary, pose_matrix
 
 #: Speed [m/s] above which an actor is labelled moving.
 MOVING_SPEED = 0.1
@@ -47,6 +55,7 @@ class Actor:
     role: str
     z: float = 0.0
     name: str = ""
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def state(self, t: float) -> tuple[float, float, float, float]:
         """(x, y, yaw, speed) at time ``t`` [s]."""
@@ -64,17 +73,21 @@ class Actor:
                          math.sin(yaw)])
 
     def parts_at(self, t: float, actor_index: int) -> PrimitiveSet:
-        """The actor's primitives placed in the scene at time ``t``."""
+        """The actor's primitives placed in the scene at time ``t`` (kept for objects that
+        neither move nor change shape: most of a scene's cars)."""
+        rigid = isinstance(self.motion, Stationary) and not self.model.animated
+        key = ("placed", actor_index)
+        if rigid and key in self._cache:
+            return self._cache[key]
         x, y, yaw = (float(v) for v in self.motion.pose(t))
         phase = 0.0
         if self.model.animated:
             phase = 2.0 * math.pi * float(self.motion.distance(t)) / self.model.stride
-        parts = self.model.parts(phase).with_labels(inst=self.instance, actor=actor_index)
-        if self.z:
-            parts.params[:, 2] += self.z
-            cyl = parts.kind == CYLINDER
-            parts.params[cyl, 3] += self.z
-        return parts.transformed(x, y, yaw)
+        parts = self.model.shape(phase).with_labels(inst=self.instance, actor=actor_index)
+        placed = parts.transformed(x, y, yaw, self.z)
+        if rigid:
+            self._cache[key] = placed
+        return placed
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,6 +104,7 @@ class World:
             mount height).
         duration: recording length [s].
         raised: (K, 5) raised ground areas ``x0, y0, x1, y1, height`` (sidewalks) [m].
+        texture_seed: seed of the ground's reflectivity texture (stains, wear).
     """
 
     name: str
@@ -101,6 +115,8 @@ class World:
     ego: Motion
     duration: float
     raised: np.ndarray
+    texture_seed: int = 0
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         ids = [a.instance for a in self.actors]
@@ -108,9 +124,17 @@ class World:
             raise ValueError("actor instance ids must be unique and >= 1")
 
     def primitives_at(self, t: float) -> PrimitiveSet:
-        """Static world plus every actor placed at time ``t`` (actor index = position)."""
-        return PrimitiveSet.concat([self.static] + [a.parts_at(t, k)
-                                                    for k, a in enumerate(self.actors)])
+        """Static world plus every actor placed at time ``t`` (``actor`` = the actor's
+        position in :attr:`actors`): the static world and the actors that never move or
+        change shape first (assembled once), then the others."""
+        rigid = [isinstance(a.motion, Stationary) and not a.model.animated
+                 for a in self.actors]
+        if "fixed" not in self._cache:
+            self._cache["fixed"] = PrimitiveSet.concat(
+                [self.static] + [a.parts_at(0.0, k) for k, a in enumerate(self.actors)
+                                 if rigid[k]])
+        return PrimitiveSet.concat([self._cache["fixed"]] + [
+            a.parts_at(t, k) for k, a in enumerate(self.actors) if not rigid[k]])
 
     def boxes_at(self, t: float) -> np.ndarray:
         """(A, 8) float64 actor bounding boxes (BOX parameters) at time ``t``, scene frame."""
@@ -128,8 +152,14 @@ class World:
         return pose_matrix(x, y, mount_height, yaw)
 
     def ground_labels(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Class, material, reflectivity of the ground plane at (N, 2) scene points."""
-        return ground_properties(self.ground, xy, self.ground_default)
+        """Class, material, reflectivity of the ground plane at (N, 2) scene points (the
+        reflectivity with the surface's texture, see :func:`ground_texture`)."""
+        sem, mat, rho = ground_properties(self.ground, xy, self.ground_default)
+        amp = material_table()["texture"][mat]
+        if (amp > 0).any():
+            rho = np.clip(rho * (1.0 + amp * ground_texture(xy, self.texture_seed)), 0.01,
+                          1.0).astype(np.float32)
+        return sem, mat, rho
 
     def surface_properties(self, hit: np.ndarray, prims: PrimitiveSet, moving: np.ndarray,
                            hit_xy: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -228,13 +258,22 @@ def boxes_overlap_3d(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> bool:
 
 
 def primitive_boxes(prims: PrimitiveSet) -> np.ndarray:
-    """(P, 8) conservative BOX rows around every primitive (yawed for boxes/ellipsoids)."""
-    out = prims.params.copy()
+    """(P, 8) conservative BOX rows around every primitive (yawed for boxes, ellipsoids and
+    groups; axis-aligned for cylinders and triangles)."""
+    out = prims.params[:, :8].copy()
     cyl = prims.kind == CYLINDER
     z0, z1, r = out[cyl, 2].copy(), out[cyl, 3].copy(), out[cyl, 4].copy()
     out[cyl, 2], out[cyl, 5] = (z0 + z1) / 2, (z1 - z0) / 2
     out[cyl, 3] = out[cyl, 4] = r
     out[cyl, 6], out[cyl, 7] = 1.0, 0.0
+    tri = prims.kind == TRIANGLE
+    if tri.any():
+        xy, z = prims.xy_bounds()[tri], prims.z_bounds()[tri]
+        out[tri, 0], out[tri, 1] = (xy[:, 0] + xy[:, 2]) / 2, (xy[:, 1] + xy[:, 3]) / 2
+        out[tri, 2] = (z[:, 0] + z[:, 1]) / 2
+        out[tri, 3], out[tri, 4] = (xy[:, 2] - xy[:, 0]) / 2, (xy[:, 3] - xy[:, 1]) / 2
+        out[tri, 5] = (z[:, 1] - z[:, 0]) / 2
+        out[tri, 6], out[tri, 7] = 1.0, 0.0
     return out
 
 
@@ -267,8 +306,9 @@ def find_overlaps(world: World, times: np.ndarray, margin: float = 0.0,
     """
     found: list[tuple[str, str, float]] = []
     times = np.asarray(times, dtype=np.float64)
-    sboxes = primitive_boxes(world.static)
-    sbounds = world.static.xy_bounds()
+    solid = world.static.ungrouped()  # group boxes are not surfaces
+    sboxes = primitive_boxes(solid)
+    sbounds = solid.xy_bounds()
     tops = sboxes[:, 2] + sboxes[:, 5]
     ego_l, ego_w = EGO_FOOTPRINT
     ex, ey, eyaw = (np.asarray(v, dtype=np.float64) for v in world.ego.pose(times))

@@ -19,6 +19,7 @@ from dynmap.io.dataset import DatasetReader
 from dynmap.io.frame import Frame
 from dynmap.io.readers import detect_format, open_dataset
 from dynmap.model.predictor import Predictor
+from dynmap.pipeline.beams import BeamOrder
 from dynmap.pipeline.mapping.config import MapRunConfig
 from dynmap.pipeline.mapping.methods import REGISTRY
 from dynmap.sensors import SensorModel, get_sensor
@@ -88,7 +89,7 @@ class RunInputs:
         predictor: the network, or None where no method needs it (or p comes from files).
         sensor: the sensor of the range images: the run's, else the one the data's ring
             field shows, else the model's, else the reader's.
-        ordered: project by the KITTI beam order (``cfg.ordered``, ``auto``: the reader's).
+        beams: each scan's beams (``cfg.ordered``; :class:`~dynmap.pipeline.beams.BeamOrder`).
         model: the network opened (after :func:`choose_model`), or None.
         notices: what the choice of the model told the user.
     """
@@ -96,9 +97,14 @@ class RunInputs:
     reader: Any
     predictor: Predictor | None
     sensor: SensorModel
-    ordered: bool
+    beams: BeamOrder
     model: str | None = None
     notices: list[str] = dataclasses.field(default_factory=list)
+
+    @property
+    def ordered(self) -> bool:
+        """Scans are projected by their beams where these can be recovered."""
+        return self.beams.ordered
 
 
 def needs_network(cfg: MapRunConfig) -> bool:
@@ -137,7 +143,7 @@ def open_inputs(cfg: MapRunConfig, out: Path, *, network: bool | None = None,
             return Predictor(name, backend=cfg.backend,
                              device=cfg.device if device is None else device,
                              threads=cfg.threads if threads is None else threads,
-                             sensor=sensor)
+                             sensor=sensor, missing_intensity=cfg.missing_intensity)
 
         predictor = open_predictor(cfg.model)
         if "intensity" in predictor.channels:
@@ -150,8 +156,13 @@ def open_inputs(cfg: MapRunConfig, out: Path, *, network: bool | None = None,
     sensor = sensor or (predictor.sensor if predictor else reader.sensor)
     if cfg.poses == "kiss-icp":
         reader = with_kiss_icp_poses(reader, sensor, Path(out) / "poses_kiss_icp.txt")
-    ordered = reader.ordered if cfg.ordered == "auto" else cfg.ordered == "yes"
-    return RunInputs(reader, predictor if network else None, sensor, ordered,
+    elif not reader.has_poses:
+        note = getattr(reader, "pose_note", None)
+        raise DataError(reader.root, "the scans have no poses" + (f" ({note})" if note else "")
+                        + "; a map needs them: give a poses file (poses.txt of LiDAR poses "
+                        "in the folder, KITTI format) or use --poses kiss-icp")
+    beams = BeamOrder(cfg.ordered, bool(reader.ordered), sensor)
+    return RunInputs(reader, predictor if network else None, sensor, beams,
                      model if network else None, notices)
 
 
@@ -166,8 +177,11 @@ def choose_model(cfg: MapRunConfig, reader: Any) -> tuple[str, list[str]]:
     """The network for a run whose model takes intensity: the model itself where the
     frames carry intensity; for frames without it (checked on the first selected scan),
     ``cfg.model_without_intensity`` or the shipped counterpart whose channels exclude
-    intensity (:func:`dynmap.model.resolve.model_without_intensity`), with a notice; where
-    there is none, the model itself with a loud warning (it will see intensity 0).
+    intensity (:func:`dynmap.model.resolve.model_without_intensity`), with a notice.
+    Where there is none (or ``same`` keeps the model), the model itself: scans with no
+    intensity field then follow ``cfg.missing_intensity`` (refused with an error naming
+    the scan, or fed zeros with a warning; :meth:`Predictor.check_inputs`), and scans whose
+    field holds one constant value go through with a loud warning.
 
     Returns:
         the model to open, and the notices (also logged).
@@ -175,27 +189,32 @@ def choose_model(cfg: MapRunConfig, reader: Any) -> tuple[str, list[str]]:
     from dynmap.model.resolve import model_without_intensity
 
     positions = selected_positions(cfg, len(reader))
-    if not positions or has_intensity(reader[positions[0]]):
+    if not positions:
         return cfg.model, []
-    if cfg.model_without_intensity == "same":
-        note = (f"the scans carry no intensity; the model {cfg.model!r} takes an intensity "
-                "channel and sees 0 there (kept: --model-without-intensity same)")
-        log.warning(note)
-        return cfg.model, [note]
-    other = model_without_intensity(cfg.model, cfg.model_without_intensity)
-    if other is None:
-        note = (f"WARNING: the scans carry no intensity (none, or one constant value; a "
-                f"benchmark PCD's intensity field holds labels), but the model "
-                f"{cfg.model!r} takes an intensity channel and no model without one is "
-                "installed: it sees intensity 0 and its probabilities will be poor. Give "
-                "--model-without-intensity CKPT (a model trained with --channels "
-                "rangediff,height), or install the shipped light-noint.")
-        log.warning(note)
-        return cfg.model, [note]
-    note = (f"the scans carry no intensity: using the model {other!r} (channels without "
-            f"intensity) instead of {cfg.model!r}")
-    log.info(note)
-    return other, [note]
+    first = reader[positions[0]]
+    if has_intensity(first):
+        return cfg.model, []
+    other = (None if cfg.model_without_intensity == "same" else
+             model_without_intensity(cfg.model, cfg.model_without_intensity))
+    if other is not None:
+        note = (f"the scans carry no intensity: using the model {other!r} (channels without "
+                f"intensity) instead of {cfg.model!r}")
+        log.info(note)
+        return other, [note]
+    if first.intensity is None:
+        if cfg.missing_intensity == "error":
+            return cfg.model, []  # the first scan's check refuses it, naming the scan
+        note = (f"WARNING: the scans carry no intensity; the model {cfg.model!r} takes an "
+                "intensity channel and is fed zeros (--missing-intensity zeros): its "
+                "probabilities will be poor")
+        return cfg.model, [note]  # MissingInputs logs it once per run
+    note = (f"WARNING: the scans' intensity is one constant value, but the model "
+            f"{cfg.model!r} takes an intensity channel and no model without one is "
+            "installed: its probabilities will be poor. Give --model-without-intensity "
+            "CKPT (a model trained with --channels rangediff,height), or install the "
+            "shipped light-noint.")
+    log.warning(note)
+    return cfg.model, [note]
 
 
 def selected_positions(cfg: MapRunConfig, n: int) -> list[int]:
