@@ -40,7 +40,7 @@ def test_map_all_static(tiny_seq, tmp_path):
     fields = read_ply(out / "static_map.ply")
     assert len(fields["x"]) == len(grid.static_cells()) == m["exports"]["ply"]["points"] > 0
     assert (out / "static_map.pcd").exists() and (out / "config.yaml").exists()
-    assert (out / "pictures" / "fig5_dynamic_removal.png").exists()
+    assert (out / "pictures" / "fig5_dynamic_removal_movable.png").exists()
     assert not (out / "checkpoint").exists()  # removed once the run finished
 
 
@@ -54,9 +54,10 @@ def test_compare_every_method(tiny_seq, tiny_model, tmp_path):
     text = invoke("compare", "--data", tiny_seq, "--model", tiny_model, "--out", out,
                   "--backend", "torch", "--no-progress")
     m = json.loads((out / "metrics.json").read_text())
-    assert set(m["methods"]) == {"dynmap", "all-static", "em", "oracle", "paper",
+    assert set(m["methods"]) == {"dynmap", "all-static", "em", "fused", "oracle", "paper",
                                  "paper-static", "octomap", "dufomap"}
-    for label in ("dynmap (predicted p)", "EM (Hähnel et al.)", "OctoMap", "DUFOMap"):
+    for label in ("dynmap (predicted p)", "EM (Hähnel et al.)", "fused (EM, network prior)",
+                  "OctoMap", "DUFOMap"):
         assert label in text and label in (out / "comparison.md").read_text()
     # ground-truth probabilities remove every dynamic cell; p = 0 removes fewer
     assert m["methods"]["oracle"]["dynamic_cells_removed"] == 100.0
