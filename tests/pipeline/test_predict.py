@@ -98,7 +98,7 @@ def test_model_names(tiny_model, tmp_path, monkeypatch):
     with pytest.raises(DataError, match="dynmap train"):
         resolve.resolve_model("adapnet")
     r = _run("predict", "--model", "light", "--data", tmp_path, "--out", tmp_path / "o")
-    assert r.exit_code == 1 and "not installed" in r.output and "dynmap train" in r.output
+    assert r.exit_code == 1 and "not installed" in r.output and "train_shipped_model.py" in r.output
     (tmp_path / "data").mkdir()
     (tmp_path / "data" / "light.pt").write_bytes(tiny_model.read_bytes())
     assert resolve.resolve_model("light") == tmp_path / "data" / "light.pt"

@@ -40,14 +40,11 @@ Backend = Literal["auto", "onnx", "torch"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
 
 TRAIN_HINT = {
-    "light": "dynmap train --data SIM/sequences/00 --format semantickitti --model light "
-             "--out runs/light, then dynmap export --model runs/light/best.pt "
-             "--out src/dynmap/data/light.onnx --half-checkpoint src/dynmap/data/light.pt",
-    "light-noint": "dynmap train --data SIM/sequences/00 --format semantickitti --model "
-                   "light --channels rangediff,height --out runs/light-noint, then dynmap "
-                   "export --model runs/light-noint/best.pt --out "
-                   "src/dynmap/data/light-noint.onnx --half-checkpoint "
-                   "src/dynmap/data/light-noint.pt",
+    "light": "python scripts/train_shipped_model.py --out runs/shipped --kitti "
+             "KITTI/object/training --install (README: How the shipped model was made)",
+    "light-noint": "python scripts/train_shipped_model.py --out runs/shipped --name "
+                   "light-noint --channels rangediff,height --kitti KITTI/object/training "
+                   "--install (README: How the shipped model was made)",
     "adapnet": "dynmap train --data KITTI/object/training --format kitti-object --model "
                "adapnet --device cuda --out runs/adapnet, then copy runs/adapnet/best.pt to "
                "{path} (or pass --model runs/adapnet/best.pt)",
