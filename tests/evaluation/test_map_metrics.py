@@ -126,7 +126,7 @@ def test_streaming_counts_match_evaluate_map():
     chunks = [(rng.uniform(-3, 3, (400, 3)), rng.integers(0, 3, 400)) for _ in range(5)]
     pts = np.concatenate([c[0] for c in chunks])
     lab = np.concatenate([c[1] for c in chunks])
-    counts = CellLabelCounts(0.5, compact_every=300)  # forces several compactions
+    counts = CellLabelCounts(0.5, capacity=16)  # forces several growth steps
     for p, lab_chunk in chunks:
         counts.add(p, lab_chunk)
     static_keys = np.unique(np.floor(pts[::3] / 0.5).astype(np.int64), axis=0)
@@ -151,3 +151,51 @@ def test_label_counts_sum_like_one_accumulator():
     for a, b in zip(whole.counts(), got, strict=True):
         np.testing.assert_array_equal(a, b)
     assert len(CellLabelCounts.merge([CellLabelCounts(0.5)]).counts()[0]) == 0
+
+
+def _plain_counts(pts, lab, v):
+    """The old way: cells of all labelled points by np.unique over (N, 3) keys."""
+    keep = lab != 2
+    keys = np.floor(pts[keep] / v).astype(np.int64)
+    cells, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    return (cells, np.bincount(inv, lab[keep] == 0, len(cells)).astype(np.int64),
+            np.bincount(inv, lab[keep] == 1, len(cells)).astype(np.int64))
+
+
+def test_hashed_counts_equal_the_plain_unique_counts():
+    rng = np.random.default_rng(7)
+    counts = CellLabelCounts(0.25, capacity=16)
+    pts_all, lab_all = [], []
+    for scale in (0.3, 3.0, 40.0, 3000.0):  # from one cell to cells far apart
+        pts = rng.normal(0, scale, (2000, 3))
+        pts[:50] = np.floor(pts[:50] / 0.25) * 0.25  # points on cell faces
+        pts[50:60] = -pts[50:60]
+        lab = rng.integers(0, 3, 2000).astype(np.int64)
+        counts.add(pts, lab)
+        pts_all.append(pts)
+        lab_all.append(lab)
+    ref = _plain_counts(np.concatenate(pts_all), np.concatenate(lab_all), 0.25)
+    for a, b in zip(counts.counts(), ref, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_changes_since_replay_and_bad_input():
+    rng = np.random.default_rng(3)
+    live = CellLabelCounts(0.5, capacity=16)
+    replay = CellLabelCounts(0.5)
+    for _ in range(4):
+        epoch = live.next_epoch()
+        live.add(rng.normal(0, 4, (300, 3)), rng.integers(0, 3, 300))
+        cells, n_s, n_d = live.changes_since(epoch)
+        assert 0 < len(cells) <= len(live)
+        replay.set_counts(cells, n_s, n_d)
+        for a, b in zip(live.counts(), replay.counts(), strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert len(live.changes_since(live.epoch)[0]) == 0
+    with pytest.raises(ValueError, match="labels must be"):
+        live.add(np.zeros((2, 3)), np.array([0, 7]))
+    with pytest.raises(ValueError, match="NaN"):
+        live.add(np.full((1, 3), np.nan), np.array([0]))
+    with pytest.raises(ValueError, match="outside the range"):
+        live.add(np.array([[0.0, 0.0, 1e7]]), np.array([1]))

@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from dynmap.evaluation import cell_counts as _cc
 from dynmap.mapping.cells import pack_keys
 
 __all__ = [
@@ -238,45 +239,102 @@ class CellLabelCounts:
     """Streaming ground truth: per cell, how many labelled static and dynamic points fell in
     it, accumulated scan by scan so a long sequence never holds all its points at once.
 
-    Gives the same figures as :func:`evaluate_map` on the concatenated points (the point
-    figures only depend on the per-cell counts, since a point is kept when its cell is).
+    The cells live in a hash table of packed int64 keys (:mod:`dynmap.evaluation.cell_counts`):
+    adding a scan costs O(its points) (a 120k-point scan in about a millisecond), whatever
+    the map's size; only :meth:`counts` sorts. Gives the same figures as
+    :func:`evaluate_map` on the concatenated points (the point figures only depend on the
+    per-cell counts, since a point is kept when its cell is).
+
+    Every change is stamped with the current epoch (:meth:`next_epoch`), so a checkpoint
+    writes only the cells changed since the last one (:meth:`changes_since`) and a resumed
+    run replays them (:meth:`set_counts`).
+
+    Args:
+        voxel_size: cell edge [m].
+        capacity: initial number of cells the table holds before it grows (doubling).
     """
 
-    def __init__(self, voxel_size: float, compact_every: int = 4_000_000) -> None:
+    def __init__(self, voxel_size: float, capacity: int = 1 << 16) -> None:
         self.voxel_size = _check_voxel(voxel_size)
-        self._compact_every = compact_every
-        self._parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self._pending = 0
+        size = 16
+        while _cc.max_load(size) < capacity:
+            size *= 2
+        self._alloc(size)
+        self.epoch = 1
+        self._sorted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def _alloc(self, size: int) -> None:
+        self._bits = size.bit_length() - 1
+        self._keys = np.full(size, _cc.EMPTY, np.int64)
+        self._counts = np.zeros((size, 2), np.int32)
+        self._epochs = np.zeros(size, np.int32)
+        self._used = np.zeros(1, np.int64)
+
+    def _grow(self) -> None:
+        keys, counts, epochs = self._keys, self._counts, self._epochs
+        used = int(self._used[0])
+        self._alloc(2 * len(keys))
+        _cc.rehash_kernel(keys, counts, epochs, self._keys, self._counts, self._epochs,
+                          self._bits)
+        self._used[0] = used
+
+    def __len__(self) -> int:
+        return int(self._used[0])
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the table."""
+        return int(self._keys.nbytes + self._counts.nbytes + self._epochs.nbytes)
 
     def add(self, points_world, labels) -> None:
         """Add one scan's (N, 3) world points with (N,) labels 0/1/2 (2 is left out)."""
-        pts, lab = _labelled(points_world, labels)
+        pts = np.asarray(points_world)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points_world must have shape (N, 3), got {pts.shape}")
+        lab = np.asarray(labels)
+        if lab.shape != (len(pts),):
+            raise ValueError(f"labels must have shape ({len(pts)},), got {lab.shape}")
         if len(pts) == 0:
             return
-        keys = np.floor(pts / self.voxel_size).astype(np.int64)
-        self._push(keys, (lab == 0).astype(np.int64), (lab == 1).astype(np.int64))
+        if not np.issubdtype(lab.dtype, np.integer) or lab.min() < 0 or lab.max() > 2:
+            bad = lab[~np.isin(lab, (0, 1, 2))]
+            raise ValueError("labels must be 0 (static), 1 (dynamic) or 2 (ignore); got "
+                             f"{np.unique(bad)[:5].tolist()}")
+        if not np.isfinite(pts).all():
+            raise ValueError("points_world contains NaN or infinite coordinates")
+        pts = np.ascontiguousarray(pts, dtype=np.float64)
+        lab = np.ascontiguousarray(lab, dtype=np.uint8)
+        self._sorted = None
+        start = 0
+        while True:
+            start = _cc.count_points_kernel(pts, lab, self.voxel_size, self._keys,
+                                            self._counts, self._epochs, self.epoch,
+                                            self._used, self._bits, start)
+            if start < 0:
+                raise ValueError(f"point {pts[-1 - start].tolist()} lies outside the range "
+                                 f"of cells that can be counted (|index| < {_cc.LIMIT})")
+            if start >= len(pts):
+                return
+            self._grow()
 
-    def _push(self, keys, n_sta, n_dyn) -> None:
-        cells, inverse = np.unique(keys, axis=0, return_inverse=True)
-        inverse = inverse.ravel()
-        self._parts.append((cells, np.bincount(inverse, n_sta, len(cells)).astype(np.int64),
-                            np.bincount(inverse, n_dyn, len(cells)).astype(np.int64)))
-        self._pending += len(cells)
-        if self._pending > self._compact_every and len(self._parts) > 1:
-            self._compact()
-
-    def _compact(self) -> None:
-        keys = np.concatenate([p[0] for p in self._parts])
-        sta = np.concatenate([p[1] for p in self._parts])
-        dyn = np.concatenate([p[2] for p in self._parts])
-        self._parts = []
-        self._pending = 0
-        self._push(keys, sta, dyn)
+    def _add_packed(self, keys, n_static, n_dynamic, overwrite: bool) -> None:
+        self._sorted = None
+        n_sta = np.ascontiguousarray(n_static, np.int32)
+        n_dyn = np.ascontiguousarray(n_dynamic, np.int32)
+        start = 0
+        while True:
+            start = _cc.add_counts_kernel(keys, n_sta, n_dyn, overwrite, self._keys,
+                                          self._counts, self._epochs, self.epoch,
+                                          self._used, self._bits, start)
+            if start >= len(keys):
+                return
+            self._grow()
 
     @classmethod
     def from_counts(cls, voxel_size: float, cells, n_static, n_dynamic) -> CellLabelCounts:
         """Rebuild from :meth:`counts` output (a checkpoint, or a worker's partial)."""
-        out = cls(voxel_size)
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
+        out = cls(voxel_size, capacity=max(16, len(cells)))
         out.add_counts(cells, n_static, n_dynamic)
         return out
 
@@ -284,7 +342,25 @@ class CellLabelCounts:
         """Add per-cell counts (:meth:`counts` output of another accumulator)."""
         cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
         if len(cells):
-            self._push(cells, np.asarray(n_static, np.int64), np.asarray(n_dynamic, np.int64))
+            self._add_packed(_cc.pack_cells(cells), n_static, n_dynamic, overwrite=False)
+
+    def set_counts(self, cells, n_static, n_dynamic) -> None:
+        """Set the counts of the given cells (replaying :meth:`changes_since` output)."""
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
+        if len(cells):
+            self._add_packed(_cc.pack_cells(cells), n_static, n_dynamic, overwrite=True)
+
+    def next_epoch(self) -> int:
+        """Start a new epoch (e.g. right after a checkpoint); returns the finished one."""
+        self.epoch += 1
+        return self.epoch - 1
+
+    def changes_since(self, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(cells (K, 3) int64, static counts (K,), dynamic counts (K,)) of the cells changed
+        after ``epoch`` (their current counts, in table order)."""
+        sel = np.flatnonzero((self._epochs > epoch) & (self._keys != _cc.EMPTY))
+        return (_cc.unpack_cells(self._keys[sel]), self._counts[sel, 0].astype(np.int64),
+                self._counts[sel, 1].astype(np.int64))
 
     @classmethod
     def merge(cls, parts: Sequence[CellLabelCounts]) -> CellLabelCounts:
@@ -292,21 +368,26 @@ class CellLabelCounts:
         the same counts as one accumulator fed every scan."""
         if not parts:
             raise ValueError("nothing to merge")
-        out = cls(parts[0].voxel_size)
+        out = cls(parts[0].voxel_size, capacity=max(16, max(len(p) for p in parts)))
         for part in parts:
             if part.voxel_size != out.voxel_size:
                 raise ValueError(f"cannot merge ground truth at voxel sizes {out.voxel_size} "
                                  f"and {part.voxel_size}")
-            out.add_counts(*part.counts())
+            sel = np.flatnonzero(part._keys != _cc.EMPTY)
+            if len(sel):
+                out._add_packed(part._keys[sel], part._counts[sel, 0], part._counts[sel, 1],
+                                overwrite=False)
         return out
 
     def counts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(cells (K, 3) int64 sorted, static point counts (K,), dynamic point counts (K,))."""
-        if not self._parts:
-            return np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
-        if len(self._parts) > 1:
-            self._compact()
-        return self._parts[0]
+        if self._sorted is None:
+            sel = np.flatnonzero(self._keys != _cc.EMPTY)
+            sel = sel[np.argsort(self._keys[sel])]
+            self._sorted = (_cc.unpack_cells(self._keys[sel]),
+                            self._counts[sel, 0].astype(np.int64),
+                            self._counts[sel, 1].astype(np.int64))
+        return self._sorted
 
     def ground_truth(self, mixed: str = "exclude") -> GroundTruthCells:
         """Ground-truth cells by the same rules as :func:`ground_truth_cells`."""

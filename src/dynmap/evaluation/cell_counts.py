@@ -1,0 +1,135 @@
+"""The kernels behind :class:`~dynmap.evaluation.map_metrics.CellLabelCounts`: labelled points
+counted per cell in an open-addressing hash table of packed int64 cell keys (numba), so a
+scan costs O(its points), never O(map).
+
+Cell keys are packed with an offset, ``((kx + 2^20) << 42) | ((ky + 2^20) << 21) |
+(kz + 2^20)``, so they are non-negative and sort like the cells (x, then y, then z); every
+index must lie in [-2^20, 2^20) (262 km at 0.25 m). Each slot holds the key (int64), the
+static and dynamic point counts (int32: 2^31 points in one cell is beyond any sequence) and
+the epoch of its last change (int32; what a checkpoint writes): 20 bytes, at a load of at
+most 0.7 (linear probing stays short there), so 29-57 bytes per labelled cell.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["EMPTY", "LIMIT", "max_load", "pack_cells", "unpack_cells"]
+
+BITS = 21
+LIMIT = 1 << (BITS - 1)
+MASK = (1 << BITS) - 1
+EMPTY = -1
+_BITS, _LIMIT, _MASK, _EMPTY = BITS, LIMIT, MASK, EMPTY  # numba reads module globals
+
+
+def pack_cells(cells: np.ndarray) -> np.ndarray:
+    """(K, 3) int64 cells in [-2^20, 2^20) → (K,) int64 keys that sort like the cells."""
+    c = np.asarray(cells, dtype=np.int64).reshape(-1, 3) + LIMIT
+    if c.size and (c.min() < 0 or c.max() > MASK):
+        raise ValueError(f"cell indices must lie in [-{LIMIT}, {LIMIT}) to be counted")
+    return (c[:, 0] << (2 * BITS)) | (c[:, 1] << BITS) | c[:, 2]
+
+
+def unpack_cells(keys: np.ndarray) -> np.ndarray:
+    """(K,) keys of :func:`pack_cells` → (K, 3) int64 cells."""
+    k = np.asarray(keys, dtype=np.int64)
+    return np.stack([(k >> (2 * BITS)) & MASK, (k >> BITS) & MASK, k & MASK], axis=1) - LIMIT
+
+
+@njit(cache=True, nogil=True)
+def max_load(size):
+    """Entries a table of ``size`` slots may hold."""
+    return (size * 7) // 10
+
+
+@njit(cache=True, nogil=True)
+def _slot(key, bits):
+    h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
+    return np.int64(h >> np.uint64(64 - bits))
+
+
+@njit(cache=True, nogil=True)
+def _find_or_insert(key, keys, used, bits):
+    """Slot of ``key``, claiming an empty one (the caller keeps the load below 0.7)."""
+    mask = (np.int64(1) << bits) - 1
+    h = _slot(key, bits)
+    while True:
+        k = keys[h]
+        if k == key:
+            return h
+        if k == _EMPTY:
+            keys[h] = key
+            used[0] += 1
+            return h
+        h = (h + 1) & mask
+
+
+@njit(cache=True, nogil=True)
+def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch, used, bits,
+                        start):
+    """Count points ``start …`` (labels 0 static, 1 dynamic; 2 skipped) in their cells
+    ``floor(x / voxel_size)``.
+
+    Returns the first point not counted: ``len(points)`` when done, a smaller index when the
+    table needs to grow first, ``-1 - i`` when point ``i`` lies outside the packable range.
+    """
+    limit = max_load(keys.shape[0])
+    last_key = np.int64(_EMPTY)  # consecutive points of a scan often share a cell
+    h = np.int64(0)
+    for i in range(start, points.shape[0]):
+        lab = labels[i]
+        if lab > 1:
+            continue
+        if used[0] >= limit:
+            return i
+        kx = np.int64(np.floor(points[i, 0] / voxel_size)) + _LIMIT
+        ky = np.int64(np.floor(points[i, 1] / voxel_size)) + _LIMIT
+        kz = np.int64(np.floor(points[i, 2] / voxel_size)) + _LIMIT
+        if kx < 0 or ky < 0 or kz < 0 or kx > _MASK or ky > _MASK or kz > _MASK:
+            return -1 - i
+        key = (kx << (2 * _BITS)) | (ky << _BITS) | kz
+        if key != last_key:
+            h = _find_or_insert(key, keys, used, bits)
+            last_key = key
+        counts[h, lab] += 1
+        epochs[h] = epoch
+    return points.shape[0]
+
+
+@njit(cache=True, nogil=True)
+def add_counts_kernel(cell_keys, n_static, n_dynamic, overwrite, keys, counts, epochs, epoch,
+                      used, bits, start):
+    """Add (or, with ``overwrite``, set) the counts of packed cells ``start …``; returns the
+    first one not done (the table needs to grow first) or ``len(cell_keys)``."""
+    limit = max_load(keys.shape[0])
+    for i in range(start, cell_keys.shape[0]):
+        if used[0] >= limit:
+            return i
+        h = _find_or_insert(cell_keys[i], keys, used, bits)
+        if overwrite:
+            counts[h, 0] = n_static[i]
+            counts[h, 1] = n_dynamic[i]
+        else:
+            counts[h, 0] += n_static[i]
+            counts[h, 1] += n_dynamic[i]
+        epochs[h] = epoch
+    return cell_keys.shape[0]
+
+
+@njit(cache=True, nogil=True)
+def rehash_kernel(keys, counts, epochs, new_keys, new_counts, new_epochs, bits):
+    """Move every entry of one table into a larger empty one."""
+    mask = (np.int64(1) << bits) - 1
+    for s in range(keys.shape[0]):
+        key = keys[s]
+        if key == _EMPTY:
+            continue
+        h = _slot(key, bits)
+        while new_keys[h] != _EMPTY:
+            h = (h + 1) & mask
+        new_keys[h] = key
+        new_counts[h, 0] = counts[s, 0]
+        new_counts[h, 1] = counts[s, 1]
+        new_epochs[h] = epochs[s]
