@@ -170,11 +170,14 @@ def surface_free_fraction(points, normals, margin: float) -> np.ndarray:
     return np.clip(free, 0.0, 1.0).astype(np.float32)
 
 
-def _check_points(name: str, points) -> np.ndarray:
+def _check_points(name: str, points, keep_float32: bool = False) -> np.ndarray:
+    """(N, 3) finite points as contiguous float64 (``keep_float32``: float32 stays float32,
+    which the insertion kernels convert exactly, without a float64 copy of the scan)."""
     a = np.asarray(points)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
-    a = np.ascontiguousarray(a, dtype=np.float64)
+    dtype = np.float32 if keep_float32 and a.dtype == np.float32 else np.float64
+    a = np.ascontiguousarray(a, dtype=dtype)
     if not np.isfinite(a).all():  # whole-array check first: the per-row one is 30x slower
         bad = int((~np.isfinite(a).all(axis=1)).sum())
         raise ValueError(f"{name} has {bad} rows with NaN or infinite coordinates; "

@@ -53,15 +53,23 @@ from dynmap.mapping.cells import (
     surface_free_fraction,
 )
 from dynmap.mapping.config import MAP_PRESETS, MapConfig, map_config
+from dynmap.mapping.insertion import (
+    ALL,
+    NEGATIVE,
+    POSITIVE,
+    SLAB,
+    insert_beams,
+    merge_private_blocks,
+    split_balance,
+    stamp_hits,
+)
 from dynmap.mapping.kernels import (
     EMPTY,
     LIMIT,
     _accumulate_cells_kernel,
     _add_blocks_kernel,
     _flat_index_kernel,
-    _insert_kernel,
     _rebuild_table,
-    _stamp_kernel,
 )
 
 __all__ = [
@@ -77,9 +85,21 @@ __all__ = [
     "surface_free_fraction",
 ]
 
-_NO_FREE = np.zeros(0, dtype=np.float32)
 _EMPTY_DIRS = np.zeros((0, 3), dtype=np.float64)
 _EMPTY_P = np.zeros(0, dtype=np.float32)
+_NO_NORMALS = np.zeros((0, 3), dtype=np.float32)
+#: the private-allocation argument of a one-thread insertion (none)
+_NO_PRIVATE = (np.zeros(1, np.int64), np.zeros(1, np.int32), np.zeros(1, np.int64), 0, 0)
+_POOL: list = []
+
+
+def _helper_pool():
+    """The thread that runs the second half of two-thread insertions (one per process)."""
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynmap-grid"))
+    return _POOL[0]
 
 
 # ----------------------------------------------------------------------------- the map
@@ -90,62 +110,83 @@ class CountingGrid:
 
     Args:
         config: map settings; defaults to :class:`MapConfig` ().
-        capacity_blocks: initial block capacity (grows by doubling as needed).
+        capacity_blocks: initial block capacity (grows by half as needed).
+        threads: threads one scan's insertion may use (1 or 2; see
+            :mod:`dynmap.mapping.insertion`); the map is the same bit for bit.
     """
 
-    def __init__(self, config: MapConfig | None = None, capacity_blocks: int = 1024) -> None:
+    #: scans with fewer beams are inserted by one thread (starting a second costs more)
+    parallel_min_beams = 8192
+    #: blocks a thread may allocate in one round of a two-thread insertion
+    private_blocks = 8192
+
+    def __init__(self, config: MapConfig | None = None, capacity_blocks: int = 1024,
+                 threads: int = 1) -> None:
         self.config = config if config is not None else MapConfig()
         self._shift = int(self.config.block_size).bit_length() - 1
         self._ncell = 1 << (3 * self._shift)
+        self._words = max(1, self._ncell // 64)  # 64-bit words of a block's hit mask
         self._nblk = np.zeros(1, dtype=np.int64)
-        self._scan_id = 0  # stamps of hit_precedence; only ever grows
+        self._scan_id = 0  # scans inserted; stamps each block's last write ("touch")
+        self.threads = int(threads)
         cap = max(16, int(capacity_blocks))
-        self._alloc(cap)
-
-    # -- storage ---------------------------------------------------------------------------
-
-    def _alloc(self, cap: int) -> None:
-        track = self.config.track_probability
         self._cap = cap
+        track = self.config.track_probability
+        prec = self.config.hit_precedence
         self._alpha = np.zeros(cap * self._ncell, dtype=np.float32)
         self._beta = np.zeros(cap * self._ncell, dtype=np.float32)
         self._sum_p = np.zeros(cap * self._ncell if track else 0, dtype=np.float32)
         self._end_count = np.zeros(cap * self._ncell if track else 0, dtype=np.float32)
-        self._stamp = np.zeros(cap * self._ncell if self.config.hit_precedence else 0,
-                               dtype=np.int32)
         self._blocks = np.zeros((cap, 3), dtype=np.int32)
+        self._touch = np.zeros(cap, dtype=np.int32)
+        self._masks = np.zeros(cap * self._words if prec else 0, dtype=np.uint64)
+        self._mask_scan = np.zeros(cap if prec else 0, dtype=np.int32)
         self._bits = max(4, int(math.ceil(math.log2(2 * cap))))
         self._table_keys = np.full(1 << self._bits, EMPTY, dtype=np.int64)
         self._table_vals = np.zeros(1 << self._bits, dtype=np.int32)
+        self._private = None  # per-thread allocation tables of a two-thread insertion
+
+    # -- storage ---------------------------------------------------------------------------
+
+    def _arrays(self) -> tuple:
+        """The arrays the kernels take (:mod:`dynmap.mapping.insertion`, ``G``)."""
+        return (self._alpha, self._beta, self._sum_p, self._end_count, self._blocks,
+                self._nblk, self._table_keys, self._table_vals, self._touch, self._masks,
+                self._mask_scan)
 
     def _grow(self, min_cap: int) -> None:
-        """Enlarge the block capacity to at least ``min_cap`` (doubling), keeping contents."""
+        """Enlarge the block capacity to at least ``min_cap`` (by half, not doubling, so at
+        most a third of the allocation is unused), keeping contents.
+
+        The arrays are resized in place where nothing else holds them (``realloc``: large
+        blocks move by remapping pages, so growing needs no second copy of the map)."""
         if min_cap <= self._cap:
             return
-        cap = self._cap
-        while cap < min_cap:
-            cap *= 2
-        n = int(self._nblk[0])
-        used = n * self._ncell
-
-        def grown(a: np.ndarray) -> np.ndarray:
-            if a.size == 0:
-                return a
-            out = np.zeros(cap * self._ncell, dtype=a.dtype)
-            out[:used] = a[:used]
-            return out
-
-        self._alpha = grown(self._alpha)
-        self._beta = grown(self._beta)
-        self._sum_p = grown(self._sum_p)
-        self._end_count = grown(self._end_count)
-        self._stamp = grown(self._stamp)
-        blocks = np.zeros((cap, 3), dtype=np.int32)
-        blocks[:n] = self._blocks[:n]
-        self._blocks = blocks
+        cap = max(int(min_cap), self._cap + self._cap // 2)
+        for name, per_block in (("_alpha", self._ncell), ("_beta", self._ncell),
+                                ("_sum_p", self._ncell), ("_end_count", self._ncell),
+                                ("_touch", 1), ("_masks", self._words), ("_mask_scan", 1),
+                                ("_blocks", 1)):
+            if getattr(self, name).size:
+                self._resize(name, cap * per_block)
         self._cap = cap
         self._bits = max(4, int(math.ceil(math.log2(2 * cap))))
-        self._table_keys, self._table_vals = _rebuild_table(self._blocks, n, self._bits)
+        self._table_keys, self._table_vals = _rebuild_table(self._blocks, self.num_blocks,
+                                                            self._bits)
+
+    def _resize(self, name: str, n: int) -> None:
+        """Grow array attribute ``name`` to ``n`` rows, zero-filled: in place when this grid
+        holds the only reference (``ndarray.resize``), else by copying."""
+        a = getattr(self, name)
+        setattr(self, name, None)  # so that ``a`` is the only reference left
+        shape = (n, *a.shape[1:])
+        try:
+            a.resize(shape, refcheck=True)
+        except ValueError:  # someone holds a view: copy
+            out = np.zeros(shape, dtype=a.dtype)
+            out[:len(a)] = a
+            a = out
+        setattr(self, name, a)
 
     # -- properties ------------------------------------------------------------------------
 
@@ -171,9 +212,7 @@ class CountingGrid:
     @property
     def memory_bytes(self) -> int:
         """Bytes held by the map's arrays (allocated capacity, not just used blocks)."""
-        return int(sum(a.nbytes for a in (self._alpha, self._beta, self._sum_p,
-                                          self._end_count, self._stamp, self._blocks,
-                                          self._table_keys, self._table_vals)))
+        return int(sum(a.nbytes for a in self._arrays() if isinstance(a, np.ndarray)))
 
     def block_keys(self) -> np.ndarray:
         """(B, 3) int64 coordinates of the allocated blocks (block = cell >> log2(block_size))."""
@@ -199,39 +238,84 @@ class CountingGrid:
                              f"map's extent ({limit:.0f} m at voxel_size {self.voxel_size} m, "
                              f"block_size {self.block_size})")
 
-    def _run(self, rot, trans, transform, pts, pp, dirs, free=None) -> None:
+    def _run(self, rot, trans, transform, pts, pp, dirs, normals) -> None:
         cfg = self.config
-        if free is None:
-            free = _NO_FREE
         if not cfg.insert_no_return_beams:
             dirs = _EMPTY_DIRS
-        args = (float(cfg.voxel_size), rot, trans, transform, pts, pp, dirs)
-        ranges = (float(cfg.max_range), float(cfg.min_range), cfg.far_points_as_max_range,
-                  self._no_return_range)
+        if normals is None or cfg.surface_margin <= 0:
+            normals = _NO_NORMALS
+        beams = (float(cfg.voxel_size), rot, trans, transform, pts, pp, dirs, normals,
+                 float(cfg.surface_margin), float(cfg.max_range), float(cfg.min_range),
+                 cfg.far_points_as_max_range, self._no_return_range)
         self._scan_id += 1
         if cfg.hit_precedence:
             start = 0
             while start < len(pts):
-                start = _stamp_kernel(self._stamp, self._scan_id, self._blocks, self._nblk,
-                                      self._cap, self._table_keys, self._table_vals,
-                                      self._bits, self._shift, int(cfg.hit_inflation), *args,
-                                      start, *ranges)
+                start = stamp_hits(self._arrays(), self._bits, self._shift, self._cap,
+                                   self._scan_id, int(cfg.hit_inflation), *beams[:7],
+                                   *beams[9:], start)
                 if start < len(pts):
-                    self._grow(2 * self._cap)
-        total = len(pts) + len(dirs)
+                    self._grow(self._cap + 27 * 64)
+        if self.threads > 1 and len(pts) + len(dirs) >= self.parallel_min_beams:
+            balance = split_balance(beams[0], rot, transform, trans, pts, dirs,
+                                    self._no_return_range)
+            axis = int(abs(balance[2] - balance[3]) < abs(balance[0] - balance[1]))
+            self._insert_two_threads(beams, axis)
+            self._insert(beams, axis, SLAB)
+        else:
+            self._insert(beams, 0, ALL)
+
+    def _insert(self, beams, axis: int, side: int) -> None:
+        """All beams on one thread (``side`` ALL), or phase 2 (SLAB)."""
+        total = len(beams[4]) + len(beams[6])
         start = 0
         while True:
-            start = _insert_kernel(
-                self._alpha, self._beta, self._sum_p, self._end_count, cfg.track_probability,
-                self._stamp, self._scan_id, cfg.hit_precedence, free,
-                self._blocks, self._nblk, self._cap, self._table_keys, self._table_vals,
-                self._bits, self._shift, *args, start, *ranges)
+            start = insert_beams(self._arrays(), self._bits, self._shift, self._cap,
+                                 self._scan_id, self.config.track_probability,
+                                 self.config.hit_precedence, _NO_PRIVATE, 0, *beams, axis,
+                                 side, start)
             if start >= total:
                 return
-            self._grow(2 * self._cap)
+            self._grow(self._cap + 64)
+
+    def _private_tables(self):
+        if self._private is None:
+            bits = int(2 * self.private_blocks - 1).bit_length()
+            self._private = [(np.full(1 << bits, EMPTY, np.int64), np.zeros(1 << bits, np.int32),
+                              np.zeros(1, np.int64), bits) for _ in range(2)]
+        return self._private
+
+    def _insert_two_threads(self, beams, axis: int) -> None:
+        """Phase 1 (:mod:`dynmap.mapping.insertion`): the negative beams here, the positive
+        ones on the helper thread, each allocating blocks privately; then merge them."""
+        total = len(beams[4]) + len(beams[6])
+        pos = [0, 0]
+        tables = self._private_tables()
+        while pos[0] < total or pos[1] < total:
+            budget = min(self.private_blocks, (self._cap - self.num_blocks) // 2)
+            if budget < 256:
+                self._grow(self._cap + 2 * self.private_blocks)
+                continue
+            privates = []
+            for t, (keys, vals, count, bits) in enumerate(tables):
+                keys.fill(EMPTY)
+                count[0] = 0
+                privates.append((keys, vals, count, bits, self.num_blocks + t * budget))
+
+            args = (self._arrays(), self._bits, self._shift, self._cap, self._scan_id,
+                    self.config.track_probability, self.config.hit_precedence)
+            helper = _helper_pool().submit(insert_beams, *args, privates[1], budget, *beams,
+                                           axis, POSITIVE, pos[1]) if pos[1] < total else None
+            end0 = insert_beams(*args, privates[0], budget, *beams, axis, NEGATIVE, pos[0]) \
+                if pos[0] < total else total
+            end1 = helper.result() if helper is not None else total
+            merge_private_blocks(self._arrays(), self._bits, self._shift,
+                                 self.config.track_probability, privates[1][4],
+                                 int(tables[0][2][0]), int(tables[1][2][0]))
+            pos = [end0, end1]
 
     def _prepare(self, points, p, no_return_dirs):
-        pts = _check_points("points", points)
+        pts = _check_points("points", points, keep_float32=True)
         pp = _check_probability(p, len(pts)) if p is not None else np.zeros(len(pts),
                                                                             np.float32)
         if no_return_dirs is None:
@@ -243,6 +327,14 @@ class CountingGrid:
                 raise ValueError("no_return_dirs contains zero-length directions")
             dirs = np.ascontiguousarray(dirs / norm[:, None])
         return pts, pp, dirs
+
+    def _normals(self, normals, n: int):
+        if normals is None or self.config.surface_margin <= 0:
+            return None
+        nrm = np.asarray(normals)
+        if nrm.shape != (n, 3):
+            raise ValueError(f"normals must be {(n, 3)}, got {nrm.shape}")
+        return np.ascontiguousarray(nrm, dtype=np.float32)
 
     def insert_scan(self, points, pose, p=None, no_return_dirs=None, normals=None) -> None:
         """Insert one scan given in the sensor frame.
@@ -266,10 +358,7 @@ class CountingGrid:
         rot = np.ascontiguousarray(T[:3, :3])
         trans = np.ascontiguousarray(T[:3, 3])
         self._check_extent(trans)
-        free = None
-        if self.config.surface_margin > 0:
-            free = surface_free_fraction(pts, normals, self.config.surface_margin)
-        self._run(rot, trans, True, pts, pp, dirs, free)
+        self._run(rot, trans, True, pts, pp, dirs, self._normals(normals, len(pts)))
 
     def insert_world(self, points_world, origin, p=None, no_return_dirs=None,
                      normals=None) -> None:
@@ -290,10 +379,8 @@ class CountingGrid:
             raise ValueError(f"origin must be 3 finite coordinates, got {origin!r}")
         pts, pp, dirs = self._prepare(points_world, p, no_return_dirs)
         self._check_extent(o)
-        free = None
-        if self.config.surface_margin > 0:
-            free = surface_free_fraction(pts - o, normals, self.config.surface_margin)
-        self._run(np.eye(3), np.ascontiguousarray(o), False, pts, pp, dirs, free)
+        self._run(np.eye(3), np.ascontiguousarray(o), False, pts, pp, dirs,
+                  self._normals(normals, len(pts)))
 
     # -- combination -----------------------------------------------------------------------
 
@@ -405,7 +492,7 @@ class CountingGrid:
             start = _accumulate_cells_kernel(
                 grid._alpha, grid._beta, grid._sum_p, grid._end_count, cfg.track_probability,
                 grid._blocks, grid._nblk, grid._cap, grid._table_keys, grid._table_vals,
-                grid._bits, grid._shift, k, a, b, sp, cnt, has_p, start)
+                grid._bits, grid._shift, k, a, b, sp, cnt, has_p, False, start)
             if start >= m:
                 return grid
             grid._grow(2 * grid._cap)

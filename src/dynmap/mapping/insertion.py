@@ -1,0 +1,552 @@
+"""The numba kernels that insert a scan's beams into the counting grid
+(:mod:`dynmap.mapping.grid`): eqs. 2-4 per beam, the `dynmap` preset's surface margin and hit
+precedence, and the split of one scan's beams over two threads.
+
+One idea, kept in one module: a beam walk (:func:`insert_beams`) that touches each cell of the
+beam once, with block-local coordinates, unrolled by hand (the common single-axis steps get
+their own branches), and that writes only the cells whose index on one axis lies in a window
+``[lo, hi]``. That window is what lets two threads insert one scan without locks and with the
+single-threaded result, bit for bit:
+
+* the cells of the slab ``c = c0`` (``c0`` the origin's cell index on the split axis, x or y)
+  are *shared*; the cells with ``c < c0`` are reached only by beams whose direction on that
+  axis is negative, those with ``c > c0`` only by beams whose direction is positive (a ray
+  from the origin never comes back across the slab);
+* phase 1: one thread walks the negative beams writing ``c < c0``, the other the positive
+  beams writing ``c > c0``, both in beam order; phase 2 (one thread) walks every beam's
+  prefix inside the slab, in beam order.
+
+So every cell sees exactly the updates, in exactly the order (beam order), of the
+sequential walk: the float32 sums are the same. Blocks that phase 1 has to allocate go to
+per-thread slot ranges and private hash tables (the shared table is only read), and are
+moved into the shared table afterwards (:func:`merge_private_blocks`); a block that both
+threads allocated holds cells of only one side in each copy, so adding the copies adds
+zeros.
+
+Hit precedence: a scan's hit cells (and with inflation the cube around them) are marked
+first (:func:`stamp_hits`) in a 1-bit-per-cell mask per block, valid for the scan whose id
+the block carries (``mask_scan``), so no per-cell stamp is kept and nothing needs clearing.
+Every write also stamps its block's ``touch`` with the scan id: what changed since a
+checkpoint.
+
+The grid's arrays travel as one tuple ``G = (alpha, beta, sum_p, end_count, blocks, nblk,
+table_keys, table_vals, touch, masks, mask_scan)``; a thread's private allocation as
+``P = (keys, vals, count, bits, first slot)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from dynmap.mapping.kernels import _EMPTY, _find, _find_or_insert, _pack, _slot
+from dynmap.mapping.traversal import _dda_setup
+
+__all__ = ["insert_beams", "merge_private_blocks", "split_balance", "stamp_hits"]
+
+#: ``side`` of :func:`insert_beams`: every cell (one thread), the two halves of phase 1, the
+#: shared slab of phase 2
+ALL, NEGATIVE, POSITIVE, SLAB = 0, -1, 1, 2
+_ALL, _NEGATIVE, _POSITIVE, _SLAB = ALL, NEGATIVE, POSITIVE, SLAB
+_FAR = np.int64(1) << 40
+
+
+@njit(cache=True, nogil=True)
+def _beam_end(i, points, p, dirs, rot, ox, oy, oz, transform, max_range, min_range,
+              far_as_max_range, no_return_range):
+    """End of beam ``i`` (points first, then no-return directions) after the range rules.
+
+    Returns (valid, hit, w, ex, ey, ez): ``valid`` False for a dropped beam, ``hit`` False for
+    a maximum-range beam (cut at max_range), ``w`` its p.
+    """
+    npts = points.shape[0]
+    if i < npts:
+        qx = np.float64(points[i, 0])
+        qy = np.float64(points[i, 1])
+        qz = np.float64(points[i, 2])
+        if transform:
+            ex = rot[0, 0] * qx + rot[0, 1] * qy + rot[0, 2] * qz + ox
+            ey = rot[1, 0] * qx + rot[1, 1] * qy + rot[1, 2] * qz + oy
+            ez = rot[2, 0] * qx + rot[2, 1] * qy + rot[2, 2] * qz + oz
+        else:
+            ex = qx
+            ey = qy
+            ez = qz
+        dx = ex - ox
+        dy = ey - oy
+        dz = ez - oz
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < min_range * min_range:
+            return False, False, np.float32(0.0), ex, ey, ez
+        if d2 > max_range * max_range:
+            if not far_as_max_range:
+                return False, False, np.float32(0.0), ex, ey, ez
+            s = max_range / math.sqrt(d2)
+            return True, False, np.float32(0.0), ox + dx * s, oy + dy * s, oz + dz * s
+        return True, True, np.float32(p[i]), ex, ey, ez
+    j = i - npts
+    qx = dirs[j, 0]
+    qy = dirs[j, 1]
+    qz = dirs[j, 2]
+    if transform:
+        ux = rot[0, 0] * qx + rot[0, 1] * qy + rot[0, 2] * qz
+        uy = rot[1, 0] * qx + rot[1, 1] * qy + rot[1, 2] * qz
+        uz = rot[2, 0] * qx + rot[2, 1] * qy + rot[2, 2] * qz
+    else:
+        ux = qx
+        uy = qy
+        uz = qz
+    return True, False, np.float32(0.0), ox + ux * no_return_range, \
+        oy + uy * no_return_range, oz + uz * no_return_range
+
+
+@njit(cache=True, nogil=True)
+def _free_fraction(i, points, normals, ox, oy, oz, transform, margin):
+    """:func:`dynmap.mapping.cells.surface_free_fraction` of point ``i`` (float32): the
+    fraction of the beam, from the sensor, that may clear cells."""
+    if transform:  # the point relative to the sensor, in the frame of its normal
+        e0 = np.float64(points[i, 0])
+        e1 = np.float64(points[i, 1])
+        e2 = np.float64(points[i, 2])
+    else:
+        e0 = np.float64(points[i, 0]) - ox
+        e1 = np.float64(points[i, 1]) - oy
+        e2 = np.float64(points[i, 2]) - oz
+    dist = abs(e2)  # unknown normals: a horizontal surface
+    if normals.shape[0] > 0:
+        n0 = np.float64(normals[i, 0])
+        n1 = np.float64(normals[i, 1])
+        n2 = np.float64(normals[i, 2])
+        length = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        if math.isfinite(length) and length > 1e-9:
+            dist = abs(e0 * n0 + e1 * n1 + e2 * n2) / length
+    if dist == 0.0:
+        return np.float32(0.0)
+    free = 1.0 - margin / dist
+    return np.float32(min(max(free, 0.0), 1.0))
+
+
+@njit(cache=True, nogil=True)
+def _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals, pcount,
+                  pbits, slot0):
+    """Slot of block (bx, by, bz) in phase 1: the shared table's, else this thread's own,
+    allocated in its slot range and private table where missing."""
+    b = _find(bx, by, bz, table_keys, table_vals, bits)
+    if b >= 0:
+        return b
+    key = _pack(bx, by, bz)
+    mask = (np.int64(1) << pbits) - 1
+    h = _slot(key, pbits)
+    while True:
+        k = pkeys[h]
+        if k == key:
+            return np.int64(pvals[h])
+        if k == _EMPTY:
+            b = slot0 + pcount[0]
+            pcount[0] += 1
+            pkeys[h] = key
+            pvals[h] = b
+            blocks[b, 0] = bx
+            blocks[b, 1] = by
+            blocks[b, 2] = bz
+            return b
+        h = (h + 1) & mask
+
+
+@njit(cache=True, nogil=True)
+def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budget, v, rot,
+                 trans, transform, points, p, dirs, normals, margin, max_range, min_range,
+                 far_as_max_range, no_return_range, axis, side, start):
+    """Apply eqs. 2-4 for beams ``start …`` (points first, then no-return directions).
+
+    ``side``: :data:`ALL` (every cell of every beam), :data:`NEGATIVE` / :data:`POSITIVE`
+    (phase 1: the beams going that way on ``axis``, cells beyond the origin's slab, blocks
+    allocated through ``P``) or :data:`SLAB` (phase 2). With ``precedence``, cells marked by
+    :func:`stamp_hits` for this scan get no β from its pass-throughs. With ``margin`` > 0 a
+    hit beam clears only the fraction :func:`_free_fraction` of its length.
+
+    Returns the index of the first beam not applied: ``len(points) + len(dirs)`` when all
+    were, otherwise the beam that might need more blocks than ``capacity`` (or, in phase 1,
+    ``budget`` private blocks) allows.
+    """
+    ox = trans[0]
+    oy = trans[1]
+    oz = trans[2]
+    npts = points.shape[0]
+    total = npts + dirs.shape[0]
+    o_axis = ox if axis == 0 else oy
+    c0 = np.int64(np.floor(o_axis / v))
+    lo = -_FAR
+    hi = _FAR
+    if side == _NEGATIVE:
+        hi = c0 - 1
+    elif side == _POSITIVE:
+        lo = c0 + 1
+    elif side == _SLAB:
+        lo = c0
+        hi = c0
+    alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals, touch, masks, \
+        mask_scan = G
+    pkeys, pvals, pcount, pbits, slot0 = P
+    private = pbits > 0
+    lmask = (np.int64(1) << shift) - 1
+    s2 = 2 * shift
+    s3 = 3 * shift
+    wshift = s3 - 6 if s3 > 6 else 0  # log2 of the 64-bit mask words per block
+    windowed = lo > -_FAR or hi < _FAR  # ownership can change along a beam
+    slab = side == _SLAB
+    # Consecutive beams of a scan start in the same block: remember it.
+    cbx = _FAR
+    cby = cbx
+    cbz = cbx
+    cblock = np.int64(0)
+    for i in range(start, total):
+        valid, hit, w, ex, ey, ez = _beam_end(i, points, p, dirs, rot, ox, oy, oz, transform,
+                                              max_range, min_range, far_as_max_range,
+                                              no_return_range)
+        if not valid:
+            continue
+        if side == _NEGATIVE or side == _POSITIVE:
+            d = (ex if axis == 0 else ey) - o_axis
+            if (side == _NEGATIVE and not d < 0.0) or (side == _POSITIVE and not d > 0.0):
+                continue
+        room = budget - pcount[0] if private else capacity - nblk[0]
+        tstop = np.inf
+        if hit and margin > 0.0:
+            fx = abs(ex - ox)
+            fy = abs(ey - oy)
+            fz = abs(ez - oz)
+            # Crossing times are scaled by the product of the non-zero |d| (_dda_setup).
+            tstop = _free_fraction(i, points, normals, ox, oy, oz, transform, margin) \
+                * ((fx if fx > 0.0 else 1.0) * (fy if fy > 0.0 else 1.0)
+                   * (fz if fz > 0.0 else 1.0))
+        (ix, iy, iz, sx, sy, sz, rx, ry, rz, tx, ty, tz, dtx, dty, dtz,
+         jx, jy, jz) = _dda_setup(ox, oy, oz, ex, ey, ez, v)
+        # A segment visits at most 1 + (block steps per axis) blocks.
+        if 1 + abs((jx >> shift) - (ix >> shift)) + abs((jy >> shift) - (iy >> shift)) \
+                + abs((jz >> shift) - (iz >> shift)) > room:
+            return i
+        ca = ix if axis == 0 else iy
+        sa = sx if axis == 0 else sy
+        own = lo <= ca <= hi
+        if slab and not own:
+            continue
+        bx = ix >> shift
+        by = iy >> shift
+        bz = iz >> shift
+        lx = ix & lmask
+        ly = iy & lmask
+        lz = iz & lmask
+        remaining = rx + ry + rz
+        have = False  # base / mon / mbase belong to block (bx, by, bz)
+        base = np.int64(0)
+        mbase = np.int64(0)
+        mon = False
+        if own:
+            if remaining == 0 and not hit:
+                continue  # a maximum-range beam shorter than one cell touches nothing
+            if bx == cbx and by == cby and bz == cbz:
+                b = cblock
+            else:
+                b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys,
+                                  pvals, pcount, pbits, slot0) if private else \
+                    _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
+                touch[b] = scan_id
+                cbx = bx
+                cby = by
+                cbz = bz
+                cblock = b
+            base = b << s3
+            mon = precedence and mask_scan[b] == scan_id
+            mbase = b << wshift
+            have = True
+        tcur = 0.0
+        jumped = False
+        while remaining > 0:
+            if tcur >= tstop:
+                # The rest of the beam runs close to the surface it hit: no more β.
+                jumped = True
+                break
+            if own:
+                li = (lx << s2) + (ly << shift) + lz
+                if not mon or ((masks[mbase + (li >> 6)] >> np.uint64(li & 63))
+                               & np.uint64(1)) == 0:
+                    beta[base + li] += 1.0
+            # Nested comparisons pick the single earliest crossing (the common case) with two
+            # branches; exact ties fall through to the general step of all tied axes.
+            event = False  # entered another block, or crossed a cell face of the split axis
+            if tx < ty and tx < tz:
+                tcur = tx
+                lx += sx
+                rx -= 1
+                remaining -= 1
+                tx = tx + dtx if rx > 0 else np.inf
+                if lx & ~lmask:
+                    lx &= lmask
+                    bx += sx
+                    have = False
+                    event = True
+                if windowed and axis == 0:
+                    ca += sa
+                    event = True
+            elif ty < tx and ty < tz:
+                tcur = ty
+                ly += sy
+                ry -= 1
+                remaining -= 1
+                ty = ty + dty if ry > 0 else np.inf
+                if ly & ~lmask:
+                    ly &= lmask
+                    by += sy
+                    have = False
+                    event = True
+                if windowed and axis == 1:
+                    ca += sa
+                    event = True
+            else:
+                t = min(tx, min(ty, tz))
+                tcur = t
+                event = True
+                if tx == t:
+                    lx += sx
+                    rx -= 1
+                    remaining -= 1
+                    tx = tx + dtx if rx > 0 else np.inf
+                    if axis == 0:
+                        ca += sa
+                    if lx & ~lmask:
+                        lx &= lmask
+                        bx += sx
+                        have = False
+                if ty == t:
+                    ly += sy
+                    ry -= 1
+                    remaining -= 1
+                    ty = ty + dty if ry > 0 else np.inf
+                    if axis == 1:
+                        ca += sa
+                    if ly & ~lmask:
+                        ly &= lmask
+                        by += sy
+                        have = False
+                if tz == t:
+                    lz += sz
+                    rz -= 1
+                    remaining -= 1
+                    tz = tz + dtz if rz > 0 else np.inf
+                    if lz & ~lmask:
+                        lz &= lmask
+                        bz += sz
+                        have = False
+            if not event:
+                continue
+            if windowed:
+                now = lo <= ca <= hi
+                if slab and not now:
+                    jumped = False
+                    own = False  # left the slab for good: the rest is phase 1's
+                    break
+                if now != own:
+                    own = now
+                    have = False
+            # A block is looked up as soon as the walk enters it, unless nothing will be written
+            # there (the end cell of a maximum-range beam).
+            if own and not have and (remaining > 0 or hit):
+                b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys,
+                                  pvals, pcount, pbits, slot0) if private else \
+                    _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
+                touch[b] = scan_id
+                base = b << s3
+                mon = precedence and mask_scan[b] == scan_id
+                mbase = b << wshift
+                have = True
+        if not hit:
+            continue
+        if jumped:
+            if (jx >> shift) != bx or (jy >> shift) != by or (jz >> shift) != bz:
+                have = False
+            bx = jx >> shift
+            by = jy >> shift
+            bz = jz >> shift
+            lx = jx & lmask
+            ly = jy & lmask
+            lz = jz & lmask
+            ca = jx if axis == 0 else jy
+            own = lo <= ca <= hi
+        if not own:
+            continue
+        if not have:
+            b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals,
+                              pcount, pbits, slot0) if private else \
+                _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
+            touch[b] = scan_id
+            base = b << s3
+        idx = base + (lx << s2) + (ly << shift) + lz
+        alpha[idx] += np.float32(1.0) - w
+        beta[idx] += w
+        if track_p:
+            sum_p[idx] += w
+            end_count[idx] += 1.0
+    return total
+
+
+@njit(cache=True, nogil=True)
+def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transform, points,
+               p, dirs, max_range, min_range, far_as_max_range, no_return_range, start):
+    """Mark the end cells of this scan's hits, and with ``inflate`` > 0 every cell within
+    ``inflate`` cells of them (a cube), in their blocks' masks for scan ``scan_id``.
+
+    Returns the first hit not processed (capacity), ``len(points)`` when done.
+    """
+    blocks, nblk, table_keys, table_vals, masks, mask_scan = G[4], G[5], G[6], G[7], G[9], \
+        G[10]
+    lmask = (np.int64(1) << shift) - 1
+    s2 = 2 * shift
+    s3 = 3 * shift
+    wshift = s3 - 6 if s3 > 6 else 0
+    words = np.int64(1) << wshift
+    reach = (2 * inflate + 1) ** 3  # blocks a hit can touch, at most one per cell
+    lx0 = _FAR  # the last stamped end cell
+    ly0 = lx0
+    lz0 = lx0
+    cbx = _FAR
+    cby = cbx
+    cbz = cbx
+    mbase = np.int64(0)
+    for i in range(start, points.shape[0]):
+        valid, hit, w, ex, ey, ez = _beam_end(i, points, p, dirs, rot, trans[0], trans[1],
+                                              trans[2], transform, max_range, min_range,
+                                              far_as_max_range, no_return_range)
+        if not hit:
+            continue
+        kx0 = np.int64(np.floor(ex / v))
+        ky0 = np.int64(np.floor(ey / v))
+        kz0 = np.int64(np.floor(ez / v))
+        if kx0 == lx0 and ky0 == ly0 and kz0 == lz0:
+            continue  # consecutive returns often share a cell: marked already
+        if nblk[0] + reach > capacity:
+            return i
+        lx0 = kx0
+        ly0 = ky0
+        lz0 = kz0
+        for kx in range(kx0 - inflate, kx0 + inflate + 1):
+            for ky in range(ky0 - inflate, ky0 + inflate + 1):
+                for kz in range(kz0 - inflate, kz0 + inflate + 1):
+                    bx = kx >> shift
+                    by = ky >> shift
+                    bz = kz >> shift
+                    if bx != cbx or by != cby or bz != cbz:
+                        b = _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals,
+                                            bits)
+                        mbase = b << wshift
+                        if mask_scan[b] != scan_id:  # the mask of an earlier scan: clear it
+                            mask_scan[b] = scan_id
+                            for k in range(words):
+                                masks[mbase + k] = np.uint64(0)
+                        cbx = bx
+                        cby = by
+                        cbz = bz
+                    li = ((kx & lmask) << s2) + ((ky & lmask) << shift) + (kz & lmask)
+                    masks[mbase + (li >> 6)] |= np.uint64(1) << np.uint64(li & 63)
+    return points.shape[0]
+
+
+@njit(cache=True, nogil=True)
+def split_balance(v, rot, transform, origin, points, dirs, no_return_range):
+    """(4,) float64 cells crossed by the beams going −x, +x, −y, +y (world frame, before the
+    range rules): how evenly a split on x or on y shares a scan's work between threads."""
+    out = np.zeros(4, dtype=np.float64)
+    npts = points.shape[0]
+    for i in range(npts + dirs.shape[0]):
+        if i < npts:
+            qx = np.float64(points[i, 0])
+            qy = np.float64(points[i, 1])
+            qz = np.float64(points[i, 2])
+            s = 1.0
+            if not transform:
+                qx -= origin[0]
+                qy -= origin[1]
+                qz -= origin[2]
+        else:
+            qx = dirs[i - npts, 0]
+            qy = dirs[i - npts, 1]
+            qz = dirs[i - npts, 2]
+            s = no_return_range
+        if transform:
+            dx = s * (rot[0, 0] * qx + rot[0, 1] * qy + rot[0, 2] * qz)
+            dy = s * (rot[1, 0] * qx + rot[1, 1] * qy + rot[1, 2] * qz)
+            dz = s * (rot[2, 0] * qx + rot[2, 1] * qy + rot[2, 2] * qz)
+        else:
+            dx = s * qx
+            dy = s * qy
+            dz = s * qz
+        work = (abs(dx) + abs(dy) + abs(dz)) / v
+        if dx < 0.0:
+            out[0] += work
+        elif dx > 0.0:
+            out[1] += work
+        if dy < 0.0:
+            out[2] += work
+        elif dy > 0.0:
+            out[3] += work
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _insert_key(key, b, table_keys, table_vals, bits):
+    mask = (np.int64(1) << bits) - 1
+    h = _slot(key, bits)
+    while table_keys[h] != _EMPTY:
+        h = (h + 1) & mask
+    table_keys[h] = key
+    table_vals[h] = b
+
+
+@njit(cache=True, nogil=True)
+def merge_private_blocks(G, bits, shift, track_p, slot1, count0, count1):
+    """Make the blocks phase 1 allocated shared: thread 0's (at slots ``nblk …``) enter the
+    table where they are; thread 1's (at ``slot1 …``) move down behind them, or, where
+    thread 0 allocated the same block, are added into it (each copy holds only its own side's
+    cells, so this adds zeros). Vacated slots are zeroed."""
+    alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals, touch, masks, \
+        mask_scan = G
+    ncell = np.int64(1) << (3 * shift)
+    n0 = nblk[0]
+    for b in range(n0, n0 + count0):
+        _insert_key(_pack(np.int64(blocks[b, 0]), np.int64(blocks[b, 1]),
+                          np.int64(blocks[b, 2])), b, table_keys, table_vals, bits)
+    nblk[0] = n0 + count0
+    for s in range(slot1, slot1 + count1):
+        bx = np.int64(blocks[s, 0])
+        by = np.int64(blocks[s, 1])
+        bz = np.int64(blocks[s, 2])
+        g = _find(bx, by, bz, table_keys, table_vals, bits)
+        if g < 0:
+            g = nblk[0]
+            nblk[0] = g + 1
+            _insert_key(_pack(bx, by, bz), g, table_keys, table_vals, bits)
+            blocks[g, 0] = bx
+            blocks[g, 1] = by
+            blocks[g, 2] = bz
+            touch[g] = touch[s]
+        if g == s:
+            continue
+        dst = g * ncell
+        src = s * ncell
+        for c in range(ncell):
+            alpha[dst + c] += alpha[src + c]
+            beta[dst + c] += beta[src + c]
+            alpha[src + c] = 0.0
+            beta[src + c] = 0.0
+        if track_p:
+            for c in range(ncell):
+                sum_p[dst + c] += sum_p[src + c]
+                end_count[dst + c] += end_count[src + c]
+                sum_p[src + c] = 0.0
+                end_count[src + c] = 0.0
+        blocks[s, 0] = 0
+        blocks[s, 1] = 0
+        blocks[s, 2] = 0
+        touch[s] = 0
