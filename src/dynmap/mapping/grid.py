@@ -55,9 +55,8 @@ from dynmap.mapping.cells import (
 from dynmap.mapping.config import MAP_PRESETS, MapConfig, map_config
 from dynmap.mapping.insertion import (
     ALL,
-    NEGATIVE,
-    POSITIVE,
-    SLAB,
+    LOWER,
+    UPPER,
     insert_beams,
     merge_private_blocks,
     split_balance,
@@ -91,6 +90,35 @@ _NO_NORMALS = np.zeros((0, 3), dtype=np.float32)
 #: the private-allocation argument of a one-thread insertion (none)
 _NO_PRIVATE = (np.zeros(1, np.int64), np.zeros(1, np.int32), np.zeros(1, np.int64), 0, 0)
 _POOL: list = []
+
+
+def _cell_values(cfg: MapConfig, keys, alpha, beta, sum_p, end_count) -> tuple:
+    """Checked (keys int64, alpha, beta, sum_p, end_count float32, has_p) of flat cells."""
+    k = np.asarray(keys)
+    if k.ndim != 2 or k.shape[1] != 3 or not np.issubdtype(k.dtype, np.integer):
+        raise ValueError(f"keys must be an (M, 3) integer array, got {k.dtype} {k.shape}")
+    k = np.ascontiguousarray(k, dtype=np.int64)
+    m = len(k)
+
+    def vals(name, x):
+        a = np.asarray(x)
+        if a.shape != (m,):
+            raise ValueError(f"{name} must have shape ({m},), got {a.shape}")
+        a = np.ascontiguousarray(a, dtype=np.float32)
+        if m and (not np.isfinite(a).all() or a.min() < 0):
+            raise ValueError(f"{name} must be finite and non-negative")
+        return a
+
+    a = vals("alpha", alpha)
+    b = vals("beta", beta)
+    has_p = sum_p is not None and end_count is not None
+    if cfg.track_probability and not has_p:
+        raise ValueError("config.track_probability is on but sum_p/end_count are missing")
+    sp = vals("sum_p", sum_p) if has_p else _EMPTY_P
+    cnt = vals("end_count", end_count) if has_p else _EMPTY_P
+    if m:
+        pack_keys(k >> (int(cfg.block_size).bit_length() - 1))  # range check
+    return k, a, b, sp, cnt, has_p
 
 
 def _helper_pool():
@@ -127,7 +155,9 @@ class CountingGrid:
         self._ncell = 1 << (3 * self._shift)
         self._words = max(1, self._ncell // 64)  # 64-bit words of a block's hit mask
         self._nblk = np.zeros(1, dtype=np.int64)
-        self._scan_id = 0  # scans inserted; stamps each block's last write ("touch")
+        self._scan_id = 0  # scans inserted; the hit masks are valid for one scan id
+        self._origins: list[np.ndarray] = []  # sensor origins since mark_changes()
+        self._all_changed = True
         self.threads = int(threads)
         cap = max(16, int(capacity_blocks))
         self._cap = cap
@@ -138,7 +168,6 @@ class CountingGrid:
         self._sum_p = np.zeros(cap * self._ncell if track else 0, dtype=np.float32)
         self._end_count = np.zeros(cap * self._ncell if track else 0, dtype=np.float32)
         self._blocks = np.zeros((cap, 3), dtype=np.int32)
-        self._touch = np.zeros(cap, dtype=np.int32)
         self._masks = np.zeros(cap * self._words if prec else 0, dtype=np.uint64)
         self._mask_scan = np.zeros(cap if prec else 0, dtype=np.int32)
         self._bits = max(4, int(math.ceil(math.log2(2 * cap))))
@@ -151,8 +180,7 @@ class CountingGrid:
     def _arrays(self) -> tuple:
         """The arrays the kernels take (:mod:`dynmap.mapping.insertion`, ``G``)."""
         return (self._alpha, self._beta, self._sum_p, self._end_count, self._blocks,
-                self._nblk, self._table_keys, self._table_vals, self._touch, self._masks,
-                self._mask_scan)
+                self._nblk, self._table_keys, self._table_vals, self._masks, self._mask_scan)
 
     def _grow(self, min_cap: int) -> None:
         """Enlarge the block capacity to at least ``min_cap`` (by half, not doubling, so at
@@ -165,8 +193,7 @@ class CountingGrid:
         cap = max(int(min_cap), self._cap + self._cap // 2)
         for name, per_block in (("_alpha", self._ncell), ("_beta", self._ncell),
                                 ("_sum_p", self._ncell), ("_end_count", self._ncell),
-                                ("_touch", 1), ("_masks", self._words), ("_mask_scan", 1),
-                                ("_blocks", 1)):
+                                ("_masks", self._words), ("_mask_scan", 1), ("_blocks", 1)):
             if getattr(self, name).size:
                 self._resize(name, cap * per_block)
         self._cap = cap
@@ -248,6 +275,7 @@ class CountingGrid:
                  float(cfg.surface_margin), float(cfg.max_range), float(cfg.min_range),
                  cfg.far_points_as_max_range, self._no_return_range)
         self._scan_id += 1
+        self._origins.append(np.array(trans, dtype=np.float64))
         if cfg.hit_precedence:
             start = 0
             while start < len(pts):
@@ -261,19 +289,18 @@ class CountingGrid:
                                     self._no_return_range)
             axis = int(abs(balance[2] - balance[3]) < abs(balance[0] - balance[1]))
             self._insert_two_threads(beams, axis)
-            self._insert(beams, axis, SLAB)
         else:
-            self._insert(beams, 0, ALL)
+            self._insert(beams)
 
-    def _insert(self, beams, axis: int, side: int) -> None:
-        """All beams on one thread (``side`` ALL), or phase 2 (SLAB)."""
+    def _insert(self, beams) -> None:
+        """All beams on this thread."""
         total = len(beams[4]) + len(beams[6])
         start = 0
         while True:
             start = insert_beams(self._arrays(), self._bits, self._shift, self._cap,
                                  self._scan_id, self.config.track_probability,
-                                 self.config.hit_precedence, _NO_PRIVATE, 0, *beams, axis,
-                                 side, start)
+                                 self.config.hit_precedence, _NO_PRIVATE, 0, *beams, 0, ALL,
+                                 start)
             if start >= total:
                 return
             self._grow(self._cap + 64)
@@ -286,8 +313,9 @@ class CountingGrid:
         return self._private
 
     def _insert_two_threads(self, beams, axis: int) -> None:
-        """Phase 1 (:mod:`dynmap.mapping.insertion`): the negative beams here, the positive
-        ones on the helper thread, each allocating blocks privately; then merge them."""
+        """The lower part (:mod:`dynmap.mapping.insertion`) on this thread, the upper part on
+        the helper thread, each allocating blocks privately, in rounds of at most
+        ``private_blocks`` new blocks each, merged after every round."""
         total = len(beams[4]) + len(beams[6])
         pos = [0, 0]
         tables = self._private_tables()
@@ -305,8 +333,8 @@ class CountingGrid:
             args = (self._arrays(), self._bits, self._shift, self._cap, self._scan_id,
                     self.config.track_probability, self.config.hit_precedence)
             helper = _helper_pool().submit(insert_beams, *args, privates[1], budget, *beams,
-                                           axis, POSITIVE, pos[1]) if pos[1] < total else None
-            end0 = insert_beams(*args, privates[0], budget, *beams, axis, NEGATIVE, pos[0]) \
+                                           axis, UPPER, pos[1]) if pos[1] < total else None
+            end0 = insert_beams(*args, privates[0], budget, *beams, axis, LOWER, pos[0]) \
                 if pos[0] < total else total
             end1 = helper.result() if helper is not None else total
             merge_private_blocks(self._arrays(), self._bits, self._shift,
@@ -398,6 +426,7 @@ class CountingGrid:
         rounding of the sums). Returns ``self``.
         """
         self._check_compatible(other)
+        self._all_changed = True
         n_o = other.num_blocks
         self._grow(self.num_blocks + n_o)
         _add_blocks_kernel(self._alpha, self._beta, self._sum_p, self._end_count,
@@ -462,40 +491,66 @@ class CountingGrid:
                 when ``config.track_probability`` is on.
         """
         cfg = config if config is not None else MapConfig()
-        k = np.asarray(keys)
-        if k.ndim != 2 or k.shape[1] != 3 or not np.issubdtype(k.dtype, np.integer):
-            raise ValueError(f"keys must be an (M, 3) integer array, got {k.dtype} {k.shape}")
-        k = np.ascontiguousarray(k, dtype=np.int64)
-        m = len(k)
+        values = _cell_values(cfg, keys, alpha, beta, sum_p, end_count)
+        shift = int(cfg.block_size).bit_length() - 1
+        blocks = len(np.unique(pack_keys(values[0] >> shift))) if len(values[0]) else 0
+        grid = cls(cfg, capacity_blocks=max(16, blocks))
+        grid._put(*values, overwrite=False)
+        return grid
 
-        def vals(name, x):
-            a = np.asarray(x)
-            if a.shape != (m,):
-                raise ValueError(f"{name} must have shape ({m},), got {a.shape}")
-            a = np.ascontiguousarray(a, dtype=np.float32)
-            if m and (not np.isfinite(a).all() or a.min() < 0):
-                raise ValueError(f"{name} must be finite and non-negative")
-            return a
+    def set_cells(self, cells: GridCells) -> None:
+        """Set α, β (and the p sums) of the given cells (e.g. :meth:`changed_cells` of a
+        checkpoint being replayed), allocating their blocks where needed."""
+        self._put(*_cell_values(self.config, cells.keys, cells.alpha, cells.beta, cells.sum_p,
+                                cells.end_count), overwrite=True)
 
-        a = vals("alpha", alpha)
-        b = vals("beta", beta)
-        has_p = sum_p is not None and end_count is not None
-        if cfg.track_probability and not has_p:
-            raise ValueError("config.track_probability is on but sum_p/end_count are missing")
-        sp = vals("sum_p", sum_p) if has_p else _EMPTY_P
-        cnt = vals("end_count", end_count) if has_p else _EMPTY_P
-        if m:
-            pack_keys(k >> (int(cfg.block_size).bit_length() - 1))  # range check
-        grid = cls(cfg, capacity_blocks=max(16, m // 64))
+    def _put(self, k, a, b, sp, cnt, has_p, overwrite: bool) -> None:
+        self._all_changed = True
         start = 0
         while True:
             start = _accumulate_cells_kernel(
-                grid._alpha, grid._beta, grid._sum_p, grid._end_count, cfg.track_probability,
-                grid._blocks, grid._nblk, grid._cap, grid._table_keys, grid._table_vals,
-                grid._bits, grid._shift, k, a, b, sp, cnt, has_p, False, start)
-            if start >= m:
-                return grid
-            grid._grow(2 * grid._cap)
+                self._alpha, self._beta, self._sum_p, self._end_count,
+                self.config.track_probability, self._blocks, self._nblk, self._cap,
+                self._table_keys, self._table_vals, self._bits, self._shift, k, a, b, sp, cnt,
+                has_p, overwrite, start)
+            if start >= len(k):
+                return
+            self._grow(self._cap + 1)
+
+    # -- changes (checkpoints) -------------------------------------------------------------
+
+    def mark_changes(self) -> None:
+        """Start a new change set: :meth:`changed_cells` reports what changes after this."""
+        self._origins = []
+        self._all_changed = False
+
+    def changed_cells(self) -> GridCells:
+        """The observed cells of every block that may have changed since
+        :meth:`mark_changes` (unsorted; all observed cells before the first mark and after
+        :meth:`add_`, :meth:`from_cells` or :meth:`set_cells`).
+
+        The blocks within reach of a scan inserted since: those inside the box around its
+        sensor origins grown by the longest beam (``max_range``, ``no_return_range``) and the
+        hit inflation, so the kernels need not record their writes.
+        """
+        if self._all_changed:
+            return self.to_cells(sort=False)
+        if not self._origins:
+            return self._cells_at(np.zeros(0, np.int64), sort=False)
+        cfg = self.config
+        reach = max(cfg.max_range, self._no_return_range) \
+            + (cfg.hit_inflation + 2) * cfg.voxel_size
+        origins = np.stack(self._origins)
+        edge = self.block_size * self.voxel_size
+        blocks = self._blocks[:self.num_blocks].astype(np.float64) * edge
+        near = ((blocks + edge >= origins.min(axis=0) - reach)
+                & (blocks <= origins.max(axis=0) + reach)).all(axis=1)
+        sel = np.flatnonzero(near)
+        flat = (sel[:, None] * self._ncell + np.arange(self._ncell)[None, :]).ravel()
+        seen = (self._alpha[flat] + self._beta[flat]) > 0
+        if cfg.track_probability:
+            seen |= self._end_count[flat] > 0
+        return self._cells_at(flat[seen], sort=False)
 
     def partition(self, n_parts: int) -> list[CountingGrid]:
         """Split the map into ``n_parts`` maps by block (see :func:`block_shard`).

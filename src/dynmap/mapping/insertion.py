@@ -8,29 +8,26 @@ their own branches), and that writes only the cells whose index on one axis lies
 ``[lo, hi]``. That window is what lets two threads insert one scan without locks and with the
 single-threaded result, bit for bit:
 
-* the cells of the slab ``c = c0`` (``c0`` the origin's cell index on the split axis, x or y)
-  are *shared*; the cells with ``c < c0`` are reached only by beams whose direction on that
-  axis is negative, those with ``c > c0`` only by beams whose direction is positive (a ray
-  from the origin never comes back across the slab);
-* phase 1: one thread walks the negative beams writing ``c < c0``, the other the positive
-  beams writing ``c > c0``, both in beam order; phase 2 (one thread) walks every beam's
-  prefix inside the slab, in beam order.
+* a ray from the origin never comes back across the slab ``c = c0`` of cells that holds the
+  origin (``c0`` its cell index on the split axis, x or y): the cells with ``c > c0`` are
+  reached only by beams whose direction on that axis is positive, after a prefix inside the
+  slab;
+* so the *lower* thread owns the cells ``c ≤ c0``: it walks every beam that does not go
+  positive whole, and the positive ones up to where they leave the slab; the *upper* thread
+  owns ``c > c0``: it walks the positive beams from where they leave the slab. Both go in
+  beam order.
 
 So every cell sees exactly the updates, in exactly the order (beam order), of the
-sequential walk: the float32 sums are the same. Blocks that phase 1 has to allocate go to
-per-thread slot ranges and private hash tables (the shared table is only read), and are
-moved into the shared table afterwards (:func:`merge_private_blocks`); a block that both
-threads allocated holds cells of only one side in each copy, so adding the copies adds
-zeros.
+sequential walk: the float32 sums are the same. Blocks a thread has to allocate go to its
+own slot range and private hash table (the shared table is only read), and are moved into
+the shared table afterwards (:func:`merge_private_blocks`); a block that both threads
+allocated holds cells of only one side in each copy, so adding the copies adds zeros.
 
 Hit precedence: a scan's hit cells (and with inflation the cube around them) are marked
 first (:func:`stamp_hits`) in a 1-bit-per-cell mask per block, valid for the scan whose id
 the block carries (``mask_scan``), so no per-cell stamp is kept and nothing needs clearing.
-Every write also stamps its block's ``touch`` with the scan id: what changed since a
-checkpoint.
-
 The grid's arrays travel as one tuple ``G = (alpha, beta, sum_p, end_count, blocks, nblk,
-table_keys, table_vals, touch, masks, mask_scan)``; a thread's private allocation as
+table_keys, table_vals, masks, mask_scan)``; a thread's private allocation as
 ``P = (keys, vals, count, bits, first slot)``.
 """
 
@@ -44,12 +41,13 @@ from numba import njit
 from dynmap.mapping.kernels import _EMPTY, _find, _find_or_insert, _pack, _slot
 from dynmap.mapping.traversal import _dda_setup
 
-__all__ = ["insert_beams", "merge_private_blocks", "split_balance", "stamp_hits"]
+__all__ = ["ALL", "LOWER", "UPPER", "insert_beams", "merge_private_blocks", "split_balance",
+           "stamp_hits"]
 
-#: ``side`` of :func:`insert_beams`: every cell (one thread), the two halves of phase 1, the
-#: shared slab of phase 2
-ALL, NEGATIVE, POSITIVE, SLAB = 0, -1, 1, 2
-_ALL, _NEGATIVE, _POSITIVE, _SLAB = ALL, NEGATIVE, POSITIVE, SLAB
+#: ``side`` of :func:`insert_beams`: every cell (one thread), or the lower / upper part of a
+#: two-thread insertion (module docstring)
+ALL, LOWER, UPPER = 0, -1, 1
+_ALL, _LOWER, _UPPER = ALL, LOWER, UPPER
 _FAR = np.int64(1) << 40
 
 
@@ -131,8 +129,8 @@ def _free_fraction(i, points, normals, ox, oy, oz, transform, margin):
 @njit(cache=True, nogil=True)
 def _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals, pcount,
                   pbits, slot0):
-    """Slot of block (bx, by, bz) in phase 1: the shared table's, else this thread's own,
-    allocated in its slot range and private table where missing."""
+    """Slot of block (bx, by, bz) in a two-thread insertion: the shared table's, else this
+    thread's own, allocated in its slot range and private table where missing."""
     b = _find(bx, by, bz, table_keys, table_vals, bits)
     if b >= 0:
         return b
@@ -161,15 +159,15 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                  far_as_max_range, no_return_range, axis, side, start):
     """Apply eqs. 2-4 for beams ``start …`` (points first, then no-return directions).
 
-    ``side``: :data:`ALL` (every cell of every beam), :data:`NEGATIVE` / :data:`POSITIVE`
-    (phase 1: the beams going that way on ``axis``, cells beyond the origin's slab, blocks
-    allocated through ``P``) or :data:`SLAB` (phase 2). With ``precedence``, cells marked by
+    ``side``: :data:`ALL` (every cell of every beam), or :data:`LOWER` / :data:`UPPER`: the
+    cells one thread of a two-thread insertion owns (module docstring; blocks allocated
+    through ``P``). With ``precedence``, cells marked by
     :func:`stamp_hits` for this scan get no β from its pass-throughs. With ``margin`` > 0 a
     hit beam clears only the fraction :func:`_free_fraction` of its length.
 
     Returns the index of the first beam not applied: ``len(points) + len(dirs)`` when all
-    were, otherwise the beam that might need more blocks than ``capacity`` (or, in phase 1,
-    ``budget`` private blocks) allows.
+    were, otherwise the beam that might need more blocks than ``capacity`` (or, in a two-thread
+    insertion, ``budget`` private blocks) allows.
     """
     ox = trans[0]
     oy = trans[1]
@@ -178,25 +176,13 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
     total = npts + dirs.shape[0]
     o_axis = ox if axis == 0 else oy
     c0 = np.int64(np.floor(o_axis / v))
-    lo = -_FAR
-    hi = _FAR
-    if side == _NEGATIVE:
-        hi = c0 - 1
-    elif side == _POSITIVE:
-        lo = c0 + 1
-    elif side == _SLAB:
-        lo = c0
-        hi = c0
-    alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals, touch, masks, \
-        mask_scan = G
+    alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals, masks, mask_scan = G
     pkeys, pvals, pcount, pbits, slot0 = P
     private = pbits > 0
     lmask = (np.int64(1) << shift) - 1
     s2 = 2 * shift
     s3 = 3 * shift
     wshift = s3 - 6 if s3 > 6 else 0  # log2 of the 64-bit mask words per block
-    windowed = lo > -_FAR or hi < _FAR  # ownership can change along a beam
-    slab = side == _SLAB
     # Consecutive beams of a scan start in the same block: remember it.
     cbx = _FAR
     cby = cbx
@@ -208,10 +194,16 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                                               no_return_range)
         if not valid:
             continue
-        if side == _NEGATIVE or side == _POSITIVE:
-            d = (ex if axis == 0 else ey) - o_axis
-            if (side == _NEGATIVE and not d < 0.0) or (side == _POSITIVE and not d > 0.0):
+        # windowed: the beam's prefix inside the origin's slab on the split axis is special;
+        # slab: only that prefix is this thread's.
+        windowed = False
+        slab = False
+        if side != _ALL:
+            positive = ((ex if axis == 0 else ey) - o_axis) > 0.0
+            if side == _UPPER and not positive:
                 continue
+            windowed = positive
+            slab = side == _LOWER
         room = budget - pcount[0] if private else capacity - nblk[0]
         tstop = np.inf
         if hit and margin > 0.0:
@@ -228,11 +220,6 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
         if 1 + abs((jx >> shift) - (ix >> shift)) + abs((jy >> shift) - (iy >> shift)) \
                 + abs((jz >> shift) - (iz >> shift)) > room:
             return i
-        ca = ix if axis == 0 else iy
-        sa = sx if axis == 0 else sy
-        own = lo <= ca <= hi
-        if slab and not own:
-            continue
         bx = ix >> shift
         by = iy >> shift
         bz = iz >> shift
@@ -240,75 +227,48 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
         ly = iy & lmask
         lz = iz & lmask
         remaining = rx + ry + rz
-        have = False  # base / mon / mbase belong to block (bx, by, bz)
+        if remaining == 0 and not hit:
+            continue  # a maximum-range beam shorter than one cell touches nothing
+        tcur = 0.0
+        jumped = False
+        have = False  # base, mon and mbase belong to block (bx, by, bz)
         base = np.int64(0)
         mbase = np.int64(0)
         mon = False
-        if own:
-            if remaining == 0 and not hit:
-                continue  # a maximum-range beam shorter than one cell touches nothing
-            if bx == cbx and by == cby and bz == cbz:
-                b = cblock
-            else:
-                b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys,
-                                  pvals, pcount, pbits, slot0) if private else \
-                    _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
-                touch[b] = scan_id
-                cbx = bx
-                cby = by
-                cbz = bz
-                cblock = b
-            base = b << s3
-            mon = precedence and mask_scan[b] == scan_id
-            mbase = b << wshift
-            have = True
-        tcur = 0.0
-        jumped = False
-        while remaining > 0:
-            if tcur >= tstop:
-                # The rest of the beam runs close to the surface it hit: no more β.
-                jumped = True
-                break
-            if own:
-                li = (lx << s2) + (ly << shift) + lz
-                if not mon or ((masks[mbase + (li >> 6)] >> np.uint64(li & 63))
-                               & np.uint64(1)) == 0:
-                    beta[base + li] += 1.0
-            # Nested comparisons pick the single earliest crossing (the common case) with two
-            # branches; exact ties fall through to the general step of all tied axes.
-            event = False  # entered another block, or crossed a cell face of the split axis
-            if tx < ty and tx < tz:
-                tcur = tx
-                lx += sx
-                rx -= 1
-                remaining -= 1
-                tx = tx + dtx if rx > 0 else np.inf
-                if lx & ~lmask:
-                    lx &= lmask
-                    bx += sx
-                    have = False
-                    event = True
-                if windowed and axis == 0:
-                    ca += sa
-                    event = True
-            elif ty < tx and ty < tz:
-                tcur = ty
-                ly += sy
-                ry -= 1
-                remaining -= 1
-                ty = ty + dty if ry > 0 else np.inf
-                if ly & ~lmask:
-                    ly &= lmask
-                    by += sy
-                    have = False
-                    event = True
-                if windowed and axis == 1:
-                    ca += sa
-                    event = True
-            else:
+        if windowed:
+            # A positive beam's prefix inside the origin's slab: the lower thread writes it,
+            # the upper one skips it (a beam never returns to the slab once it left).
+            ca = ix if axis == 0 else iy
+            sa = sx if axis == 0 else sy
+            if slab and ca != c0:
+                continue  # starts below the slab (origin on a cell face, going negative)
+            while remaining > 0 and ca == c0:
+                if tcur >= tstop:
+                    jumped = True
+                    break
+                if slab:
+                    if not have:
+                        if bx == cbx and by == cby and bz == cbz:
+                            b = cblock
+                        else:
+                            b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits,
+                                              pkeys, pvals, pcount, pbits, slot0) \
+                                if private else _find_or_insert(bx, by, bz, blocks, nblk,
+                                                                table_keys, table_vals, bits)
+                            cbx = bx
+                            cby = by
+                            cbz = bz
+                            cblock = b
+                        base = b << s3
+                        mon = precedence and mask_scan[b] == scan_id
+                        mbase = b << wshift
+                        have = True
+                    li = (lx << s2) + (ly << shift) + lz
+                    if not mon or ((masks[mbase + (li >> 6)] >> np.uint64(li & 63))
+                                   & np.uint64(1)) == 0:
+                        beta[base + li] += 1.0
                 t = min(tx, min(ty, tz))
                 tcur = t
-                event = True
                 if tx == t:
                     lx += sx
                     rx -= 1
@@ -340,31 +300,128 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                         lz &= lmask
                         bz += sz
                         have = False
-            if not event:
-                continue
-            if windowed:
-                now = lo <= ca <= hi
-                if slab and not now:
-                    jumped = False
-                    own = False  # left the slab for good: the rest is phase 1's
-                    break
-                if now != own:
-                    own = now
-                    have = False
-            # A block is looked up as soon as the walk enters it, unless nothing will be written
-            # there (the end cell of a maximum-range beam).
-            if own and not have and (remaining > 0 or hit):
+            end_in_slab = ((jx if axis == 0 else jy) == c0) if jumped else ca == c0
+            if slab:
+                if not hit or not end_in_slab:
+                    continue
+            elif (remaining == 0 or jumped) and end_in_slab:
+                continue  # the rest of the beam, its end included, is the lower thread's
+            elif not jumped:
+                have = False  # the walk enters this thread's half: look its block up
+        if not jumped and not have and (remaining > 0 or hit):
+            if bx == cbx and by == cby and bz == cbz:
+                b = cblock
+            else:
                 b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys,
                                   pvals, pcount, pbits, slot0) if private else \
                     _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
-                touch[b] = scan_id
-                base = b << s3
-                mon = precedence and mask_scan[b] == scan_id
-                mbase = b << wshift
-                have = True
+                # consecutive beams start (or leave the origin's slab) in the same block
+                cbx = bx
+                cby = by
+                cbz = bz
+                cblock = b
+            base = b << s3
+            mon = precedence and mask_scan[b] == scan_id
+            mbase = b << wshift
+            have = True
+        while remaining > 0 and not jumped:
+            if tcur >= tstop:
+                # The rest of the beam runs close to the surface it hit: no more β.
+                jumped = True
+                break
+            li = (lx << s2) + (ly << shift) + lz
+            if not mon or ((masks[mbase + (li >> 6)] >> np.uint64(li & 63))
+                           & np.uint64(1)) == 0:
+                beta[base + li] += 1.0
+            # Nested comparisons pick the single earliest crossing (the common case) with two
+            # branches; exact ties fall through to the general step of all tied axes. A
+            # block is looked up as soon as the walk enters it, unless nothing will be
+            # written there (the end cell of a maximum-range beam).
+            if tx < ty:
+                if tx < tz:
+                    tcur = tx
+                    lx += sx
+                    rx -= 1
+                    remaining -= 1
+                    tx = tx + dtx if rx > 0 else np.inf
+                    if lx & ~lmask:
+                        lx &= lmask
+                        bx += sx
+                        have = False
+                        if remaining > 0 or hit:
+                            b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits,
+                                              pkeys, pvals, pcount, pbits, slot0) \
+                                if private else _find_or_insert(bx, by, bz, blocks, nblk,
+                                                                table_keys, table_vals, bits)
+                            base = b << s3
+                            mon = precedence and mask_scan[b] == scan_id
+                            mbase = b << wshift
+                            have = True
+                    continue
+            elif ty < tx:
+                if ty < tz:
+                    tcur = ty
+                    ly += sy
+                    ry -= 1
+                    remaining -= 1
+                    ty = ty + dty if ry > 0 else np.inf
+                    if ly & ~lmask:
+                        ly &= lmask
+                        by += sy
+                        have = False
+                        if remaining > 0 or hit:
+                            b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits,
+                                              pkeys, pvals, pcount, pbits, slot0) \
+                                if private else _find_or_insert(bx, by, bz, blocks, nblk,
+                                                                table_keys, table_vals, bits)
+                            base = b << s3
+                            mon = precedence and mask_scan[b] == scan_id
+                            mbase = b << wshift
+                            have = True
+                    continue
+            t = min(tx, min(ty, tz))
+            tcur = t
+            moved = False
+            if tx == t:
+                lx += sx
+                rx -= 1
+                remaining -= 1
+                tx = tx + dtx if rx > 0 else np.inf
+                if lx & ~lmask:
+                    lx &= lmask
+                    bx += sx
+                    moved = True
+            if ty == t:
+                ly += sy
+                ry -= 1
+                remaining -= 1
+                ty = ty + dty if ry > 0 else np.inf
+                if ly & ~lmask:
+                    ly &= lmask
+                    by += sy
+                    moved = True
+            if tz == t:
+                lz += sz
+                rz -= 1
+                remaining -= 1
+                tz = tz + dtz if rz > 0 else np.inf
+                if lz & ~lmask:
+                    lz &= lmask
+                    bz += sz
+                    moved = True
+            if moved:
+                have = False
+                if remaining > 0 or hit:
+                    b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys,
+                                      pvals, pcount, pbits, slot0) if private else \
+                        _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
+                    base = b << s3
+                    mon = precedence and mask_scan[b] == scan_id
+                    mbase = b << wshift
+                    have = True
         if not hit:
             continue
-        if jumped:
+        if jumped:  # the end cell (its block may be another)
             if (jx >> shift) != bx or (jy >> shift) != by or (jz >> shift) != bz:
                 have = False
             bx = jx >> shift
@@ -373,15 +430,10 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
             lx = jx & lmask
             ly = jy & lmask
             lz = jz & lmask
-            ca = jx if axis == 0 else jy
-            own = lo <= ca <= hi
-        if not own:
-            continue
         if not have:
             b = _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals,
                               pcount, pbits, slot0) if private else \
                 _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
-            touch[b] = scan_id
             base = b << s3
         idx = base + (lx << s2) + (ly << shift) + lz
         alpha[idx] += np.float32(1.0) - w
@@ -400,8 +452,8 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
 
     Returns the first hit not processed (capacity), ``len(points)`` when done.
     """
-    blocks, nblk, table_keys, table_vals, masks, mask_scan = G[4], G[5], G[6], G[7], G[9], \
-        G[10]
+    blocks, nblk, table_keys, table_vals, masks, mask_scan = G[4], G[5], G[6], G[7], G[8], \
+        G[9]
     lmask = (np.int64(1) << shift) - 1
     s2 = 2 * shift
     s3 = 3 * shift
@@ -506,12 +558,12 @@ def _insert_key(key, b, table_keys, table_vals, bits):
 
 @njit(cache=True, nogil=True)
 def merge_private_blocks(G, bits, shift, track_p, slot1, count0, count1):
-    """Make the blocks phase 1 allocated shared: thread 0's (at slots ``nblk …``) enter the
-    table where they are; thread 1's (at ``slot1 …``) move down behind them, or, where
-    thread 0 allocated the same block, are added into it (each copy holds only its own side's
-    cells, so this adds zeros). Vacated slots are zeroed."""
-    alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals, touch, masks, \
-        mask_scan = G
+    """Make the blocks a two-thread insertion allocated shared: the lower thread's (at
+    slots ``nblk …``) enter the table where they are; the upper thread's (at ``slot1 …``)
+    move down behind them, or, where the lower thread allocated the same block, are added
+    into it (each copy holds only its own side's cells, so this adds zeros). Vacated slots
+    are zeroed."""
+    alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals, masks, mask_scan = G
     ncell = np.int64(1) << (3 * shift)
     n0 = nblk[0]
     for b in range(n0, n0 + count0):
@@ -530,7 +582,6 @@ def merge_private_blocks(G, bits, shift, track_p, slot1, count0, count1):
             blocks[g, 0] = bx
             blocks[g, 1] = by
             blocks[g, 2] = bz
-            touch[g] = touch[s]
         if g == s:
             continue
         dst = g * ncell
@@ -549,4 +600,3 @@ def merge_private_blocks(G, bits, shift, track_p, slot1, count0, count1):
         blocks[s, 0] = 0
         blocks[s, 1] = 0
         blocks[s, 2] = 0
-        touch[s] = 0

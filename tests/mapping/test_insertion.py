@@ -1,0 +1,125 @@
+"""The insertion kernels: the `dynmap` preset against the plain reference, and the two-thread
+insertion against the one-thread one (bit for bit)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mapping_reference import assert_same_map, cells_dict, reference_map
+
+from dynmap.mapping.grid import CountingGrid, MapConfig, map_config
+
+
+def _scene(seed: int, n: int = 300, spread: float = 5.0):
+    rng = np.random.default_rng(seed)
+    origin = rng.uniform(-1, 1, 3)
+    pts = origin + rng.normal(0, spread, (n, 3))
+    pts[:, 2] = np.where(rng.random(n) < 0.4, origin[2] - 1.7, pts[:, 2])  # a ground plane
+    p = rng.uniform(0, 1, n).astype(np.float32)
+    normals = rng.normal(0, 1, (n, 3))
+    normals[: n // 3] = [0.0, 0.0, 1.0]
+    normals[n // 3: n // 3 + 10] = 0.0  # unknown
+    normals[n // 3 + 10: n // 3 + 20] = np.nan
+    dirs = rng.normal(0, 1, (30, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    return origin, pts, p, normals, dirs
+
+
+@pytest.mark.parametrize("block_size", [2, 8])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_dynmap_preset_matches_reference(block_size, seed):
+    cfg = map_config("dynmap", block_size=block_size, max_range=8.0, no_return_range=3.0,
+                     track_probability=True)
+    origin, pts, p, normals, dirs = _scene(seed)
+    grid = CountingGrid(cfg, capacity_blocks=16)
+    grid.insert_world(pts, origin, p, no_return_dirs=dirs, normals=normals)
+    ref = reference_map(origin, pts, p, cfg, dirs, normals)
+    assert_same_map(cells_dict(grid.to_cells()), ref)
+    # the margin and the precedence both changed something here
+    plain = reference_map(origin, pts, p, map_config("paper", block_size=block_size,
+                                                     max_range=8.0, no_return_range=3.0), dirs)
+    assert sum(v[1] for v in plain.values()) > sum(v[1] for v in ref.values())
+
+
+def _edge_scan(seed: int, n: int = 3000):
+    """Beams in every direction from an origin on cell faces, some exactly along the axes
+    (zero direction components), some ending in the origin's own cell."""
+    rng = np.random.default_rng(seed)
+    origin = np.array([1.0, -0.5, 1.75])  # on cell faces at 0.25 m
+    d = rng.normal(0, 1, (n, 3))
+    d[:40, 0] = 0.0
+    d[40:80, 1] = 0.0
+    d[80:100, :2] = 0.0
+    r = rng.uniform(0.05, 14.0, n)
+    r[100:130] = rng.uniform(0.0, 0.2, 30)
+    pts = origin + d / np.linalg.norm(d, axis=1, keepdims=True) * r[:, None]
+    return origin, pts, rng.uniform(0, 1, n).astype(np.float32), rng.normal(0, 1, (n, 3))
+
+
+def _assert_identical(a: CountingGrid, b: CountingGrid) -> None:
+    ca, cb = a.to_cells(), b.to_cells()
+    for name in ("keys", "alpha", "beta", "sum_p", "end_count"):
+        np.testing.assert_array_equal(getattr(ca, name), getattr(cb, name), err_msg=name)
+
+
+@pytest.mark.parametrize("preset", ["paper", "dynmap"])
+@pytest.mark.parametrize("block_size", [2, 4, 8])
+def test_two_threads_give_the_one_thread_map_bit_for_bit(preset, block_size):
+    cfg = map_config(preset, block_size=block_size, max_range=12.0, track_probability=True)
+    grids = []
+    for threads in (1, 2):
+        # small capacities and rounds: growth and merges between rounds are exercised
+        grid = CountingGrid(cfg, capacity_blocks=16, threads=threads)
+        grid.parallel_min_beams = 1
+        grid.private_blocks = 300
+        for seed in range(3):
+            origin, pts, p, normals = _edge_scan(seed)
+            shift = np.array([0.4 * seed, 0.1 * seed, 0.0])
+            dirs = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.3, 0.3, 0.9]])
+            grid.insert_world(pts + shift, origin + shift, p, no_return_dirs=dirs,
+                              normals=normals)
+        grids.append(grid)
+    _assert_identical(*grids)
+    assert grids[0].num_blocks == grids[1].num_blocks
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("preset", ["paper", "dynmap"])
+def test_two_threads_on_real_scans(semantickitti_seq, preset):
+    from dynmap.io.readers import open_dataset
+    from dynmap.projection import no_return_directions, point_normals, project_scan
+
+    reader = open_dataset(semantickitti_seq, "semantickitti")
+    cfg = map_config(preset, track_probability=True)
+    grids = [CountingGrid(cfg, threads=t) for t in (1, 2)]
+    grids[1].private_blocks = 512  # several rounds per scan
+    rng = np.random.default_rng(0)
+    for i in (0, 5):
+        frame = reader[i]
+        image = project_scan(frame.points, frame.intensity)
+        p = rng.uniform(0, 1, frame.num_points).astype(np.float32)
+        for grid in grids:
+            grid.insert_scan(frame.points, frame.pose, p, no_return_directions(image),
+                             point_normals(image))
+    _assert_identical(*grids)
+
+
+def test_changed_cells_cover_every_change():
+    cfg = MapConfig(max_range=6.0, no_return_range=4.0, track_probability=True)
+    origin, pts, p, normals, dirs = _scene(3)
+    grid = CountingGrid(cfg)
+    grid.insert_world(pts, origin, p, no_return_dirs=dirs)
+    assert len(grid.changed_cells()) == grid.num_cells  # nothing marked yet: everything
+    grid.mark_changes()
+    before = cells_dict(grid.to_cells())
+    far = origin + np.array([40.0, 0.0, 0.0])
+    grid.insert_world(pts[:50] + 40.0 * np.array([1.0, 0, 0]), far, p[:50])
+    changed = cells_dict(grid.changed_cells())
+    after = cells_dict(grid.to_cells())
+    for cell, values in after.items():
+        if before.get(cell) != values:
+            assert changed[cell] == values
+    assert len(changed) < len(after)  # the first scan's cells, out of reach, are left out
+    replay = CountingGrid(cfg)
+    replay.set_cells(grid.to_cells())
+    _assert_identical(grid, replay)
