@@ -1,7 +1,9 @@
-"""Files that ship inside the package: the embedded demo scan and the trained model."""
+"""Files that ship inside the package (the embedded demo scan and the trained model), and
+the CPU cores this process may use."""
 
 from __future__ import annotations
 
+import os
 from importlib import resources
 from pathlib import Path
 
@@ -18,3 +20,11 @@ def embedded_scan_path() -> Path:
         raise FileNotFoundError(f"embedded scan missing: {path} (regenerate it with "
                                 "`python scripts/make_demo_scan.py`)")
     return path
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1

@@ -205,3 +205,24 @@ def test_overlapped_insertion_gives_the_sequential_maps(tiny_seq, tiny_model, tm
         np.testing.assert_array_equal(a.keys, b.keys)
         np.testing.assert_array_equal(a.alpha, b.alpha)
         np.testing.assert_array_equal(a.beta, b.beta)
+
+
+NO_TORCH_SCRIPT = """
+import sys
+from dynmap.cli import app
+try:
+    app(sys.argv[1:], standalone_mode=False)
+finally:
+    print("torch imported" if "torch" in sys.modules else "no torch")
+"""
+
+
+def test_run_with_the_onnx_backend_never_imports_torch(tiny_seq, tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-c", NO_TORCH_SCRIPT, "run", "--data", str(tiny_seq),
+                        "--model", "light", "--backend", "onnx", "--sensor", "vlp16",
+                        "--out", str(out), "--no-progress"],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().splitlines()[-1] == "no torch", p.stdout
+    assert (out / "metrics.json").exists()

@@ -19,12 +19,13 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-def atomic_save_npz(path: str | Path, **arrays) -> None:
-    """``np.savez_compressed`` to ``path`` atomically."""
-    import io
-
+def atomic_save_npz(path: str | Path, compress: bool = True, **arrays) -> None:
+    """``np.savez_compressed`` (``compress`` off: ``np.savez``) to ``path`` atomically."""
     import numpy as np
 
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:  # streamed: no second copy of the arrays in memory
+        (np.savez_compressed if compress else np.savez)(f, **arrays)
+    os.replace(tmp, path)

@@ -80,7 +80,8 @@ class LoadedModel:
     """An opened model: ``predictor(channels) -> p`` plus what inference needs to know.
 
     Attributes:
-        predictor: :class:`~dynmap.model.predict.TorchPredictor` or ``OnnxPredictor``.
+        predictor: :class:`~dynmap.model.predict.TorchPredictor` or
+            :class:`~dynmap.model.inference.OnnxPredictor`.
         meta: the stored meta (channels, means, stds, sensor, label_kind, crop_width, ...).
         backend: ``onnx`` or ``torch``.
         path: the file given (checkpoint or ONNX).
@@ -136,7 +137,7 @@ def open_model(name_or_path: str | Path, backend: str = "auto", device: str = "c
         model, meta = load_checkpoint(path, device=device)
         pred = TorchPredictor(model, meta.get("means"), meta.get("stds"), device, threads)
         return LoadedModel(pred, meta, "torch", path)
-    from dynmap.model.predict import OnnxPredictor
+    from dynmap.model.inference import OnnxPredictor
 
     onnx_path = path if is_onnx else sibling
     if not onnx_path.exists():

@@ -33,6 +33,9 @@ class MapRunConfig(Strict):
     backend: str = Field("auto", description="Inference backend: auto, onnx, torch.")
     device: str = Field("cpu", description="Torch device for the torch backend.")
     threads: int | None = Field(None, description="Inference threads (None: default).")
+    insert_threads: int | None = Field(
+        None, ge=1, le=2, description="Threads one scan's map insertion uses, 1 or 2 (None: "
+        "2 where the process may use 2 cores); the maps are the same bit for bit.")
     sensor: str | None = Field(None, description="Sensor model; default the model's or "
                                "HDL-64E.")
     ordered: Literal["auto", "yes", "no"] = Field(

@@ -382,9 +382,10 @@ class MethodSet:
                 out[m.grid_name] = (m.grid_config(), m)
         return out
 
-    def new_grids(self) -> dict[str, CountingGrid]:
-        """Empty grids, one per grid name."""
-        return {name: CountingGrid(cfg) for name, (cfg, _) in self.grids().items()}
+    def new_grids(self, threads: int = 1) -> dict[str, CountingGrid]:
+        """Empty grids, one per grid name, inserting with ``threads`` threads."""
+        return {name: CountingGrid(cfg, threads=threads)
+                for name, (cfg, _) in self.grids().items()}
 
     def sharing(self, grid_name: str) -> list[str]:
         """Keys of the methods charged for inserting into ``grid_name``."""

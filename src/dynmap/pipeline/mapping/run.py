@@ -248,7 +248,7 @@ def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress:
     out.mkdir(parents=True, exist_ok=True)
     threads = cfg.threads
     if threads is None and cfg.overlap:
-        from dynmap.model.predict import available_cores
+        from dynmap.resources import available_cores
 
         threads = max(1, available_cores() - 1)  # one core is the insertion thread's
     inputs = open_inputs(cfg, out, threads=threads, reader=reader, predictor=predictor)

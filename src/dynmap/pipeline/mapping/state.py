@@ -9,9 +9,16 @@ the Ray engine sums the states of chunks (:meth:`RunState.merge`, the grids as
 :class:`~dynmap.mapping.parts.GridPart` s). The peers' state lives in C++ objects and is not
 part of it (they are fed the finished scans again on resume).
 
-Checkpoint folder: ``<name>.npz`` per grid, ``ground_truth.npz``, and ``state.json``
-(counters, timings, figures, the run's config), written last, so that it names a complete
-checkpoint; every file is written atomically.
+Checkpoint folder: ``part-NNNN.npz`` files, each the cells that changed since the one
+before (of every grid, :meth:`CountingGrid.changed_cells`, and of the ground truth,
+:meth:`CellLabelCounts.changes_since`), uncompressed, so a checkpoint costs what the last
+``checkpoint_every`` scans changed, not the whole map; and ``state.json`` (counters,
+timings, figures, the run's config and the parts that make the checkpoint, in order),
+written last, so that it names a complete checkpoint. Every file is written atomically.
+Loading replays the parts in order (each sets its cells' values: the latest wins), so the
+resumed maps are the saved ones bit for bit. Once the parts hold more than twice the cells
+of the whole state, the next checkpoint writes everything into one part and drops the
+others, so the folder stays within about three times the state.
 """
 
 from __future__ import annotations
@@ -23,9 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+from dynmap.errors import DataError
 from dynmap.evaluation.iou import IoUAccumulator
 from dynmap.evaluation.map_metrics import CellLabelCounts
 from dynmap.io.atomic import atomic_save_npz, atomic_write_text
+from dynmap.mapping.cells import GridCells
 from dynmap.mapping.grid import CountingGrid
 from dynmap.mapping.parts import GridPart
 from dynmap.pipeline.mapping.config import MapRunConfig
@@ -35,7 +44,17 @@ from dynmap.timing import StageTimer
 __all__ = ["RunState"]
 
 #: settings a resumed run may change
-_MAY_CHANGE_ON_RESUME = {"threads", "device"}
+_MAY_CHANGE_ON_RESUME = {"threads", "device", "insert_threads"}
+
+
+def insert_threads(cfg: MapRunConfig) -> int:
+    """Threads one scan's map insertion uses: the configured number, else 2 where this
+    process may run on two or more cores (the maps are the same either way)."""
+    if cfg.insert_threads is not None:
+        return cfg.insert_threads
+    from dynmap.resources import available_cores
+
+    return 2 if available_cores() >= 2 else 1
 
 
 @dataclass
@@ -67,6 +86,10 @@ class RunState:
     timer: StageTimer = field(default_factory=StageTimer)
     grids: dict[str, CountingGrid] = field(default_factory=dict)
     figures: list[tuple[int, dict]] = field(default_factory=list)
+    #: the checkpoint's parts so far, their cells, and the ground truth's epoch at the last
+    parts: list[str] = field(default_factory=list)
+    part_cells: int = 0
+    gt_epoch: int = 0
 
     def __post_init__(self) -> None:
         if self.gt is None:
@@ -76,7 +99,8 @@ class RunState:
     def new(cls, cfg: MapRunConfig, methods: MethodSet, first: int = 0) -> RunState:
         """An empty state with an empty grid per grid of ``methods``."""
         return cls(cfg.mapping.voxel_size, first=first,
-                   method_seconds={m.key: 0.0 for m in methods}, grids=methods.new_grids())
+                   method_seconds={m.key: 0.0 for m in methods},
+                   grids=methods.new_grids(insert_threads(cfg)))
 
     # -- per scan
 
@@ -102,23 +126,48 @@ class RunState:
     def save(self, folder: Path, next_position: int, cfg: MapRunConfig) -> None:
         """Checkpoint into ``folder`` (see the module docstring); ``next_position``: the
         index of the first scan not in this state."""
-        from dynmap.io.mapfiles import save_map
-
         folder.mkdir(parents=True, exist_ok=True)
+        total = len(self.gt) + sum(g.num_cells for g in self.grids.values())
+        whole = not self.parts or self.part_cells > 2 * total
+        if whole:  # start again from one part holding everything
+            for grid in self.grids.values():
+                grid._all_changed = True
+            self.gt_epoch = 0
+        arrays: dict[str, np.ndarray] = {}
+        cells_written = 0
         for name, grid in self.grids.items():
-            save_map(folder / f"{name}.npz", grid)
-        cells, n_sta, n_dyn = self.gt.counts()
-        atomic_save_npz(folder / "ground_truth.npz", cells=cells, n_static=n_sta,
-                        n_dynamic=n_dyn)
+            cells = grid.changed_cells()
+            cells_written += len(cells)
+            arrays[f"{name}/keys"] = cells.keys.astype(np.int32)
+            arrays[f"{name}/alpha"] = cells.alpha
+            arrays[f"{name}/beta"] = cells.beta
+            if cells.sum_p is not None:
+                arrays[f"{name}/sum_p"] = cells.sum_p
+                arrays[f"{name}/end_count"] = cells.end_count
+        gt_cells, n_sta, n_dyn = self.gt.changes_since(self.gt_epoch)
+        cells_written += len(gt_cells)
+        arrays.update({"gt/cells": gt_cells.astype(np.int32), "gt/n_static": n_sta,
+                       "gt/n_dynamic": n_dyn})
+        part = f"part-{next_position:07d}.npz"
+        atomic_save_npz(folder / part, compress=False, **arrays)
+        old = self.parts
+        self.parts = [part] if whole else [*self.parts, part]
+        self.part_cells = cells_written if whole else self.part_cells + cells_written
         state = {"next_position": next_position, "scans": self.scans,
                  "labelled_scans": self.labelled_scans, "dropped_points": self.dropped_points,
                  "confusion": self.iou.confusion.tolist(),
                  "method_seconds": self.method_seconds,
                  "timer": {k: list(v) for k, v in self.timer.samples.items()},
-                 "figures": self.figures,
+                 "figures": self.figures, "parts": self.parts, "part_cells": self.part_cells,
                  "config": cfg.model_dump(mode="json")}
         # the state file is written last: it names a complete checkpoint
         atomic_write_text(folder / "state.json", json.dumps(state))
+        for name in old:
+            if name not in self.parts:
+                (folder / name).unlink(missing_ok=True)
+        for grid in self.grids.values():
+            grid.mark_changes()
+        self.gt_epoch = self.gt.next_epoch()
 
     @staticmethod
     def exists(folder: Path) -> bool:
@@ -132,9 +181,8 @@ class RunState:
 
         Raises:
             FileNotFoundError: no checkpoint. ValueError: it was made with other settings.
+            DataError: a part of it is missing or unreadable.
         """
-        from dynmap.io.mapfiles import load_map
-
         if not cls.exists(folder):
             raise FileNotFoundError(f"{folder}: nothing to resume")
         state = json.loads((folder / "state.json").read_text())
@@ -144,11 +192,26 @@ class RunState:
             raise ValueError(f"{folder}: the checkpoint was made with other settings; "
                              "resume with the same options (or start a new --out)")
         out = cls.new(cfg, methods)
-        for name in out.grids:
-            out.grids[name] = load_map(folder / f"{name}.npz")
-        gt = np.load(folder / "ground_truth.npz")
-        out.gt = CellLabelCounts.from_counts(cfg.mapping.voxel_size, gt["cells"],
-                                             gt["n_static"], gt["n_dynamic"])
+        for part in state["parts"]:
+            path = folder / part
+            try:
+                data = np.load(path)
+            except (OSError, ValueError) as exc:
+                raise DataError(path, f"checkpoint part unreadable ({exc}); start a new "
+                                      "--out") from None
+            with data:
+                for name, grid in out.grids.items():
+                    tracked = f"{name}/sum_p" in data.files
+                    grid.set_cells(GridCells(
+                        data[f"{name}/keys"], data[f"{name}/alpha"], data[f"{name}/beta"],
+                        data[f"{name}/sum_p"] if tracked else None,
+                        data[f"{name}/end_count"] if tracked else None))
+                out.gt.set_counts(data["gt/cells"], data["gt/n_static"], data["gt/n_dynamic"])
+        for grid in out.grids.values():
+            grid.mark_changes()
+        out.gt_epoch = out.gt.next_epoch()
+        out.parts = list(state["parts"])
+        out.part_cells = int(state["part_cells"])
         out.scans = state["scans"]
         out.labelled_scans = state["labelled_scans"]
         out.dropped_points = state["dropped_points"]

@@ -1,0 +1,73 @@
+"""Checkpoints of a run's state: parts with what changed, replayed bit for bit."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+
+from dynmap.pipeline.mapping import RunState, make_run_config
+from dynmap.pipeline.mapping.methods import build_methods
+
+
+def _scan(rng, x: float):
+    origin = np.array([x, 0.0, 1.7])
+    pts = origin + rng.normal(0, 6, (400, 3))
+    return origin, pts, rng.uniform(0, 1, 400).astype(np.float32), rng.integers(0, 3, 400)
+
+
+def _same(a: RunState, b: RunState) -> None:
+    for name in a.grids:
+        ca, cb = a.grids[name].to_cells(), b.grids[name].to_cells()
+        for field in ("keys", "alpha", "beta", "sum_p", "end_count"):
+            np.testing.assert_array_equal(getattr(ca, field), getattr(cb, field))
+    for x, y in zip(a.gt.counts(), b.gt.counts(), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_checkpoint_parts_replay_bit_for_bit_and_stay_bounded(tmp_path):
+    cfg = make_run_config(data=str(tmp_path), methods=["dynmap", "all-static"],
+                          mapping={"max_range": 10.0, "no_return_range": 5.0,
+                                   "track_probability": False})
+    methods = build_methods(cfg)
+    state = RunState.new(cfg, methods)
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "checkpoint"
+    sizes = []  # bytes of the checkpoint folder's parts after each save
+    for k in range(16):
+        # the sensor moves on (later scans change only the cells near them), then stands
+        origin, pts, p, labels = _scan(rng, 15.0 * min(k, 6))
+        for grid in state.grids.values():
+            grid.insert_world(pts, origin, p)
+        state.gt.add(pts, labels)
+        state.scans += 1
+        state.save(folder, k + 1, cfg)
+        parts = json.loads((folder / "state.json").read_text())["parts"]
+        assert sorted(f.name for f in folder.glob("part-*.npz")) == sorted(parts)
+        sizes.append(sum((folder / f).stat().st_size for f in parts))
+        loaded, nxt = RunState.load(folder, cfg, methods)
+        assert nxt == k + 1 and loaded.scans == k + 1
+        _same(state, loaded)
+        if k == 6:  # a part holds only what changed: far less than the whole state
+            last = json.loads((folder / "state.json").read_text())["parts"][-1]
+            total = sum(g.num_cells for g in state.grids.values()) + len(state.gt)
+            with np.load(folder / last) as part:
+                assert sum(len(part[k]) for k in part.files if k.endswith("keys")) \
+                    + len(part["gt/cells"]) < 0.5 * total
+    # rewriting the same cells, the parts are compacted: within three times the state
+    total = sum(g.num_cells for g in state.grids.values()) + len(state.gt)
+    saved = json.loads((folder / "state.json").read_text())
+    assert saved["part_cells"] <= 3 * total and len(saved["parts"]) < 16
+    assert min(np.diff(sizes)) < 0  # the folder shrank at a compaction
+    # a state loaded from a checkpoint goes on checkpointing from there
+    loaded, _ = RunState.load(folder, cfg, methods)
+    origin, pts, p, labels = _scan(rng, 200.0)
+    for s, name in ((state, "a"), (loaded, "b")):
+        shutil.copytree(folder, tmp_path / name)
+        for grid in s.grids.values():
+            grid.insert_world(pts, origin, p)
+        s.gt.add(pts, labels)
+        s.save(tmp_path / name, 13, cfg)
+    _same(RunState.load(tmp_path / "a", cfg, methods)[0],
+          RunState.load(tmp_path / "b", cfg, methods)[0])
