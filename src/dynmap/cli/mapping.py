@@ -47,6 +47,7 @@ CONFIG_OPTIONS: dict[str, tuple[Any, str, str]] = {
     "backend": (str, "backend", ""),
     "sensor": (str, "sensor", "hdl64e, hdl32e, vlp16, os1-128."),
     "threads": (int, "threads", ""),
+    "insert_threads": (int, "insert_threads", ""),
     "poses": (str, "poses", "data or kiss-icp."),
     "topic": (str, "topic", "Needed when the bag has several."),
     "export": (str, "exports", "Comma-separated: labels, pcd, dmb (the static map's "

@@ -80,5 +80,11 @@ class Frame:
         """(N, 3) float64 points in the world frame; requires a pose."""
         if self.pose is None:
             raise ValueError(f"{self.source}: frame {self.frame_id} has no pose")
+        # Written out per axis: BLAS's matmul of an (N, 3) by a 3x3 was 10x slower here
+        # (OpenBLAS threads spin on small products) and its rounding depends on the machine.
         p = self.points.astype(np.float64)
-        return p @ self.pose[:3, :3].T + self.pose[:3, 3]
+        R, t = self.pose[:3, :3], self.pose[:3, 3]
+        out = np.empty_like(p)
+        for i in range(3):
+            out[:, i] = p[:, 0] * R[i, 0] + p[:, 1] * R[i, 1] + p[:, 2] * R[i, 2] + t[i]
+        return out

@@ -448,9 +448,9 @@ class CountingGrid:
     # -- flat arrays -----------------------------------------------------------------------
 
     def _local_offsets(self) -> np.ndarray:
+        """(block_size³, 3) int64 cell (x, y, z) of each index inside a block."""
         b = self.block_size
-        g = np.indices((b, b, b)).reshape(3, -1).T
-        return g.astype(np.int64)
+        return np.indices((b, b, b)).reshape(3, -1).T[:, ::-1].astype(np.int64)
 
     def to_cells(self, sort: bool = True) -> GridCells:
         """Every observed cell (alpha + beta > 0, or any p tracked there) as flat arrays.

@@ -263,7 +263,7 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                         mon = precedence and mask_scan[b] == scan_id
                         mbase = b << wshift
                         have = True
-                    li = (lx << s2) + (ly << shift) + lz
+                    li = (lz << s2) + (ly << shift) + lx
                     if not mon or ((masks[mbase + (li >> 6)] >> np.uint64(li & 63))
                                    & np.uint64(1)) == 0:
                         beta[base + li] += 1.0
@@ -329,7 +329,7 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                 # The rest of the beam runs close to the surface it hit: no more β.
                 jumped = True
                 break
-            li = (lx << s2) + (ly << shift) + lz
+            li = (lz << s2) + (ly << shift) + lx
             if not mon or ((masks[mbase + (li >> 6)] >> np.uint64(li & 63))
                            & np.uint64(1)) == 0:
                 beta[base + li] += 1.0
@@ -435,7 +435,7 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                               pcount, pbits, slot0) if private else \
                 _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
             base = b << s3
-        idx = base + (lx << s2) + (ly << shift) + lz
+        idx = base + (lz << s2) + (ly << shift) + lx
         alpha[idx] += np.float32(1.0) - w
         beta[idx] += w
         if track_p:
@@ -500,7 +500,7 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
                         cbx = bx
                         cby = by
                         cbz = bz
-                    li = ((kx & lmask) << s2) + ((ky & lmask) << shift) + (kz & lmask)
+                    li = ((kz & lmask) << s2) + ((ky & lmask) << shift) + (kx & lmask)
                     masks[mbase + (li >> 6)] |= np.uint64(1) << np.uint64(li & 63)
     return points.shape[0]
 

@@ -104,7 +104,7 @@ def _accumulate_cells_kernel(alpha, beta, sum_p, end_count, track_p, blocks, nbl
         kz = np.int64(keys[i, 2])
         base = _find_or_insert(kx >> shift, ky >> shift, kz >> shift, blocks, nblk,
                                table_keys, table_vals, bits) << s3
-        idx = base + ((kx & lmask) << s2) + ((ky & lmask) << shift) + (kz & lmask)
+        idx = base + ((kz & lmask) << s2) + ((ky & lmask) << shift) + (kx & lmask)
         if overwrite:
             alpha[idx] = a[i]
             beta[idx] = b[i]
@@ -156,5 +156,5 @@ def _flat_index_kernel(keys, table_keys, table_vals, bits, shift):
         if b < 0:
             out[i] = -1
         else:
-            out[i] = (b << s3) + ((kx & lmask) << s2) + ((ky & lmask) << shift) + (kz & lmask)
+            out[i] = (b << s3) + ((kz & lmask) << s2) + ((ky & lmask) << shift) + (kx & lmask)
     return out
