@@ -196,7 +196,8 @@ class ScanStep:
 class _Inserter:
     """Runs :meth:`ScanStep.insert` for each scan, in order, in one worker thread (the numba
     kernels release the GIL, as does ONNX Runtime), so inserting scan k overlaps the
-    network's work on scan k+1; or inline when ``overlap`` is off. At most two scans wait."""
+    network's work on scan k+1; or inline when ``overlap`` is off. At most two scans wait.
+    Checkpoints run there too, between the scans they follow and the next."""
 
     def __init__(self, step: ScanStep, overlap: bool) -> None:
         self.step = step
@@ -208,10 +209,14 @@ class _Inserter:
         return self
 
     def insert(self, state: RunState, scan: MappedScan) -> None:
+        self.run(self.step.insert, state, scan)
+
+    def run(self, fn, *args) -> None:
+        """``fn(*args)`` in the worker after everything queued before (inline without)."""
         if self.pool is None:
-            self.step.insert(state, scan)
+            fn(*args)
             return
-        self.pending.append(self.pool.submit(self.step.insert, state, scan))
+        self.pending.append(self.pool.submit(fn, *args))
         while len(self.pending) > 2:
             self.pending.pop(0).result()  # re-raises an error of the worker
 
@@ -226,6 +231,11 @@ class _Inserter:
         finally:
             if self.pool is not None:
                 self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _checkpoint(state: RunState, folder: Path, next_position: int, cfg: MapRunConfig) -> None:
+    with state.timer("checkpoint"):
+        state.save(folder, next_position, cfg)
 
 
 def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress: bool = True,
@@ -275,8 +285,8 @@ def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress:
         for k in range(start, len(positions)):
             step.map_scan(state, k, positions[k], figures, inserter.insert)
             if (k + 1) % cfg.checkpoint_every == 0 and k + 1 < len(positions):
-                inserter.drain()
-                state.save(ckpt, k + 1, cfg)
+                # in the insertion thread, after scan k: the network goes on meanwhile
+                inserter.run(_checkpoint, state, ckpt, k + 1, cfg)
             rate = (k + 1 - start) / max(time.perf_counter() - wall, 1e-9)
             bar.update(task, advance=1, rate=f"{rate:.1f} scans/s")
         inserter.drain()

@@ -156,9 +156,13 @@ class RunState:
         state = {"next_position": next_position, "scans": self.scans,
                  "labelled_scans": self.labelled_scans, "dropped_points": self.dropped_points,
                  "confusion": self.iou.confusion.tolist(),
-                 "method_seconds": self.method_seconds,
-                 "timer": {k: list(v) for k, v in self.timer.samples.items()},
-                 "figures": self.figures, "parts": self.parts, "part_cells": self.part_cells,
+                 "method_seconds": dict(self.method_seconds),
+                 # the network may be ahead of this state (run_maps saves in the insertion
+                 # thread): keep the samples and pictures of its scans only
+                 "timer": {k: list(v[:next_position])
+                           for k, v in list(self.timer.samples.items()) if k != "checkpoint"},
+                 "figures": [f for f in list(self.figures) if f[0] < next_position],
+                 "parts": self.parts, "part_cells": self.part_cells,
                  "config": cfg.model_dump(mode="json")}
         # the state file is written last: it names a complete checkpoint
         atomic_write_text(folder / "state.json", json.dumps(state))
