@@ -153,15 +153,14 @@ def main() -> int:
     print(f"load average {load0:.1f} before, {load1:.1f} after (2 cores); medians over "
           f"{args.repeats} repeats\n")
     print("| data | scans | threads (inference x insertion) | `dynmap run` stream Hz | "
-          "whole command ms/scan | peak RSS MB |")
-    print("| --- | ---: | --- | ---: | ---: | ---: |")
+          "whole command ms/scan |")
+    print("| --- | ---: | --- | ---: | ---: |")
     for (name, split), rs in runs.items():
         n = rs[0]["scans"]
         stream = float(np.median([r["stream_scans_per_second"] for r in rs]))
         whole = float(np.median([r["wall"] for r in rs])) / n * 1e3
-        rss = max(r["peak_rss_MB"] for r in rs)
         label = "default (1 x 2)" if split is None else f"{split[0]} x {split[1]}"
-        print(f"| {name} | {n} | {label} | {stream:.1f} | {whole:.0f} | {rss:.0f} |")
+        print(f"| {name} | {n} | {label} | {stream:.1f} | {whole:.0f} |")
     if args.no_peers:
         return 0
     print("\nmap insertion, ms per scan (median), and speed ratios (peer time / ours; > 1: "

@@ -483,12 +483,16 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
         lx0 = kx0
         ly0 = ky0
         lz0 = kz0
-        for kx in range(kx0 - inflate, kx0 + inflate + 1):
+        # The cube row by row: a row's cells inside one block are contiguous bits of one
+        # mask word (cells are stored x fastest), so each is set with one OR.
+        for kz in range(kz0 - inflate, kz0 + inflate + 1):
             for ky in range(ky0 - inflate, ky0 + inflate + 1):
-                for kz in range(kz0 - inflate, kz0 + inflate + 1):
+                kx = kx0 - inflate
+                while kx <= kx0 + inflate:
                     bx = kx >> shift
                     by = ky >> shift
                     bz = kz >> shift
+                    last = min(kx0 + inflate, ((bx + 1) << shift) - 1)  # within this block
                     if bx != cbx or by != cby or bz != cbz:
                         b = _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals,
                                             bits)
@@ -501,7 +505,9 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
                         cby = by
                         cbz = bz
                     li = ((kz & lmask) << s2) + ((ky & lmask) << shift) + (kx & lmask)
-                    masks[mbase + (li >> 6)] |= np.uint64(1) << np.uint64(li & 63)
+                    run = np.uint64((np.int64(1) << (last - kx + 1)) - 1)
+                    masks[mbase + (li >> 6)] |= run << np.uint64(li & 63)
+                    kx = last + 1
     return points.shape[0]
 
 

@@ -1,0 +1,85 @@
+"""Time per scan and peak memory of `dynmap run` against the length of the sequence.
+
+Usage (from the repository root)::
+
+    dynmap simulate --scene street --scans 2000 --seed 12 --no-kitti-object --out SIM
+    .venv/bin/python benchmarks/bench_long.py --data SIM [--lengths 200,800,2000]
+
+Each length N runs ``dynmap run --max-scans N`` (default options: the light network, the
+``dynmap`` preset, labels scored, probabilities written, a checkpoint every 50 scans) in its
+own process. The simulated street is straight and 8 m/s, so every scan sees new ground, as
+a real drive does, and the map grows with the distance driven (0.8 m per scan).
+
+Reported per length: the stream rate and its ms per scan; the *marginal* ms per scan of the
+scans beyond the previous length ((T_N - T_prev) / (N - prev), from the stream times), which
+stays flat if nothing per scan grows with the map; the median insertion and checkpoint
+times; peak RSS of the process and the map's memory; and a linear fit of peak RSS against N,
+extrapolated to 4,500 scans (KITTI 00 has 4,541).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def run(data: Path, n: int, out: Path) -> dict:
+    cmd = [sys.executable, "-m", "dynmap", "run", "--data", str(data), "--max-scans", str(n),
+           "--out", str(out), "--no-progress"]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")
+    return json.loads((out / "metrics.json").read_text())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True,
+                    help="a simulated street (dynmap simulate output or its sequence folder)")
+    ap.add_argument("--lengths", default="200,800,2000")
+    args = ap.parse_args()
+    data = args.data / "sequences" / "00" if (args.data / "sequences").is_dir() else args.data
+    lengths = sorted(int(x) for x in args.lengths.split(","))
+    load0 = os.getloadavg()[0]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dynmap-bench-long-") as tmp:
+        run(data, min(lengths[0], 20), Path(tmp) / "warm")  # numba cache, file cache
+        for n in lengths:
+            m = run(data, n, Path(tmp) / str(n))
+            stream_s = m["scans"] / m["stream_scans_per_second"]
+            t = m["timing_ms"]
+            rows.append({"n": m["scans"], "stream_s": stream_s, "rss": m["peak_rss_MB"],
+                         "map": m["methods"]["dynmap"]["map_MB"],
+                         "insert": t["insert dynmap"]["median_ms"],
+                         "inference": t["inference"]["median_ms"],
+                         "checkpoint": t.get("checkpoint", {}).get("median_ms", float("nan"))})
+    print(f"load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after (2 cores)\n")
+    print("| scans | stream Hz | ms/scan | marginal ms/scan | insert median ms | "
+          "inference median ms | checkpoint median ms | peak RSS MB | map MB |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    prev = None
+    for r in rows:
+        marginal = "" if prev is None else \
+            f"{1e3 * (r['stream_s'] - prev['stream_s']) / (r['n'] - prev['n']):.0f}"
+        print(f"| {r['n']} | {r['n'] / r['stream_s']:.1f} | {1e3 * r['stream_s'] / r['n']:.0f} |"
+              f" {marginal} | {r['insert']:.1f} | {r['inference']:.1f} | {r['checkpoint']:.0f} |"
+              f" {r['rss']:.0f} | {r['map']:.0f} |")
+        prev = r
+    if len(rows) >= 2:
+        n = np.array([r["n"] for r in rows], float)
+        rss = np.array([r["rss"] for r in rows], float)
+        slope, icpt = np.polyfit(n, rss, 1)
+        print(f"\npeak RSS ≈ {icpt:.0f} MB + {slope:.3f} MB/scan × N: {icpt + slope * 4500:.0f} "
+              "MB at 4,500 scans (linear fit over the lengths above)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
