@@ -124,6 +124,9 @@ class OnnxPredictor:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads) if threads else available_cores()
         opts.inter_op_num_threads = 1
+        # Idle pool threads would spin for the next call and take the core that map
+        # insertion runs on (2 threads: 46 ms CPU per 64 x 2048 scan spinning, 25 not).
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.graph_optimization_level = levels[optimization]
         try:
             self.session = ort.InferenceSession(str(path), opts,
