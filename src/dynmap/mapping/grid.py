@@ -15,24 +15,34 @@ defined in :mod:`dynmap.mapping.traversal`.
 
 Storage: cells are grouped in cubic blocks of ``block_size³`` cells (8³ by default) allocated only
 where a beam writes, so memory follows the observed volume, not the bounding box. Blocks live in
-contiguous numpy arrays (``alpha``/``beta`` of shape ``(capacity · block_size³,)``) and an
-open-addressing hash table (linear probing, Fibonacci hashing of the packed block coordinates,
-load ≤ 0.5) maps block coordinates to block slots. The numba insertion kernel walks each beam
-with block-local coordinates and looks the hash table up only when the walk enters another
-block (and the start block once per scan origin). Arrays grow by doubling between beams, never
-during one, so a beam is never applied twice. β is float32: its integer counts are exact up to
-2^24 ≈ 16.7 M beams per cell (only cells next to a sensor that stands still for hours reach
-that, and they stay free either way).
+contiguous numpy arrays (``alpha``/``beta`` of shape ``(capacity · block_size³,)``, the cells of
+a block x fastest, so a near-horizontal beam stays within a cache line for several steps) and
+an open-addressing hash table (linear probing, Fibonacci hashing of the packed block
+coordinates, load ≤ 0.5) maps block coordinates to block slots. The insertion kernels
+(:mod:`dynmap.mapping.insertion`) walk each beam with block-local coordinates and look the
+hash table up only when the walk enters another block (and the start block once per scan
+origin). Arrays grow by half between beams, never during one, so a beam is never applied twice;
+they are resized in place (``realloc``), so growing never holds two copies of the map. β is
+float32: its integer counts are exact up to 2^24 ≈ 16.7 M beams per cell (only cells next to a
+sensor that stands still for hours reach that, and they stay free either way).
 
-Memory: 8 bytes per cell of every allocated block (4 KB per 8³ block), 4 more per cell each
-for the optional probability sums and for ``hit_precedence``. Long no-return beams fan out over
-a large, sparsely observed volume (the sky), which is why ``no_return_range`` exists.
+Memory: 8 bytes per cell of every allocated block (4 KB per 8³ block), 8 more per cell for the
+optional probability sums, and with ``hit_precedence`` one bit per cell (a 64-byte mask per
+block, valid for the scan it was set in). Long no-return beams fan out over a large,
+sparsely observed volume (the sky), which is why ``no_return_range`` exists.
 
 Options beyond the paper (off by default): ``hit_precedence`` (OctoMap's rule that a scan's hit
 cells get no β from the same scan's pass-throughs, which keeps ground cells that grazing beams
 cross) and ``track_probability`` (per-cell mean p for the Fig. 4 picture).
 
-Single-threaded by design: the sums are then bit-for-bit reproducible.
+Threads: with ``threads=2`` one scan's beams are inserted by two threads that own disjoint
+cells and each apply their updates in beam order (:mod:`dynmap.mapping.insertion`), so every
+cell sees the same float32 additions in the same order as with one thread: the map is the same
+bit for bit, whatever the thread count.
+
+Checkpoints: :meth:`CountingGrid.changed_cells` gives the cells of every block within reach of
+the scans inserted since :meth:`CountingGrid.mark_changes`, and :meth:`CountingGrid.set_cells`
+replays them.
 """
 
 from __future__ import annotations
