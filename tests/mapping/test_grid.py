@@ -250,6 +250,28 @@ def test_probability_tracking_and_mean_per_cell():
         _ = CountingGrid().to_cells().mean_probability
 
 
+def test_to_cells_ends_only():
+    rng = np.random.default_rng(10)
+    pts = rng.uniform(-4, 4, (400, 3))
+    p = rng.uniform(0, 1, 400)
+    ref_keys, ref_mean, ref_count = mean_probability_per_cell(pts, p, 0.5)
+    g = CountingGrid(MapConfig(voxel_size=0.5, block_size=2, track_probability=True,
+                               max_range=100.0))
+    g.insert_world(pts, [0.1, 0.2, 0.3], p)
+    ends = g.to_cells(ends_only=True)
+    assert np.array_equal(ends.keys, ref_keys)  # sorted like np.unique's rows
+    assert np.array_equal(ends.end_count, ref_count)
+    assert np.allclose(ends.mean_probability, ref_mean, atol=1e-5)
+    every = g.to_cells()
+    assert len(every) > len(ends)
+    assert cells_dict(ends) == {k: v for k, v in cells_dict(every).items()
+                                if k in set(map(tuple, ref_keys.tolist()))}
+    unsorted = g.to_cells(sort=False, ends_only=True)
+    assert sorted(map(tuple, unsorted.keys.tolist())) == list(map(tuple, ref_keys.tolist()))
+    with pytest.raises(ValueError, match="track_probability"):
+        CountingGrid().to_cells(ends_only=True)
+
+
 def test_all_static_default_and_num_cells():
     g = CountingGrid(MapConfig(max_range=50.0))
     g.insert_world([[2.0, 0.1, 0.1]], [0.1, 0.1, 0.1])

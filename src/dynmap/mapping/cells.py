@@ -13,8 +13,8 @@ from dynmap.mapping.kernels import BITS as _BITS
 from dynmap.mapping.kernels import LIMIT as _LIMIT
 from dynmap.mapping.kernels import MASK as _MASK
 
-__all__ = ["GridCells", "PointLookup", "block_shard", "mean_probability_per_cell",
-           "pack_keys", "surface_free_fraction"]
+__all__ = ["GridCells", "PointLookup", "block_shard", "key_codes", "key_order",
+           "mean_probability_per_cell", "pack_keys", "surface_free_fraction"]
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ class GridCells:
 
     def sorted(self) -> GridCells:
         """The same cells in lexicographic key order (x, then y, then z)."""
-        order = np.lexsort((self.keys[:, 2], self.keys[:, 1], self.keys[:, 0]))
+        order = key_order(self.keys)
         return GridCells(self.keys[order], self.alpha[order], self.beta[order],
                          None if self.sum_p is None else self.sum_p[order],
                          None if self.end_count is None else self.end_count[order])
@@ -207,3 +207,26 @@ def _check_pose(pose) -> np.ndarray:
     if err > 1e-3 or det < 0:
         raise ValueError(f"pose rotation is not a rotation (|R R^T - I| = {err:.2g})")
     return T
+
+
+def key_codes(keys: np.ndarray) -> np.ndarray | None:
+    """(M,) int64 codes of (M, 3) integer cells whose order is the cells' (x, y, z) order,
+    or None when the cells' extent needs more than 63 bits (a map thousands of km wide)."""
+    cols = [np.ascontiguousarray(keys[:, i], dtype=np.int64) for i in range(3)]
+    lo = [int(c.min()) if len(c) else 0 for c in cols]
+    bits = [max(1, (int(c.max()) - m).bit_length()) if len(c) else 1
+            for c, m in zip(cols, lo, strict=True)]
+    if sum(bits) > 63:
+        return None
+    return ((cols[0] - lo[0]) << (bits[1] + bits[2])) | ((cols[1] - lo[1]) << bits[2]) \
+        | (cols[2] - lo[2])
+
+
+def key_order(keys: np.ndarray) -> np.ndarray:
+    """Stable order of (M, 3) integer cells by (x, y, z). Timsort finds already sorted runs,
+    so ordering concatenated sorted parts is cheap; one int64 code per cell is all it needs
+    besides the order itself."""
+    codes = key_codes(keys)
+    if codes is None:
+        return np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+    return np.argsort(codes, kind="stable")

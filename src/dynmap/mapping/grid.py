@@ -58,6 +58,7 @@ from dynmap.mapping.cells import (
     _check_pose,
     _check_probability,
     block_shard,
+    key_order,
     mean_probability_per_cell,
     pack_keys,
     surface_free_fraction,
@@ -457,36 +458,46 @@ class CountingGrid:
 
     # -- flat arrays -----------------------------------------------------------------------
 
-    def _local_offsets(self) -> np.ndarray:
-        """(block_size³, 3) int64 cell (x, y, z) of each index inside a block."""
-        b = self.block_size
-        return np.indices((b, b, b)).reshape(3, -1).T[:, ::-1].astype(np.int64)
-
-    def to_cells(self, sort: bool = True) -> GridCells:
+    def to_cells(self, sort: bool = True, ends_only: bool = False) -> GridCells:
         """Every observed cell (alpha + beta > 0, or any p tracked there) as flat arrays.
 
         Args:
             sort: order the cells by key (x, y, z); otherwise block allocation order.
+            ends_only: only the cells where beams ended (needs ``track_probability``).
         """
-        n = self.num_blocks
-        used = n * self._ncell
-        a = self._alpha[:used]
-        b = self._beta[:used]
-        seen = (a + b) > 0
-        if self.config.track_probability:
-            seen |= self._end_count[:used] > 0
-        flat = np.flatnonzero(seen)
-        return self._cells_at(flat, sort)
+        used = self.num_blocks * self._ncell
+        if ends_only:
+            if not self.config.track_probability:
+                raise ValueError("end cells are only known with track_probability")
+            seen = self._end_count[:used] > 0
+        else:
+            seen = (self._alpha[:used] + self._beta[:used]) > 0
+            if self.config.track_probability:
+                seen |= self._end_count[:used] > 0
+        return self._cells_at(np.flatnonzero(seen), sort)
 
     def _cells_at(self, flat: np.ndarray, sort: bool) -> GridCells:
-        blk = flat >> (3 * self._shift)
-        local = self._local_offsets()[flat & (self._ncell - 1)]
-        keys = (self._blocks[blk].astype(np.int64) << self._shift) + local
+        """The cells at flat storage indices ``flat``: about 60 bytes per cell at the peak
+        (sorted: 90), so that a map of tens of millions of cells can be written out."""
+        shift = self._shift
+        lmask = (1 << shift) - 1
+        blk = self._blocks[flat >> (3 * shift)]
+        keys = np.empty((len(flat), 3), dtype=np.int64)
+        local = flat & (self._ncell - 1)  # cells are stored x fastest, then y, then z
+        for axis in range(3):
+            keys[:, axis] = blk[:, axis]
+            keys[:, axis] <<= shift
+            keys[:, axis] += (local >> (axis * shift)) & lmask
+        del blk, local
+        if sort and len(flat):
+            order = key_order(keys)
+            keys = keys[order]
+            flat = flat[order]
+            del order
         track = self.config.track_probability
-        cells = GridCells(keys, self._alpha[flat], self._beta[flat],
-                          self._sum_p[flat] if track else None,
-                          self._end_count[flat] if track else None)
-        return cells.sorted() if sort else cells
+        return GridCells(keys, self._alpha[flat], self._beta[flat],
+                         self._sum_p[flat] if track else None,
+                         self._end_count[flat] if track else None)
 
     @classmethod
     def from_cells(cls, keys, alpha, beta, config: MapConfig | None = None,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dynmap.mapping.cells import block_shard
+from dynmap.mapping.cells import block_shard, key_codes, key_order
 from dynmap.mapping.config import MapConfig
 from dynmap.mapping.grid import CountingGrid
 
@@ -51,7 +51,7 @@ class GridPart:
         c = grid.to_cells(sort=False)
         part = cls(grid.config, c.keys.astype(np.int32), c.alpha, c.beta, c.sum_p,
                    c.end_count)
-        return part._take(_key_order(part.keys))
+        return part._take(key_order(part.keys))
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -101,7 +101,7 @@ class GridPart:
         keys = np.concatenate([p.keys for p in parts])
         if len(keys) == 0:
             return parts[0]
-        codes = _key_codes(keys)
+        codes = key_codes(keys)
         if codes is not None:
             order = np.argsort(codes, kind="stable")
             sc = codes[order]
@@ -120,25 +120,3 @@ class GridPart:
 
         return GridPart(cfg, keys[sel], summed("alpha"), summed("beta"), summed("sum_p"),
                         summed("end_count"))
-
-
-def _key_codes(keys: np.ndarray) -> np.ndarray | None:
-    """(M,) int64 codes of (M, 3) integer cells whose order is the cells' (x, y, z) order,
-    or None when the cells' extent needs more than 63 bits (a map thousands of km wide)."""
-    cols = [np.ascontiguousarray(keys[:, i], dtype=np.int64) for i in range(3)]
-    lo = [int(c.min()) if len(c) else 0 for c in cols]
-    bits = [max(1, (int(c.max()) - m).bit_length()) if len(c) else 1
-            for c, m in zip(cols, lo, strict=True)]
-    if sum(bits) > 63:
-        return None
-    return ((cols[0] - lo[0]) << (bits[1] + bits[2])) | ((cols[1] - lo[1]) << bits[2]) \
-        | (cols[2] - lo[2])
-
-
-def _key_order(keys: np.ndarray) -> np.ndarray:
-    """Stable order of (M, 3) integer cells by (x, y, z). Timsort finds already sorted runs,
-    so ordering concatenated sorted parts is cheap."""
-    codes = _key_codes(keys)
-    if codes is None:
-        return np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
-    return np.argsort(codes, kind="stable")

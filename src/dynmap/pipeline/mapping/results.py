@@ -266,10 +266,7 @@ class GridStore(MapStore):
         grid = self.grids[name]
         if not grid.config.track_probability:
             return None
-        cells = grid.to_cells()
-        seen = cells.end_count > 0
-        return GridCells(cells.keys[seen], cells.alpha[seen], cells.beta[seen],
-                         cells.sum_p[seen], cells.end_count[seen])
+        return grid.to_cells(ends_only=True)
 
     def grid(self, name: str) -> CountingGrid | None:
         return self.grids.get(name)

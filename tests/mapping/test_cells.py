@@ -1,0 +1,67 @@
+"""Cell-key ordering (one int64 code per cell) against numpy's lexsort."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dynmap.mapping.cells import key_codes, key_order
+
+
+def _lexsort(keys: np.ndarray) -> np.ndarray:
+    return np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+
+
+def _random_keys(seed: int, n: int, low: int, high: int, dtype=np.int64) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.integers(low, high, (n, 3)).astype(dtype)
+
+
+@pytest.mark.parametrize(("seed", "low", "high", "dtype"), [
+    (0, -5, 5, np.int64),            # many duplicates: stability decides the order
+    (1, -(1 << 20), 1 << 20, np.int64),
+    (2, -(1 << 23), 1 << 23, np.int32),  # a GridPart's int32 keys
+    (3, 0, 3, np.int32),
+    (4, -(1 << 40), 1 << 40, np.int64),  # 3 x 41 bits: the lexsort fallback
+])
+def test_key_order_is_lexsort_on_random_keys(seed, low, high, dtype):
+    keys = _random_keys(seed, 5000, low, high, dtype)
+    assert np.array_equal(key_order(keys), _lexsort(keys))
+
+
+def test_key_codes_order_like_the_keys():
+    keys = _random_keys(5, 3000, -(1 << 20), 1 << 20)
+    codes = key_codes(keys)
+    assert codes is not None and codes.dtype == np.int64 and (codes >= 0).all()
+    order = _lexsort(keys)
+    sorted_codes = codes[order]
+    sorted_keys = keys[order]
+    equal_next = (sorted_keys[1:] == sorted_keys[:-1]).all(axis=1)
+    # Strictly increasing between different cells, equal between equal ones.
+    assert np.array_equal(sorted_codes[1:] == sorted_codes[:-1], equal_next)
+    assert (np.diff(sorted_codes) >= 0).all()
+
+
+@pytest.mark.parametrize("keys", [
+    np.zeros((0, 3), np.int64),                                  # no cells
+    np.array([[-3, 7, -1]]),                                     # one cell
+    np.full((6, 3), -2, np.int64),                               # all the same cell
+    np.array([[-1, 0, 0], [0, -1, 0], [0, 0, -1], [-1, -1, -1], [0, 0, 0]]),
+    np.array([[1, 2, 3], [1, 2, 2], [1, 1, 9], [0, 9, 9]]),      # decided by each axis
+    np.array([[np.iinfo(np.int64).min // 4, 0, 0], [np.iinfo(np.int64).max // 4, 0, 0],
+              [0, 0, 0]]),                                       # x alone needs 63 bits
+])
+def test_key_order_edge_cases(keys):
+    assert np.array_equal(key_order(keys), _lexsort(keys))
+
+
+def test_key_codes_width_limit():
+    # 21 bits per axis fill 63 bits exactly: still one code; 22 on one axis: fallback.
+    edge = np.array([[0, 0, 0], [(1 << 21) - 1] * 3, [5, 3, (1 << 21) - 6]])
+    codes = key_codes(edge)
+    assert codes is not None and (codes >= 0).all()
+    assert np.array_equal(np.argsort(codes, kind="stable"), _lexsort(edge))
+    wide = edge.copy()
+    wide[1, 0] = 1 << 21
+    assert key_codes(wide) is None
+    assert np.array_equal(key_order(wide), _lexsort(wide))
