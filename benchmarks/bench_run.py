@@ -71,18 +71,18 @@ def dynmap_run(data: Path, out: Path, split: tuple[int, int] | None) -> dict:
 
 def insertion_inputs(data: Path):
     """Every scan as `run` inserts it: frame, network p, normals, no-return beams."""
-    from dynmap.model.predictor import Predictor
     from dynmap.pipeline.mapping.config import make_run_config
-    from dynmap.pipeline.mapping.inputs import open_reader
+    from dynmap.pipeline.mapping.inputs import open_inputs
 
     cfg = make_run_config(data=str(data))
-    reader = open_reader(cfg)
-    predictor = Predictor("light", threads=2)
+    with tempfile.TemporaryDirectory() as out:
+        inputs = open_inputs(cfg, Path(out), network=True, threads=2)
     scans = []
-    for i in range(len(reader)):
-        frame = reader[i]
-        result = predictor.predict(frame.points, frame.intensity, frame.ring, reader.ordered)
-        result.add_geometry(True)
+    for i in range(len(inputs.reader)):
+        frame = inputs.reader[i]
+        result = inputs.predictor.predict(frame.points, frame.intensity,
+                                          inputs.beams.rings(frame))
+        result.add_geometry(cfg.no_return_beams)
         scans.append((frame, frame.world_points(), result))
     return cfg, scans
 
