@@ -63,7 +63,9 @@ def dynmap_run(data: Path, out: Path, split: tuple[int, int] | None) -> dict:
         args += ["--threads", str(split[0]), "--insert-threads", str(split[1])]
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
-        app(args, standalone_mode=False)
+        code = app(args, standalone_mode=False)
+    if code:  # the command reported an error (and printed it)
+        raise RuntimeError(f"dynmap {' '.join(args)} exited with {code}")
     wall = time.perf_counter() - t0
     metrics = json.loads((out / "metrics.json").read_text())
     return {"wall": wall, **metrics}
@@ -137,15 +139,15 @@ def main() -> int:
         runs: dict = {(d, s): [] for d in datasets for s in splits}
         inserts: dict = {(d, m): [] for d in datasets for m in INSERT_METHODS}
         inputs = {}
-        for name, data in datasets.items():
-            dynmap_run(data, tmp / "warm", None)  # numba cache, file cache, imports
+        for i, (name, data) in enumerate(datasets.items()):
+            dynmap_run(data, tmp / f"warm-{i}", None)  # numba cache, file cache, imports
             if not args.no_peers:
                 inputs[name] = insertion_inputs(data)
                 time_insertion("dynmap2", *inputs[name])  # kernels compiled
         for rep in range(args.repeats):
-            for name, data in datasets.items():
-                for split in splits:
-                    out = tmp / f"run-{rep}-{len(runs[name, split])}"
+            for i, (name, data) in enumerate(datasets.items()):
+                for j, split in enumerate(splits):
+                    out = tmp / f"run-{i}-{j}-{rep}"
                     runs[name, split].append(dynmap_run(data, out, split))
                 for method in [] if args.no_peers else INSERT_METHODS:
                     inserts[name, method].extend(time_insertion(method, *inputs[name]))
