@@ -75,11 +75,12 @@ def test_models_without_intensity_are_offered(tiny_seq, tiny_config, tmp_path, m
     train_run(tiny_config(tiny_seq, channels=["rangediff", "height"], epochs=1), run,
               progress=False)
     monkeypatch.setitem(resolve.SHIPPED, "no-intensity", str(run / "best.pt"))
-    assert resolve.shipped_models_without("intensity") == ["no-intensity"]
+    offered = resolve.shipped_models_without("intensity")  # light-noint too, where installed
+    assert "no-intensity" in offered and "light" not in offered
     pts = read_bin(sorted((tiny_seq / "velodyne").glob("*.bin"))[0])[0]
     predictor = Predictor("light")
     with pytest.raises(MissingChannelError, match="(?i)use a model without intensity "
-                                                  r"\(no-intensity\)") as e:
+                                                  r"\([^)]*no-intensity\)") as e:
         predictor.predict(pts, None)
     assert e.value.channel == "intensity"
     assert Predictor("no-intensity").check_inputs(None)  # that model needs none
@@ -89,15 +90,18 @@ def test_models_without_intensity_are_offered(tiny_seq, tiny_config, tmp_path, m
 
 
 def test_dmb_scans_have_no_intensity(tmp_path, tiny_model):
-    """The Dynamic Map Benchmark's intensity field holds labels: never read as intensity."""
+    """The Dynamic Map Benchmark's intensity field holds labels (1 moving, 0 other): never
+    read as intensity."""
     from dynmap.io.readers import DmbReader
 
     seq = tiny_lidar.write_semantickitti(tmp_path / "00", 1, seed=3)
-    pts, inten, _ = read_bin(seq / "velodyne" / "000000.bin")
+    pts = read_bin(seq / "velodyne" / "000000.bin")[0]
+    label = (np.arange(len(pts)) % 7 == 0).astype(np.float32)
     (tmp_path / "dmb" / "pcd").mkdir(parents=True)
-    write_pcd(tmp_path / "dmb" / "pcd" / "000000.pcd", pts, {"intensity": inten},
+    write_pcd(tmp_path / "dmb" / "pcd" / "000000.pcd", pts, {"intensity": label},
               viewpoint=(0, 0, 0, 1, 0, 0, 0))
     frame = DmbReader(tmp_path / "dmb")[0]
     assert frame.intensity is None
+    np.testing.assert_array_equal(frame.moving, label.astype(np.uint8))
     with pytest.raises(MissingChannelError, match="000000.pcd"):
         Predictor(tiny_model).check_inputs(frame.intensity, frame.source)

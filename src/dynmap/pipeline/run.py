@@ -70,6 +70,8 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
     res.tables.append(r.comparison_table())
     for name, why in r.skipped.items():
         res.text.append(f"`{name}` skipped: {why}")
+    for note in r.notices:
+        res.text.append(f"Note: {note}")
     iou = r.network_iou
     if iou:
         res.text.append(
@@ -77,19 +79,44 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
             f"{iou.iou_static:.3f} / {iou.iou_dynamic:.3f} / {iou.iou_mean:.3f} "
             "(paper, KITTI object, rangeDiff+intensity+height: 0.965 / 0.695 / 0.830).")
     sections.append(res)
+    tables = r.objective_tables()
+    if tables:
+        sections.append(Section(
+            "Both objectives", text=[
+                "A static map can aim at either of two things. **Movable** (the paper's): "
+                "every object that can move is dynamic, parked cars too, so the map should "
+                "leave them out. **Moving** (the Dynamic Map Benchmark's): only what moved "
+                "during the drive is dynamic (SemanticKITTI's moving classes, and the ego "
+                "vehicle's own points), so parked cars belong in the map. Each table scores "
+                "every map under one objective; the benchmark's **point rule** counts a "
+                "labelled point as kept when a point of the map's cleaned cloud lies within "
+                "the threshold, as the benchmark's evaluator does; the **cell rule** when "
+                "its cell is static. `fused` is the map for the moving objective (EM with "
+                "the network's p as each beam's prior); `dynmap` the map for the movable "
+                "one."],
+            tables=tables, side_by_side=True))
     pics = r.pictures
     fig = Section("Pictures")
     for f in r.figures:
         fig.figures.append((f.path, f"Fig. 1: range image of scan {f.frame} (blue near, "
                                     "red far) and the predicted dynamic probability"))
     if "mean_probability" in pics:
-        fig.figures.append((pics["mean_probability"], "Fig. 4: mean predicted probability per "
-                                                      "cell, top view (blue dynamic, red static)"))
-    if "dynamic_removal" in pics:
-        fig.figures.append((pics["dynamic_removal"], "Fig. 5: ground-truth dynamic cells, and "
-                            "per map the dynamic cells it removed (green) and kept (red)"))
+        fig.figures.append((pics["mean_probability"], "Fig. 4: mean predicted probability of the "
+                            "highest occupied cell per column, top view (blue dynamic, red "
+                            "static)"))
+    for objective in ("movable", "moving"):
+        if f"dynamic_removal_{objective}" in pics:
+            fig.figures.append((pics[f"dynamic_removal_{objective}"], f"Fig. 5, {objective} "
+                                "objective: ground-truth dynamic cells, and per map the "
+                                "dynamic cells it removed (green) and kept (red)"))
     if "static_map" in pics:
-        fig.figures.append((pics["static_map"], "the static map, top view (max m over height)"))
+        fig.figures.append((pics["static_map"], "the static map, top view (largest occupancy "
+                                                "ratio m = α/(α+β) per column)"))
+    scene = _scene_top_view(cfg, out)
+    if scene is not None:
+        fig.figures.insert(0, (scene, "the simulated drive from above (dynmap simulate): the "
+                                      "trajectory, the static world, the parked and the "
+                                      "moving objects"))
     sections.append(fig)
     if r.timing_ms:
         sections.append(Section("Speed", text=[
@@ -100,6 +127,24 @@ def write_run_report(out: Path, results: RunResults | dict[str, Any], cfg: MapRu
     sections.append(Section("Configuration", code=[yaml.safe_dump(
         cfg.model_dump(mode="json"), sort_keys=False)]))
     return write_report(out, title, sections)
+
+
+def _scene_top_view(cfg: MapRunConfig, out: Path) -> str | None:
+    """The simulator's top view of the drive (``pictures/scene_top.png`` beside a simulated
+    benchmark sequence, or two levels above a simulated SemanticKITTI sequence), copied into
+    ``out/pictures``; None for data that was not simulated."""
+    import shutil
+
+    data = Path(cfg.data)
+    for folder in (data, *data.parents[:2]):
+        src = folder / "pictures" / "scene_top.png"
+        if src.is_file() and (folder / "scene.json").is_file():
+            rel = "pictures/scene_top.png"
+            (out / "pictures").mkdir(parents=True, exist_ok=True)
+            if src.resolve() != (out / rel).resolve():
+                shutil.copyfile(src, out / rel)
+            return rel
+    return None
 
 
 def run_pipeline(cfg: MapRunConfig, out: str | Path, resume: bool = False,
@@ -116,8 +161,8 @@ def run_pipeline(cfg: MapRunConfig, out: str | Path, resume: bool = False,
     return metrics
 
 
-DEMO_METHODS = ["dynmap", "all-static", "em", "oracle", "paper", "paper-static", "octomap",
-                "dufomap"]
+DEMO_METHODS = ["dynmap", "all-static", "em", "fused", "oracle", "paper", "paper-static",
+                "octomap", "dufomap"]
 
 
 def run_demo(out: str | Path, scans: int = 80, seed: int = 7, model: str = "light",
@@ -159,6 +204,10 @@ def table_text(results: RunResults | dict[str, Any]) -> str:
     """The comparison table as plain text, and the network's IoU where it was measured."""
     r = _results(results)
     lines = [r.comparison_table().plain()]
+    for table in r.objective_tables():
+        lines += ["", table.caption, table.plain()]
+    for note in r.notices:
+        lines.append(f"note: {note}")
     if r.network_iou:
         iou = r.network_iou
         lines.append(f"network IoU static {iou.iou_static:.3f}  dynamic {iou.iou_dynamic:.3f}  "

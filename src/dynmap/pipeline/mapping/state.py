@@ -1,24 +1,24 @@
 """The state of a mapping run: everything a checkpoint holds and everything chunks of a run
 sum to (:class:`RunState`).
 
-It is a sum over scans: the counters, the ground truth per cell
-(:class:`~dynmap.evaluation.map_metrics.CellLabelCounts`), the network's IoU confusion
-matrix, every method's seconds and the grids of the grid methods (α and β are sums over
+It is a sum over scans: the counters, the ground truth per cell under each objective
+(movable, moving; :class:`~dynmap.evaluation.map_metrics.CellLabelCounts`), the network's IoU
+confusion matrix, every method's seconds and the grids of the grid methods (α and β are sums over
 beams). So one process checkpoints it (:meth:`RunState.save` / :meth:`RunState.load`) and
 the Ray engine sums the states of chunks (:meth:`RunState.merge`, the grids as
 :class:`~dynmap.mapping.parts.GridPart` s). The peers' state lives in C++ objects and is not
 part of it (they are fed the finished scans again on resume).
 
 Checkpoint folder: ``part-NNNN.npz`` files, each the cells that changed since the one
-before (of every grid, :meth:`CountingGrid.changed_cells`, and of the ground truth,
-:meth:`CellLabelCounts.changes_since`), uncompressed, so a checkpoint costs what the last
-``checkpoint_every`` scans changed, not the whole map; and ``state.json`` (counters,
-timings, figures, the run's config and the parts that make the checkpoint, in order),
-written last, so that it names a complete checkpoint. Every file is written atomically.
-Loading replays the parts in order (each sets its cells' values: the latest wins), so the
-resumed maps are the saved ones bit for bit. Once the parts hold more than twice the cells
-of the whole state, the next checkpoint writes everything into one part and drops the
-others, so the folder stays within about three times the state.
+before (of every grid, :meth:`CountingGrid.changed_cells`, and of the ground truth under
+each objective, :meth:`CellLabelCounts.changes_since`), uncompressed, so a checkpoint
+costs what the last ``checkpoint_every`` scans changed, not the whole map; and
+``state.json`` (counters, timings, figures, the run's config and the parts that make the
+checkpoint, in order), written last, so that it names a complete checkpoint. Every file is
+written atomically. Loading replays the parts in order (each sets its cells' values: the
+latest wins), so the resumed maps are the saved ones bit for bit. Once the parts hold more
+than twice the cells of the whole state, the next checkpoint writes everything into one part
+and drops the others, so the folder stays within about three times the state.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dynmap.classes import OBJECTIVES
 from dynmap.errors import DataError
 from dynmap.evaluation.iou import IoUAccumulator
 from dynmap.evaluation.map_metrics import CellLabelCounts
@@ -66,9 +67,11 @@ class RunState:
         first: index (among the run's selected scans) of the first scan this state covers;
             states are merged in this order (every stage's per-scan samples are concatenated
             in the same order, so a scan's stages stay aligned).
-        scans, labelled_scans, dropped_points: counters.
-        gt: labelled points per cell.
-        iou: the network's (or the given probabilities') confusion matrix on labelled points.
+        scans, labelled_scans, dropped_points: counters (a scan is labelled when it has
+            ground truth under either objective).
+        gt: objective (movable, moving) → labelled points per cell.
+        iou: the network's (or the given probabilities') confusion matrix on the points
+            labelled for the movable objective (what the network predicts).
         method_seconds: each method's own work [s].
         timer: per-stage seconds, one sample per scan.
         grids: grid name → counting grid (empty in merged Ray states: grids travel apart).
@@ -80,20 +83,21 @@ class RunState:
     scans: int = 0
     labelled_scans: int = 0
     dropped_points: int = 0
-    gt: CellLabelCounts = None  # type: ignore[assignment]
+    gt: dict[str, CellLabelCounts] = None  # type: ignore[assignment]
     iou: IoUAccumulator = field(default_factory=IoUAccumulator)
     method_seconds: dict[str, float] = field(default_factory=dict)
     timer: StageTimer = field(default_factory=StageTimer)
     grids: dict[str, CountingGrid] = field(default_factory=dict)
     figures: list[tuple[int, dict]] = field(default_factory=list)
-    #: the checkpoint's parts so far, their cells, and the ground truth's epoch at the last
+    #: the checkpoint's parts so far, their cells, and each objective's ground-truth epoch at
+    #: the last one
     parts: list[str] = field(default_factory=list)
     part_cells: int = 0
-    gt_epoch: int = 0
+    gt_epoch: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.gt is None:
-            self.gt = CellLabelCounts(self.voxel_size)
+            self.gt = {obj: CellLabelCounts(self.voxel_size) for obj in OBJECTIVES}
 
     @classmethod
     def new(cls, cfg: MapRunConfig, methods: MethodSet, first: int = 0) -> RunState:
@@ -105,16 +109,18 @@ class RunState:
     # -- per scan
 
     def add(self, scan: MappedScan, score_p: bool) -> None:
-        """Count one mapped scan; with labels, add its ground truth and (``score_p``: the
-        run has probabilities) the IoU of its p."""
+        """Count one mapped scan; with labels, add its ground truth under each objective it
+        has and (``score_p``: the run has probabilities) the IoU of its p."""
         self.scans += 1
         self.dropped_points += scan.frame.dropped_points
-        labels = scan.labels
-        if labels is None:
+        if not scan.truth:
             return
         self.labelled_scans += 1
-        self.gt.add(scan.frame.world_points(), labels)
-        if score_p:
+        world = scan.frame.world_points()
+        for objective, labels in scan.truth.items():
+            self.gt[objective].add(world, labels)
+        labels = scan.truth.get("movable")
+        if score_p and labels is not None:
             keep = labels != 2
             if scan.result.p_image is not None:
                 # points outside the image get no prediction: leave them out of the IoU
@@ -127,12 +133,13 @@ class RunState:
         """Checkpoint into ``folder`` (see the module docstring); ``next_position``: the
         index of the first scan not in this state."""
         folder.mkdir(parents=True, exist_ok=True)
-        total = len(self.gt) + sum(g.num_cells for g in self.grids.values())
+        total = sum(len(g) for g in self.gt.values()) + \
+            sum(g.num_cells for g in self.grids.values())
         whole = not self.parts or self.part_cells > 2 * total
         if whole:  # start again from one part holding everything
             for grid in self.grids.values():
                 grid._all_changed = True
-            self.gt_epoch = 0
+            self.gt_epoch = {}
         arrays: dict[str, np.ndarray] = {}
         cells_written = 0
         for name, grid in self.grids.items():
@@ -144,10 +151,12 @@ class RunState:
             if cells.sum_p is not None:
                 arrays[f"{name}/sum_p"] = cells.sum_p
                 arrays[f"{name}/end_count"] = cells.end_count
-        gt_cells, n_sta, n_dyn = self.gt.changes_since(self.gt_epoch)
-        cells_written += len(gt_cells)
-        arrays.update({"gt/cells": gt_cells.astype(np.int32), "gt/n_static": n_sta,
-                       "gt/n_dynamic": n_dyn})
+        for objective, gt in self.gt.items():
+            gt_cells, n_sta, n_dyn = gt.changes_since(self.gt_epoch.get(objective, 0))
+            cells_written += len(gt_cells)
+            arrays.update({f"gt/{objective}/cells": gt_cells.astype(np.int32),
+                           f"gt/{objective}/n_static": n_sta,
+                           f"gt/{objective}/n_dynamic": n_dyn})
         part = f"part-{next_position:07d}.npz"
         atomic_save_npz(folder / part, compress=False, **arrays)
         old = self.parts
@@ -171,7 +180,7 @@ class RunState:
                 (folder / name).unlink(missing_ok=True)
         for grid in self.grids.values():
             grid.mark_changes()
-        self.gt_epoch = self.gt.next_epoch()
+        self.gt_epoch = {objective: gt.next_epoch() for objective, gt in self.gt.items()}
 
     @staticmethod
     def exists(folder: Path) -> bool:
@@ -210,10 +219,13 @@ class RunState:
                         data[f"{name}/keys"], data[f"{name}/alpha"], data[f"{name}/beta"],
                         data[f"{name}/sum_p"] if tracked else None,
                         data[f"{name}/end_count"] if tracked else None))
-                out.gt.set_counts(data["gt/cells"], data["gt/n_static"], data["gt/n_dynamic"])
+                for objective, gt in out.gt.items():
+                    gt.set_counts(data[f"gt/{objective}/cells"],
+                                  data[f"gt/{objective}/n_static"],
+                                  data[f"gt/{objective}/n_dynamic"])
         for grid in out.grids.values():
             grid.mark_changes()
-        out.gt_epoch = out.gt.next_epoch()
+        out.gt_epoch = {objective: gt.next_epoch() for objective, gt in out.gt.items()}
         out.parts = list(state["parts"])
         out.part_cells = int(state["part_cells"])
         out.scans = state["scans"]
@@ -227,6 +239,10 @@ class RunState:
         return out, int(state["next_position"])
 
     # -- chunks
+
+    def labelled(self, objective: str) -> bool:
+        """Whether any scan had ground truth under ``objective``."""
+        return len(self.gt[objective]) > 0
 
     def take_grid_parts(self, shards: int = 1) -> list[dict[str, GridPart]]:
         """Remove the grids from this state and return them as flat parts, split by block
@@ -247,7 +263,8 @@ class RunState:
             raise ValueError("merge grids as GridParts (RunState.take_grid_parts)")
         states = sorted(states, key=lambda s: s.first)
         out = cls(states[0].voxel_size, first=states[0].first,
-                  gt=CellLabelCounts.merge([s.gt for s in states]))
+                  gt={obj: CellLabelCounts.merge([s.gt[obj] for s in states])
+                      for obj in states[0].gt})
         for s in states:
             out.scans += s.scans
             out.labelled_scans += s.labelled_scans
