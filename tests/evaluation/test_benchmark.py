@@ -79,3 +79,31 @@ def test_edges():
         point_rule_scores(gt, np.array([0, 1, 5]), out)
     with pytest.raises(ValueError, match="non-negative"):
         kept_by_nearest(gt, out, -1.0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_points_known_to_be_output_points_are_not_searched_and_score_the_same(seed):
+    """A run's ground truth is its own scan points and a method's output is the subset it
+    keeps: those are kept at distance 0, the rest is searched, the result is the brute
+    force's."""
+    rng = np.random.default_rng(10 + seed)
+    gt = rng.uniform(-1, 1, (300, 3))
+    labels = rng.integers(0, 3, 300)
+    in_output = rng.random(300) < 0.7
+    out = gt[in_output]
+    tree = cKDTree(out)
+    for thr in (DMB_THRESHOLD, 0.1, 0.0):
+        want = brute_kept(gt, out, thr)
+        assert want[in_output].all()
+        np.testing.assert_array_equal(
+            kept_by_nearest(gt, out, thr, tree=tree, in_output=in_output), want)
+        got = point_rule_scores(gt, labels, out, thr, tree=tree, in_output=in_output)
+        plain = point_rule_scores(gt, labels, out, thr)
+        assert got == plain
+    # every point an output point (nothing to search), and none
+    everything = np.ones(300, bool)
+    assert kept_by_nearest(gt, gt, in_output=everything).all()
+    np.testing.assert_array_equal(kept_by_nearest(gt, out, in_output=np.zeros(300, bool)),
+                                  kept_by_nearest(gt, out))
+    with pytest.raises(ValueError, match="in_output"):
+        kept_by_nearest(gt, out, in_output=np.ones(5, bool))

@@ -70,7 +70,7 @@ def _cloud(points, name: str) -> np.ndarray:
 
 
 def kept_by_nearest(gt_points, output_points, threshold: float = DMB_THRESHOLD, *,
-                    tree=None, workers: int = 1) -> np.ndarray:
+                    tree=None, workers: int = 1, in_output=None) -> np.ndarray:
     """(M,) bool: ground-truth point i is kept when an output point lies within
     ``threshold`` [m] of it (the benchmark's rule).
 
@@ -80,6 +80,9 @@ def kept_by_nearest(gt_points, output_points, threshold: float = DMB_THRESHOLD, 
         tree: a ``scipy.spatial.cKDTree`` of ``output_points`` already built (several
             ground truths scored against one output).
         workers: query threads (scipy's ``workers``; -1: all cores).
+        in_output: optional (M,) bool, the ground-truth points that are themselves output
+            points (a run's scan points its map keeps): at distance 0 they are kept without
+            a search, so only the others are looked up.
     """
     from scipy.spatial import cKDTree
 
@@ -96,15 +99,24 @@ def kept_by_nearest(gt_points, output_points, threshold: float = DMB_THRESHOLD, 
         return np.zeros(len(gt), dtype=bool)
     if len(gt) == 0:
         return np.zeros(0, dtype=bool)
+    kept = np.zeros(len(gt), dtype=bool)
+    ask = np.ones(len(gt), dtype=bool)
+    if in_output is not None:
+        known = np.asarray(in_output, dtype=bool)
+        if known.shape != (len(gt),):
+            raise ValueError(f"in_output must have shape ({len(gt)},), got {known.shape}")
+        kept[known] = True
+        ask = ~known
     # the bound only prunes the search; the comparison below decides, ties kept
-    dist, _ = tree.query(gt, k=1, distance_upper_bound=thr * (1 + 1e-9) + 1e-12,
+    dist, _ = tree.query(gt[ask], k=1, distance_upper_bound=thr * (1 + 1e-9) + 1e-12,
                          workers=workers)
-    return dist <= thr
+    kept[ask] = dist <= thr
+    return kept
 
 
 def point_rule_scores(gt_points, gt_labels, output_points,
                       threshold: float = DMB_THRESHOLD, *, tree=None,
-                      workers: int = 1) -> PointRuleScores:
+                      workers: int = 1, in_output=None) -> PointRuleScores:
     """The benchmark's SA/DA/AA/HA of one output cloud.
 
     Args:
@@ -113,7 +125,8 @@ def point_rule_scores(gt_points, gt_labels, output_points,
         gt_labels: (M,) 0 static, 1 dynamic, 2 ignore (left out).
         output_points: (K, 3) the cleaned map's points [m].
         threshold: [m], the benchmark's 0.05 by default.
-        tree, workers: see :func:`kept_by_nearest`.
+        tree, workers, in_output: see :func:`kept_by_nearest` (``in_output`` per
+            ground-truth point, ignored ones included).
     """
     gt = _cloud(gt_points, "gt_points")
     lab = np.asarray(gt_labels)
@@ -122,7 +135,9 @@ def point_rule_scores(gt_points, gt_labels, output_points,
     if not np.isin(lab, (0, 1, 2)).all():
         raise ValueError("gt_labels must be 0 (static), 1 (dynamic) or 2 (ignore)")
     scored = lab != 2
-    kept = kept_by_nearest(gt[scored], output_points, threshold, tree=tree, workers=workers)
+    kept = kept_by_nearest(gt[scored], output_points, threshold, tree=tree, workers=workers,
+                           in_output=None if in_output is None
+                           else np.asarray(in_output, dtype=bool)[scored])
     lab = lab[scored]
     n_s, n_d = int((lab == 0).sum()), int((lab == 1).sum())
     n_out = int(tree.n) if tree is not None else len(np.asarray(output_points))

@@ -107,7 +107,8 @@ def score_point_rule(outputs: PointOutputs, threshold: float,
                      gt_cloud: tuple[np.ndarray, np.ndarray] | None = None,
                      workers: int = 1) -> dict[str, dict[str, tuple[PointRuleScores, str]]]:
     """Method key → objective → (the point rule's figures, the ground truth's source:
-    ``gt_cloud.pcd`` or ``scans``). One KD-tree per method serves both objectives."""
+    ``gt_cloud.pcd`` or ``scans``). One KD-tree per method serves both objectives; scan
+    points the method keeps are output points themselves, so only the others are searched."""
     from scipy.spatial import cKDTree
 
     truths: dict[str, tuple[np.ndarray, np.ndarray, str]] = {
@@ -118,7 +119,8 @@ def score_point_rule(outputs: PointOutputs, threshold: float,
     for key in outputs.kept:
         cloud = outputs.cloud(key).astype(np.float64)
         tree = cKDTree(cloud) if len(cloud) else None
-        scores[key] = {obj: (point_rule_scores(pts, labels, cloud, threshold, tree=tree,
-                                               workers=workers), source)
-                       for obj, (pts, labels, source) in truths.items()}
+        scores[key] = {obj: (point_rule_scores(
+            pts, labels, cloud, threshold, tree=tree, workers=workers,
+            in_output=outputs.kept[key] if source == "scans" else None), source)
+            for obj, (pts, labels, source) in truths.items()}
     return scores
