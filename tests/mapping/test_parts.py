@@ -86,9 +86,10 @@ def test_needed_bytes_do_not_depend_on_how_the_map_was_built():
     assert small.needed_bytes == large.needed_bytes > 0
     ncell = small.block_size ** 3
     blocks = len(np.unique(small.to_cells().keys // small.block_size, axis=0))  # observed
-    # α, β, Σp, end count (float32) and the hit stamp (int32) per cell; per block its
-    # coordinates (3 int32) and two hash slots (int64 key + int32 index)
-    assert small.needed_bytes == blocks * (ncell * (4 + 4 + 4 + 4 + 4) + 3 * 4 + 2 * 12)
+    # α, β, Σp, end count (float32) per cell; per block its coordinates (3 int32), two hash
+    # slots (int64 key + int32 index) and its hit mask (1 bit per cell, int32 scan id)
+    assert small.needed_bytes == blocks * (ncell * (4 + 4 + 4 + 4) + 3 * 4 + 2 * 12
+                                           + ncell // 8 + 4)
     merged = GridPart.merge([GridPart.of(build(16, slice(0, 2))),
                              GridPart.of(build(64, slice(2, 4)))]).grid()
     assert merged.needed_bytes == small.needed_bytes

@@ -49,6 +49,7 @@ CONFIG_OPTIONS: dict[str, tuple[Any, str, str]] = {
     "sensor": (str, "sensor", "hdl64e, hdl32e, vlp16, os1-128."),
     "ordered": (str, "ordered", ""),
     "threads": (int, "threads", ""),
+    "insert_threads": (int, "insert_threads", ""),
     "poses": (str, "poses", "data or kiss-icp."),
     "topic": (str, "topic", "Needed when the bag has several."),
     "missing_intensity": (str, "missing_intensity", ""),

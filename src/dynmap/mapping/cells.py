@@ -13,8 +13,8 @@ from dynmap.mapping.kernels import BITS as _BITS
 from dynmap.mapping.kernels import LIMIT as _LIMIT
 from dynmap.mapping.kernels import MASK as _MASK
 
-__all__ = ["GridCells", "PointLookup", "block_shard", "mean_probability_per_cell",
-           "pack_keys", "surface_free_fraction"]
+__all__ = ["GridCells", "PointLookup", "block_shard", "key_codes", "key_order",
+           "mean_probability_per_cell", "pack_keys", "surface_free_fraction"]
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ class GridCells:
 
     def sorted(self) -> GridCells:
         """The same cells in lexicographic key order (x, then y, then z)."""
-        order = np.lexsort((self.keys[:, 2], self.keys[:, 1], self.keys[:, 0]))
+        order = key_order(self.keys)
         return GridCells(self.keys[order], self.alpha[order], self.beta[order],
                          None if self.sum_p is None else self.sum_p[order],
                          None if self.end_count is None else self.end_count[order])
@@ -170,11 +170,14 @@ def surface_free_fraction(points, normals, margin: float) -> np.ndarray:
     return np.clip(free, 0.0, 1.0).astype(np.float32)
 
 
-def _check_points(name: str, points) -> np.ndarray:
+def _check_points(name: str, points, keep_float32: bool = False) -> np.ndarray:
+    """(N, 3) finite points as contiguous float64 (``keep_float32``: float32 stays float32,
+    which the insertion kernels convert exactly, without a float64 copy of the scan)."""
     a = np.asarray(points)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
-    a = np.ascontiguousarray(a, dtype=np.float64)
+    dtype = np.float32 if keep_float32 and a.dtype == np.float32 else np.float64
+    a = np.ascontiguousarray(a, dtype=dtype)
     if not np.isfinite(a).all():  # whole-array check first: the per-row one is 30x slower
         bad = int((~np.isfinite(a).all(axis=1)).sum())
         raise ValueError(f"{name} has {bad} rows with NaN or infinite coordinates; "
@@ -204,3 +207,26 @@ def _check_pose(pose) -> np.ndarray:
     if err > 1e-3 or det < 0:
         raise ValueError(f"pose rotation is not a rotation (|R R^T - I| = {err:.2g})")
     return T
+
+
+def key_codes(keys: np.ndarray) -> np.ndarray | None:
+    """(M,) int64 codes of (M, 3) integer cells whose order is the cells' (x, y, z) order,
+    or None when the cells' extent needs more than 63 bits (a map thousands of km wide)."""
+    cols = [np.ascontiguousarray(keys[:, i], dtype=np.int64) for i in range(3)]
+    lo = [int(c.min()) if len(c) else 0 for c in cols]
+    bits = [max(1, (int(c.max()) - m).bit_length()) if len(c) else 1
+            for c, m in zip(cols, lo, strict=True)]
+    if sum(bits) > 63:
+        return None
+    return ((cols[0] - lo[0]) << (bits[1] + bits[2])) | ((cols[1] - lo[1]) << bits[2]) \
+        | (cols[2] - lo[2])
+
+
+def key_order(keys: np.ndarray) -> np.ndarray:
+    """Stable order of (M, 3) integer cells by (x, y, z). Timsort finds already sorted runs,
+    so ordering concatenated sorted parts is cheap; one int64 code per cell is all it needs
+    besides the order itself."""
+    codes = key_codes(keys)
+    if codes is None:
+        return np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+    return np.argsort(codes, kind="stable")

@@ -15,24 +15,34 @@ defined in :mod:`dynmap.mapping.traversal`.
 
 Storage: cells are grouped in cubic blocks of ``block_size³`` cells (8³ by default) allocated only
 where a beam writes, so memory follows the observed volume, not the bounding box. Blocks live in
-contiguous numpy arrays (``alpha``/``beta`` of shape ``(capacity · block_size³,)``) and an
-open-addressing hash table (linear probing, Fibonacci hashing of the packed block coordinates,
-load ≤ 0.5) maps block coordinates to block slots. The numba insertion kernel walks each beam
-with block-local coordinates and looks the hash table up only when the walk enters another
-block (and the start block once per scan origin). Arrays grow by doubling between beams, never
-during one, so a beam is never applied twice. β is float32: its integer counts are exact up to
-2^24 ≈ 16.7 M beams per cell (only cells next to a sensor that stands still for hours reach
-that, and they stay free either way).
+contiguous numpy arrays (``alpha``/``beta`` of shape ``(capacity · block_size³,)``, the cells of
+a block x fastest, so a near-horizontal beam stays within a cache line for several steps) and
+an open-addressing hash table (linear probing, Fibonacci hashing of the packed block
+coordinates, load ≤ 0.5) maps block coordinates to block slots. The insertion kernels
+(:mod:`dynmap.mapping.insertion`) walk each beam with block-local coordinates and look the
+hash table up only when the walk enters another block (and the start block once per scan
+origin). Arrays grow by half between beams, never during one, so a beam is never applied twice;
+they are resized in place (``realloc``), so growing never holds two copies of the map. β is
+float32: its integer counts are exact up to 2^24 ≈ 16.7 M beams per cell (only cells next to a
+sensor that stands still for hours reach that, and they stay free either way).
 
-Memory: 8 bytes per cell of every allocated block (4 KB per 8³ block), 4 more per cell each
-for the optional probability sums and for ``hit_precedence``. Long no-return beams fan out over
-a large, sparsely observed volume (the sky), which is why ``no_return_range`` exists.
+Memory: 8 bytes per cell of every allocated block (4 KB per 8³ block), 8 more per cell for the
+optional probability sums, and with ``hit_precedence`` one bit per cell (a 64-byte mask per
+block, valid for the scan it was set in). Long no-return beams fan out over a large,
+sparsely observed volume (the sky), which is why ``no_return_range`` exists.
 
 Options beyond the paper (off by default): ``hit_precedence`` (OctoMap's rule that a scan's hit
 cells get no β from the same scan's pass-throughs, which keeps ground cells that grazing beams
 cross) and ``track_probability`` (per-cell mean p for the Fig. 4 picture).
 
-Single-threaded by design: the sums are then bit-for-bit reproducible.
+Threads: with ``threads=2`` one scan's beams are inserted by two threads that own disjoint
+cells and each apply their updates in beam order (:mod:`dynmap.mapping.insertion`), so every
+cell sees the same float32 additions in the same order as with one thread: the map is the same
+bit for bit, whatever the thread count.
+
+Checkpoints: :meth:`CountingGrid.changed_cells` gives the cells of every block within reach of
+the scans inserted since :meth:`CountingGrid.mark_changes`, and :meth:`CountingGrid.set_cells`
+replays them.
 """
 
 from __future__ import annotations
@@ -48,20 +58,28 @@ from dynmap.mapping.cells import (
     _check_pose,
     _check_probability,
     block_shard,
+    key_order,
     mean_probability_per_cell,
     pack_keys,
     surface_free_fraction,
 )
 from dynmap.mapping.config import MAP_PRESETS, MapConfig, map_config
+from dynmap.mapping.insertion import (
+    ALL,
+    LOWER,
+    UPPER,
+    insert_beams,
+    merge_private_blocks,
+    split_balance,
+    stamp_hits,
+)
 from dynmap.mapping.kernels import (
     EMPTY,
     LIMIT,
     _accumulate_cells_kernel,
     _add_blocks_kernel,
     _flat_index_kernel,
-    _insert_kernel,
     _rebuild_table,
-    _stamp_kernel,
 )
 
 __all__ = [
@@ -77,9 +95,50 @@ __all__ = [
     "surface_free_fraction",
 ]
 
-_NO_FREE = np.zeros(0, dtype=np.float32)
 _EMPTY_DIRS = np.zeros((0, 3), dtype=np.float64)
 _EMPTY_P = np.zeros(0, dtype=np.float32)
+_NO_NORMALS = np.zeros((0, 3), dtype=np.float32)
+#: the private-allocation argument of a one-thread insertion (none)
+_NO_PRIVATE = (np.zeros(1, np.int64), np.zeros(1, np.int32), np.zeros(1, np.int64), 0, 0)
+_POOL: list = []
+
+
+def _cell_values(cfg: MapConfig, keys, alpha, beta, sum_p, end_count) -> tuple:
+    """Checked (keys int64, alpha, beta, sum_p, end_count float32, has_p) of flat cells."""
+    k = np.asarray(keys)
+    if k.ndim != 2 or k.shape[1] != 3 or not np.issubdtype(k.dtype, np.integer):
+        raise ValueError(f"keys must be an (M, 3) integer array, got {k.dtype} {k.shape}")
+    k = np.ascontiguousarray(k, dtype=np.int64)
+    m = len(k)
+
+    def vals(name, x):
+        a = np.asarray(x)
+        if a.shape != (m,):
+            raise ValueError(f"{name} must have shape ({m},), got {a.shape}")
+        a = np.ascontiguousarray(a, dtype=np.float32)
+        if m and (not np.isfinite(a).all() or a.min() < 0):
+            raise ValueError(f"{name} must be finite and non-negative")
+        return a
+
+    a = vals("alpha", alpha)
+    b = vals("beta", beta)
+    has_p = sum_p is not None and end_count is not None
+    if cfg.track_probability and not has_p:
+        raise ValueError("config.track_probability is on but sum_p/end_count are missing")
+    sp = vals("sum_p", sum_p) if has_p else _EMPTY_P
+    cnt = vals("end_count", end_count) if has_p else _EMPTY_P
+    if m:
+        pack_keys(k >> (int(cfg.block_size).bit_length() - 1))  # range check
+    return k, a, b, sp, cnt, has_p
+
+
+def _helper_pool():
+    """The thread that runs the second half of two-thread insertions (one per process)."""
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynmap-grid"))
+    return _POOL[0]
 
 
 # ----------------------------------------------------------------------------- the map
@@ -90,62 +149,82 @@ class CountingGrid:
 
     Args:
         config: map settings; defaults to :class:`MapConfig` ().
-        capacity_blocks: initial block capacity (grows by doubling as needed).
+        capacity_blocks: initial block capacity (grows by half as needed).
+        threads: threads one scan's insertion may use (1 or 2; see
+            :mod:`dynmap.mapping.insertion`); the map is the same bit for bit.
     """
 
-    def __init__(self, config: MapConfig | None = None, capacity_blocks: int = 1024) -> None:
+    #: scans with fewer beams are inserted by one thread (starting a second costs more)
+    parallel_min_beams = 8192
+    #: blocks a thread may allocate in one round of a two-thread insertion
+    private_blocks = 8192
+
+    def __init__(self, config: MapConfig | None = None, capacity_blocks: int = 1024,
+                 threads: int = 1) -> None:
         self.config = config if config is not None else MapConfig()
         self._shift = int(self.config.block_size).bit_length() - 1
         self._ncell = 1 << (3 * self._shift)
+        self._words = max(1, self._ncell // 64)  # 64-bit words of a block's hit mask
         self._nblk = np.zeros(1, dtype=np.int64)
-        self._scan_id = 0  # stamps of hit_precedence; only ever grows
+        self._scan_id = 0  # scans inserted; the hit masks are valid for one scan id
+        self._origins: list[np.ndarray] = []  # sensor origins since mark_changes()
+        self._all_changed = True
+        self.threads = int(threads)
         cap = max(16, int(capacity_blocks))
-        self._alloc(cap)
-
-    # -- storage ---------------------------------------------------------------------------
-
-    def _alloc(self, cap: int) -> None:
-        track = self.config.track_probability
         self._cap = cap
+        track = self.config.track_probability
+        prec = self.config.hit_precedence
         self._alpha = np.zeros(cap * self._ncell, dtype=np.float32)
         self._beta = np.zeros(cap * self._ncell, dtype=np.float32)
         self._sum_p = np.zeros(cap * self._ncell if track else 0, dtype=np.float32)
         self._end_count = np.zeros(cap * self._ncell if track else 0, dtype=np.float32)
-        self._stamp = np.zeros(cap * self._ncell if self.config.hit_precedence else 0,
-                               dtype=np.int32)
         self._blocks = np.zeros((cap, 3), dtype=np.int32)
+        self._masks = np.zeros(cap * self._words if prec else 0, dtype=np.uint64)
+        self._mask_scan = np.zeros(cap if prec else 0, dtype=np.int32)
         self._bits = max(4, int(math.ceil(math.log2(2 * cap))))
         self._table_keys = np.full(1 << self._bits, EMPTY, dtype=np.int64)
         self._table_vals = np.zeros(1 << self._bits, dtype=np.int32)
+        self._private = None  # per-thread allocation tables of a two-thread insertion
+
+    # -- storage ---------------------------------------------------------------------------
+
+    def _arrays(self) -> tuple:
+        """The arrays the kernels take (:mod:`dynmap.mapping.insertion`, ``G``)."""
+        return (self._alpha, self._beta, self._sum_p, self._end_count, self._blocks,
+                self._nblk, self._table_keys, self._table_vals, self._masks, self._mask_scan)
 
     def _grow(self, min_cap: int) -> None:
-        """Enlarge the block capacity to at least ``min_cap`` (doubling), keeping contents."""
+        """Enlarge the block capacity to at least ``min_cap`` (by half, not doubling, so at
+        most a third of the allocation is unused), keeping contents.
+
+        The arrays are resized in place where nothing else holds them (``realloc``: large
+        blocks move by remapping pages, so growing needs no second copy of the map)."""
         if min_cap <= self._cap:
             return
-        cap = self._cap
-        while cap < min_cap:
-            cap *= 2
-        n = int(self._nblk[0])
-        used = n * self._ncell
-
-        def grown(a: np.ndarray) -> np.ndarray:
-            if a.size == 0:
-                return a
-            out = np.zeros(cap * self._ncell, dtype=a.dtype)
-            out[:used] = a[:used]
-            return out
-
-        self._alpha = grown(self._alpha)
-        self._beta = grown(self._beta)
-        self._sum_p = grown(self._sum_p)
-        self._end_count = grown(self._end_count)
-        self._stamp = grown(self._stamp)
-        blocks = np.zeros((cap, 3), dtype=np.int32)
-        blocks[:n] = self._blocks[:n]
-        self._blocks = blocks
+        cap = max(int(min_cap), self._cap + self._cap // 2)
+        for name, per_block in (("_alpha", self._ncell), ("_beta", self._ncell),
+                                ("_sum_p", self._ncell), ("_end_count", self._ncell),
+                                ("_masks", self._words), ("_mask_scan", 1), ("_blocks", 1)):
+            if getattr(self, name).size:
+                self._resize(name, cap * per_block)
         self._cap = cap
         self._bits = max(4, int(math.ceil(math.log2(2 * cap))))
-        self._table_keys, self._table_vals = _rebuild_table(self._blocks, n, self._bits)
+        self._table_keys, self._table_vals = _rebuild_table(self._blocks, self.num_blocks,
+                                                            self._bits)
+
+    def _resize(self, name: str, n: int) -> None:
+        """Grow array attribute ``name`` to ``n`` rows, zero-filled: in place when this grid
+        holds the only reference (``ndarray.resize``), else by copying."""
+        a = getattr(self, name)
+        setattr(self, name, None)  # so that ``a`` is the only reference left
+        shape = (n, *a.shape[1:])
+        try:
+            a.resize(shape, refcheck=True)
+        except ValueError:  # someone holds a view: copy
+            out = np.zeros(shape, dtype=a.dtype)
+            out[:len(a)] = a
+            a = out
+        setattr(self, name, a)
 
     # -- properties ------------------------------------------------------------------------
 
@@ -171,27 +250,27 @@ class CountingGrid:
     @property
     def needed_bytes(self) -> int:
         """Bytes the map needs (the "map MB" of the tables): per block that holds an observed
-        cell, its cells' counters (α, β; Σp and end count when tracked; the scan stamp of
-        hit precedence) plus its entry in the block list and in a hash table at load factor
-        1/2. Unlike :attr:`memory_bytes` it does not depend on the capacity allocated so
-        far, so a map built in one go, resumed from a checkpoint or merged from parts needs
-        the same, and shards add up to the whole."""
+        cell, its cells' counters (α, β; Σp and end count when tracked), its hit mask (one
+        bit per cell and the scan it belongs to, with hit precedence), its entry in the
+        block list and in a hash table at load factor 1/2. Unlike :attr:`memory_bytes` it
+        does not depend on the capacity allocated so far, so a map built in one go, resumed
+        from a checkpoint or merged from parts needs the same, and shards add up to the
+        whole."""
         n = self.num_blocks
         if n == 0:
             return 0
         observed = (self._alpha[:n * self._ncell] + self._beta[:n * self._ncell]) > 0
         blocks = int(observed.reshape(n, self._ncell).any(axis=1).sum())
-        per_cell = 8 + (8 if self.config.track_probability else 0) + \
-            (4 if self.config.hit_precedence else 0)
+        per_cell = 8 + (8 if self.config.track_probability else 0)
         per_block = 3 * 4 + 2 * (8 + 4)  # int32 block coordinates; 2 × (int64 key, int32 slot)
+        if self.config.hit_precedence:
+            per_block += 8 * self._words + 4  # uint64 mask words, int32 scan id
         return blocks * (self._ncell * per_cell + per_block)
 
     @property
     def memory_bytes(self) -> int:
         """Bytes held by the map's arrays (allocated capacity, not just used blocks)."""
-        return int(sum(a.nbytes for a in (self._alpha, self._beta, self._sum_p,
-                                          self._end_count, self._stamp, self._blocks,
-                                          self._table_keys, self._table_vals)))
+        return int(sum(a.nbytes for a in self._arrays() if isinstance(a, np.ndarray)))
 
     def block_keys(self) -> np.ndarray:
         """(B, 3) int64 coordinates of the allocated blocks (block = cell >> log2(block_size))."""
@@ -217,39 +296,85 @@ class CountingGrid:
                              f"map's extent ({limit:.0f} m at voxel_size {self.voxel_size} m, "
                              f"block_size {self.block_size})")
 
-    def _run(self, rot, trans, transform, pts, pp, dirs, free=None) -> None:
+    def _run(self, rot, trans, transform, pts, pp, dirs, normals) -> None:
         cfg = self.config
-        if free is None:
-            free = _NO_FREE
         if not cfg.insert_no_return_beams:
             dirs = _EMPTY_DIRS
-        args = (float(cfg.voxel_size), rot, trans, transform, pts, pp, dirs)
-        ranges = (float(cfg.max_range), float(cfg.min_range), cfg.far_points_as_max_range,
-                  self._no_return_range)
+        if normals is None or cfg.surface_margin <= 0:
+            normals = _NO_NORMALS
+        beams = (float(cfg.voxel_size), rot, trans, transform, pts, pp, dirs, normals,
+                 float(cfg.surface_margin), float(cfg.max_range), float(cfg.min_range),
+                 cfg.far_points_as_max_range, self._no_return_range)
         self._scan_id += 1
+        self._origins.append(np.array(trans, dtype=np.float64))
         if cfg.hit_precedence:
             start = 0
             while start < len(pts):
-                start = _stamp_kernel(self._stamp, self._scan_id, self._blocks, self._nblk,
-                                      self._cap, self._table_keys, self._table_vals,
-                                      self._bits, self._shift, int(cfg.hit_inflation), *args,
-                                      start, *ranges)
+                start = stamp_hits(self._arrays(), self._bits, self._shift, self._cap,
+                                   self._scan_id, int(cfg.hit_inflation), *beams[:7],
+                                   *beams[9:], start)
                 if start < len(pts):
-                    self._grow(2 * self._cap)
-        total = len(pts) + len(dirs)
+                    self._grow(self._cap + 27 * 64)
+        if self.threads > 1 and len(pts) + len(dirs) >= self.parallel_min_beams:
+            balance = split_balance(beams[0], rot, transform, trans, pts, dirs,
+                                    self._no_return_range)
+            axis = int(abs(balance[2] - balance[3]) < abs(balance[0] - balance[1]))
+            self._insert_two_threads(beams, axis)
+        else:
+            self._insert(beams)
+
+    def _insert(self, beams) -> None:
+        """All beams on this thread."""
+        total = len(beams[4]) + len(beams[6])
         start = 0
         while True:
-            start = _insert_kernel(
-                self._alpha, self._beta, self._sum_p, self._end_count, cfg.track_probability,
-                self._stamp, self._scan_id, cfg.hit_precedence, free,
-                self._blocks, self._nblk, self._cap, self._table_keys, self._table_vals,
-                self._bits, self._shift, *args, start, *ranges)
+            start = insert_beams(self._arrays(), self._bits, self._shift, self._cap,
+                                 self._scan_id, self.config.track_probability,
+                                 self.config.hit_precedence, _NO_PRIVATE, 0, *beams, 0, ALL,
+                                 start)
             if start >= total:
                 return
-            self._grow(2 * self._cap)
+            self._grow(self._cap + 64)
+
+    def _private_tables(self):
+        if self._private is None:
+            bits = int(2 * self.private_blocks - 1).bit_length()
+            self._private = [(np.full(1 << bits, EMPTY, np.int64), np.zeros(1 << bits, np.int32),
+                              np.zeros(1, np.int64), bits) for _ in range(2)]
+        return self._private
+
+    def _insert_two_threads(self, beams, axis: int) -> None:
+        """The lower part (:mod:`dynmap.mapping.insertion`) on this thread, the upper part on
+        the helper thread, each allocating blocks privately, in rounds of at most
+        ``private_blocks`` new blocks each, merged after every round."""
+        total = len(beams[4]) + len(beams[6])
+        pos = [0, 0]
+        tables = self._private_tables()
+        while pos[0] < total or pos[1] < total:
+            budget = min(self.private_blocks, (self._cap - self.num_blocks) // 2)
+            if budget < 256:
+                self._grow(self._cap + 2 * self.private_blocks)
+                continue
+            privates = []
+            for t, (keys, vals, count, bits) in enumerate(tables):
+                keys.fill(EMPTY)
+                count[0] = 0
+                privates.append((keys, vals, count, bits, self.num_blocks + t * budget))
+
+            args = (self._arrays(), self._bits, self._shift, self._cap, self._scan_id,
+                    self.config.track_probability, self.config.hit_precedence)
+            helper = _helper_pool().submit(insert_beams, *args, privates[1], budget, *beams,
+                                           axis, UPPER, pos[1]) if pos[1] < total else None
+            end0 = insert_beams(*args, privates[0], budget, *beams, axis, LOWER, pos[0]) \
+                if pos[0] < total else total
+            end1 = helper.result() if helper is not None else total
+            merge_private_blocks(self._arrays(), self._bits, self._shift,
+                                 self.config.track_probability, privates[1][4],
+                                 int(tables[0][2][0]), int(tables[1][2][0]))
+            pos = [end0, end1]
 
     def _prepare(self, points, p, no_return_dirs):
-        pts = _check_points("points", points)
+        pts = _check_points("points", points, keep_float32=True)
         pp = _check_probability(p, len(pts)) if p is not None else np.zeros(len(pts),
                                                                             np.float32)
         if no_return_dirs is None:
@@ -261,6 +386,14 @@ class CountingGrid:
                 raise ValueError("no_return_dirs contains zero-length directions")
             dirs = np.ascontiguousarray(dirs / norm[:, None])
         return pts, pp, dirs
+
+    def _normals(self, normals, n: int):
+        if normals is None or self.config.surface_margin <= 0:
+            return None
+        nrm = np.asarray(normals)
+        if nrm.shape != (n, 3):
+            raise ValueError(f"normals must be {(n, 3)}, got {nrm.shape}")
+        return np.ascontiguousarray(nrm, dtype=np.float32)
 
     def insert_scan(self, points, pose, p=None, no_return_dirs=None, normals=None) -> None:
         """Insert one scan given in the sensor frame.
@@ -284,10 +417,7 @@ class CountingGrid:
         rot = np.ascontiguousarray(T[:3, :3])
         trans = np.ascontiguousarray(T[:3, 3])
         self._check_extent(trans)
-        free = None
-        if self.config.surface_margin > 0:
-            free = surface_free_fraction(pts, normals, self.config.surface_margin)
-        self._run(rot, trans, True, pts, pp, dirs, free)
+        self._run(rot, trans, True, pts, pp, dirs, self._normals(normals, len(pts)))
 
     def insert_world(self, points_world, origin, p=None, no_return_dirs=None,
                      normals=None) -> None:
@@ -308,10 +438,8 @@ class CountingGrid:
             raise ValueError(f"origin must be 3 finite coordinates, got {origin!r}")
         pts, pp, dirs = self._prepare(points_world, p, no_return_dirs)
         self._check_extent(o)
-        free = None
-        if self.config.surface_margin > 0:
-            free = surface_free_fraction(pts - o, normals, self.config.surface_margin)
-        self._run(np.eye(3), np.ascontiguousarray(o), False, pts, pp, dirs, free)
+        self._run(np.eye(3), np.ascontiguousarray(o), False, pts, pp, dirs,
+                  self._normals(normals, len(pts)))
 
     # -- combination -----------------------------------------------------------------------
 
@@ -329,6 +457,7 @@ class CountingGrid:
         rounding of the sums). Returns ``self``.
         """
         self._check_compatible(other)
+        self._all_changed = True
         n_o = other.num_blocks
         self._grow(self.num_blocks + n_o)
         _add_blocks_kernel(self._alpha, self._beta, self._sum_p, self._end_count,
@@ -349,36 +478,46 @@ class CountingGrid:
 
     # -- flat arrays -----------------------------------------------------------------------
 
-    def _local_offsets(self) -> np.ndarray:
-        b = self.block_size
-        g = np.indices((b, b, b)).reshape(3, -1).T
-        return g.astype(np.int64)
-
-    def to_cells(self, sort: bool = True) -> GridCells:
+    def to_cells(self, sort: bool = True, ends_only: bool = False) -> GridCells:
         """Every observed cell (alpha + beta > 0, or any p tracked there) as flat arrays.
 
         Args:
             sort: order the cells by key (x, y, z); otherwise block allocation order.
+            ends_only: only the cells where beams ended (needs ``track_probability``).
         """
-        n = self.num_blocks
-        used = n * self._ncell
-        a = self._alpha[:used]
-        b = self._beta[:used]
-        seen = (a + b) > 0
-        if self.config.track_probability:
-            seen |= self._end_count[:used] > 0
-        flat = np.flatnonzero(seen)
-        return self._cells_at(flat, sort)
+        used = self.num_blocks * self._ncell
+        if ends_only:
+            if not self.config.track_probability:
+                raise ValueError("end cells are only known with track_probability")
+            seen = self._end_count[:used] > 0
+        else:
+            seen = (self._alpha[:used] + self._beta[:used]) > 0
+            if self.config.track_probability:
+                seen |= self._end_count[:used] > 0
+        return self._cells_at(np.flatnonzero(seen), sort)
 
     def _cells_at(self, flat: np.ndarray, sort: bool) -> GridCells:
-        blk = flat >> (3 * self._shift)
-        local = self._local_offsets()[flat & (self._ncell - 1)]
-        keys = (self._blocks[blk].astype(np.int64) << self._shift) + local
+        """The cells at flat storage indices ``flat``: about 60 bytes per cell at the peak
+        (sorted: 90), so that a map of tens of millions of cells can be written out."""
+        shift = self._shift
+        lmask = (1 << shift) - 1
+        blk = self._blocks[flat >> (3 * shift)]
+        keys = np.empty((len(flat), 3), dtype=np.int64)
+        local = flat & (self._ncell - 1)  # cells are stored x fastest, then y, then z
+        for axis in range(3):
+            keys[:, axis] = blk[:, axis]
+            keys[:, axis] <<= shift
+            keys[:, axis] += (local >> (axis * shift)) & lmask
+        del blk, local
+        if sort and len(flat):
+            order = key_order(keys)
+            keys = keys[order]
+            flat = flat[order]
+            del order
         track = self.config.track_probability
-        cells = GridCells(keys, self._alpha[flat], self._beta[flat],
-                          self._sum_p[flat] if track else None,
-                          self._end_count[flat] if track else None)
-        return cells.sorted() if sort else cells
+        return GridCells(keys, self._alpha[flat], self._beta[flat],
+                         self._sum_p[flat] if track else None,
+                         self._end_count[flat] if track else None)
 
     @classmethod
     def from_cells(cls, keys, alpha, beta, config: MapConfig | None = None,
@@ -393,40 +532,66 @@ class CountingGrid:
                 when ``config.track_probability`` is on.
         """
         cfg = config if config is not None else MapConfig()
-        k = np.asarray(keys)
-        if k.ndim != 2 or k.shape[1] != 3 or not np.issubdtype(k.dtype, np.integer):
-            raise ValueError(f"keys must be an (M, 3) integer array, got {k.dtype} {k.shape}")
-        k = np.ascontiguousarray(k, dtype=np.int64)
-        m = len(k)
+        values = _cell_values(cfg, keys, alpha, beta, sum_p, end_count)
+        shift = int(cfg.block_size).bit_length() - 1
+        blocks = len(np.unique(pack_keys(values[0] >> shift))) if len(values[0]) else 0
+        grid = cls(cfg, capacity_blocks=max(16, blocks))
+        grid._put(*values, overwrite=False)
+        return grid
 
-        def vals(name, x):
-            a = np.asarray(x)
-            if a.shape != (m,):
-                raise ValueError(f"{name} must have shape ({m},), got {a.shape}")
-            a = np.ascontiguousarray(a, dtype=np.float32)
-            if m and (not np.isfinite(a).all() or a.min() < 0):
-                raise ValueError(f"{name} must be finite and non-negative")
-            return a
+    def set_cells(self, cells: GridCells) -> None:
+        """Set α, β (and the p sums) of the given cells (e.g. :meth:`changed_cells` of a
+        checkpoint being replayed), allocating their blocks where needed."""
+        self._put(*_cell_values(self.config, cells.keys, cells.alpha, cells.beta, cells.sum_p,
+                                cells.end_count), overwrite=True)
 
-        a = vals("alpha", alpha)
-        b = vals("beta", beta)
-        has_p = sum_p is not None and end_count is not None
-        if cfg.track_probability and not has_p:
-            raise ValueError("config.track_probability is on but sum_p/end_count are missing")
-        sp = vals("sum_p", sum_p) if has_p else _EMPTY_P
-        cnt = vals("end_count", end_count) if has_p else _EMPTY_P
-        if m:
-            pack_keys(k >> (int(cfg.block_size).bit_length() - 1))  # range check
-        grid = cls(cfg, capacity_blocks=max(16, m // 64))
+    def _put(self, k, a, b, sp, cnt, has_p, overwrite: bool) -> None:
+        self._all_changed = True
         start = 0
         while True:
             start = _accumulate_cells_kernel(
-                grid._alpha, grid._beta, grid._sum_p, grid._end_count, cfg.track_probability,
-                grid._blocks, grid._nblk, grid._cap, grid._table_keys, grid._table_vals,
-                grid._bits, grid._shift, k, a, b, sp, cnt, has_p, start)
-            if start >= m:
-                return grid
-            grid._grow(2 * grid._cap)
+                self._alpha, self._beta, self._sum_p, self._end_count,
+                self.config.track_probability, self._blocks, self._nblk, self._cap,
+                self._table_keys, self._table_vals, self._bits, self._shift, k, a, b, sp, cnt,
+                has_p, overwrite, start)
+            if start >= len(k):
+                return
+            self._grow(self._cap + 1)
+
+    # -- changes (checkpoints) -------------------------------------------------------------
+
+    def mark_changes(self) -> None:
+        """Start a new change set: :meth:`changed_cells` reports what changes after this."""
+        self._origins = []
+        self._all_changed = False
+
+    def changed_cells(self) -> GridCells:
+        """The observed cells of every block that may have changed since
+        :meth:`mark_changes` (unsorted; all observed cells before the first mark and after
+        :meth:`add_`, :meth:`from_cells` or :meth:`set_cells`).
+
+        The blocks within reach of a scan inserted since: those inside the box around its
+        sensor origins grown by the longest beam (``max_range``, ``no_return_range``) and the
+        hit inflation, so the kernels need not record their writes.
+        """
+        if self._all_changed:
+            return self.to_cells(sort=False)
+        if not self._origins:
+            return self._cells_at(np.zeros(0, np.int64), sort=False)
+        cfg = self.config
+        reach = max(cfg.max_range, self._no_return_range) \
+            + (cfg.hit_inflation + 2) * cfg.voxel_size
+        origins = np.stack(self._origins)
+        edge = self.block_size * self.voxel_size
+        blocks = self._blocks[:self.num_blocks].astype(np.float64) * edge
+        near = ((blocks + edge >= origins.min(axis=0) - reach)
+                & (blocks <= origins.max(axis=0) + reach)).all(axis=1)
+        sel = np.flatnonzero(near)
+        flat = (sel[:, None] * self._ncell + np.arange(self._ncell)[None, :]).ravel()
+        seen = (self._alpha[flat] + self._beta[flat]) > 0
+        if cfg.track_probability:
+            seen |= self._end_count[flat] > 0
+        return self._cells_at(flat[seen], sort=False)
 
     def partition(self, n_parts: int) -> list[CountingGrid]:
         """Split the map into ``n_parts`` maps by block (see :func:`block_shard`).
