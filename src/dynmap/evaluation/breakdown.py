@@ -8,7 +8,7 @@ for every group of points at once. The IoU of a group follows from its matrix wi
 
 Distance bands (:func:`range_band_index`) are half-open ``[lo, hi)`` intervals of the range
 from the sensor (‖x‖ of the point in the sensor frame [m]); the default edges are the
-issue's 0–10, 10–20, 20–40 and > 40 m.
+bands 0–10, 10–20, 20–40 and > 40 m.
 """
 
 from __future__ import annotations

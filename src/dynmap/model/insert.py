@@ -1,5 +1,5 @@
 """Real backgrounds, inserted objects: a training augmentation that puts movable objects into
-real (or simulated) scans along the scan's own beams (issue: real scans, few labels).
+real (or simulated) scans along the scan's own beams (real scans have few labels).
 
 Pure: arrays in, arrays out, every random draw from the generator passed in. Per scan, with
 probability ``probability``, 1–4 objects (:class:`InsertConfig`) are placed on free ground and
