@@ -86,3 +86,17 @@ def test_bad_files_and_meta(tmp_path):
         save_checkpoint(tmp_path / "x.pt", _model(), {"bad": object()})
     with pytest.raises(ValueError, match="build_model"):
         save_checkpoint(tmp_path / "x.pt", torch.nn.Linear(2, 2), {})
+
+
+def test_portable_meta_drops_the_training_machines_folders():
+    from dynmap.model.checkpoint import portable_meta
+
+    meta = {"channels": ["range"], "init_from": "/home/me/runs/sim/best.pt",
+            "train_config": {"init_from": "/home/me/runs/sim/best.pt", "epochs": 3},
+            "training_sources": [{"name": "/data/kitti/object/training", "scans": 18},
+                                 {"name": "sim/train", "scans": 90}]}
+    out = portable_meta(meta)
+    assert out["init_from"] == "sim/best.pt" == out["train_config"]["init_from"]
+    assert [s["name"] for s in out["training_sources"]] == ["object/training", "sim/train"]
+    assert out["training_sources"][0]["scans"] == 18 and out["train_config"]["epochs"] == 3
+    assert meta["init_from"] == "/home/me/runs/sim/best.pt"  # the argument is left as it was

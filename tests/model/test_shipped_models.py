@@ -26,6 +26,7 @@ def test_shipped_model_size_channels_and_onnx_agreement(name):
     assert pt.stat().st_size + onnx.stat().st_size <= 10 * 2**20  # the 10 MB limit, both files
     net, meta = load_checkpoint(pt)
     channels = meta["channels"]
+    assert all(not s["name"].startswith("/") for s in meta["training_sources"])  # portable
     assert ("intensity" in channels) == (name == "light")
     # what the ONNX file computes is what the float16 checkpoint computes (float32 rounding
     # through ~20 layers: 1e-3 in probability is far above it and far below any decision)

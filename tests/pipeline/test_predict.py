@@ -71,6 +71,10 @@ def test_export_ship_and_predict_with_both_backends(tiny_model, tiny_seq, tmp_pa
     _, m1 = load_checkpoint(ship / "tiny.pt")
     _, m2 = load_checkpoint(tiny_model)
     assert m1["means"] == m2["means"] and m1["channels"] == m2["channels"]
+    # the shipped files name no folder of the machine that trained the model
+    assert any(str(tmp_path.parent) in s["name"] for s in m2["training_sources"])
+    for f in ("tiny.pt", "tiny.onnx"):
+        assert str(tmp_path.parent).encode() not in (ship / f).read_bytes()
     outs = {}
     for backend in ("auto", "torch"):
         out = tmp_path / backend

@@ -15,15 +15,16 @@ def export_checkpoint(model: str | Path, out: Path, half_checkpoint: Path | None
     """Export ``model`` to ONNX at ``out`` and compare it with torch on a random input.
 
     With ``half_checkpoint``, also write a float16 copy of the checkpoint (weights and meta,
-    no training state) there, and export the ONNX file from those rounded weights so that the
-    two files predict the same.
+    no training state, no folder of the training machine:
+    :func:`dynmap.model.checkpoint.portable_meta`) there, and
+    export the ONNX file from those rounded weights so that the two files predict the same.
 
     Returns:
         dict: onnx, checkpoint, max_abs_diff (probabilities), shape, bytes of each file.
     """
     import numpy as np
 
-    from dynmap.model.checkpoint import load_checkpoint, save_checkpoint
+    from dynmap.model.checkpoint import load_checkpoint, portable_meta, save_checkpoint
     from dynmap.model.export import OnnxPredictor, TorchPredictor, export_onnx
     from dynmap.model.resolve import SOURCE_KEY, file_sha256, resolve_model, sensor_from_meta
     from dynmap.pipeline.outdir import check_output_file
@@ -43,7 +44,7 @@ def export_checkpoint(model: str | Path, out: Path, half_checkpoint: Path | None
     result: dict = {"source": str(src)}
     exported = src
     if half_checkpoint is not None:
-        save_checkpoint(half_checkpoint, net, meta, half=True)
+        save_checkpoint(half_checkpoint, net, portable_meta(meta), half=True)
         net, meta = load_checkpoint(half_checkpoint)
         exported = Path(half_checkpoint)
         result["checkpoint"] = str(half_checkpoint)

@@ -49,6 +49,29 @@ def to_plain(value: Any, where: str) -> Any:
     raise ValueError(f"checkpoint meta {where} has unsupported type {type(value).__name__}")
 
 
+def _short_path(value: str, parts: int = 2) -> str:
+    """An absolute path cut to its last ``parts`` components (``.../kitti_object/training``)."""
+    path = Path(value)
+    return str(Path(*path.parts[-parts:])) if path.is_absolute() else value
+
+
+def portable_meta(meta: dict[str, Any]) -> dict[str, Any]:
+    """``meta`` without the training machine's folders, for a checkpoint that is shipped:
+    the training sources and ``init_from`` (also inside ``train_config``) keep only their
+    last two path components."""
+    out = dict(meta)
+    if out.get("training_sources"):
+        out["training_sources"] = [{**s, "name": _short_path(s["name"])}
+                                   if isinstance(s.get("name"), str) else s
+                                   for s in out["training_sources"]]
+    if isinstance(out.get("init_from"), str):
+        out["init_from"] = _short_path(out["init_from"])
+    cfg = out.get("train_config")
+    if isinstance(cfg, dict) and isinstance(cfg.get("init_from"), str):
+        out["train_config"] = {**cfg, "init_from": _short_path(cfg["init_from"])}
+    return out
+
+
 def save_checkpoint(path: str | Path, model: nn.Module, meta: dict[str, Any] | None = None,
                     half: bool = False) -> None:
     """Save ``model`` (built by :func:`dynmap.model.build_model`) and ``meta`` to ``path``.
