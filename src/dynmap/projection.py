@@ -486,7 +486,12 @@ def ring_problem(points: np.ndarray, ring: np.ndarray, sensor: SensorModel = HDL
         return (f"only {len(used)} of the sensor's {sensor.rows} beams hold points (a scan "
                 "cropped to part of the circle has no beam order)")
     elev = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
-    med = np.array([np.median(elev[ring == r]) for r in used])
+    r64 = ring.astype(np.int64)
+    if len(r64) > 1 and (np.diff(r64) < 0).any():  # rows from the scan order come sorted
+        order = np.argsort(r64, kind="stable")
+        elev, r64 = elev[order], r64[order]
+    bounds = np.searchsorted(r64, np.stack([used, used + 1]))
+    med = np.array([np.median(elev[a:b]) for a, b in bounds.T])
     falling = np.mean(np.diff(med) < 0)
     if falling < 0.9:
         return (f"beam elevations do not fall from the top beam down ({falling:.0%} of "

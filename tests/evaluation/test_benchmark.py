@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from dynmap.evaluation.benchmark import DMB_THRESHOLD, kept_by_nearest, point_rule_scores
+from dynmap.evaluation.benchmark import (
+    DMB_THRESHOLD,
+    PointRuleAccumulator,
+    kept_by_nearest,
+    point_rule_scores,
+)
 
 
 def brute_kept(gt, out, threshold):
@@ -107,3 +112,84 @@ def test_points_known_to_be_output_points_are_not_searched_and_score_the_same(se
                                   kept_by_nearest(gt, out))
     with pytest.raises(ValueError, match="in_output"):
         kept_by_nearest(gt, out, in_output=np.ones(5, bool))
+
+
+def _stream(scans, threshold, external=None):
+    """The accumulator fed scan by scan, as a run feeds it (two passes)."""
+    acc = PointRuleAccumulator(threshold, ("movable", "moving"))
+    if external is not None:
+        acc.add_external_ground_truth("moving", *external)
+    for pts, labels, kept in scans:
+        acc.add_ground_truth(pts, labels, kept)
+    for pts, _, kept in scans:
+        acc.add_output(pts[kept])
+    return acc.scores()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_streaming_accumulator_equals_brute_force_on_the_stacked_scans(seed):
+    """Several scans, the ground truth their labelled points, the output their kept points
+    (kept points of one scan rescue removed points of another): the same figures as the
+    brute force over everything stacked, for both objectives and several thresholds."""
+    rng = np.random.default_rng(40 + seed)
+    scans = []
+    for _ in range(4):
+        n = int(rng.integers(0, 90))
+        # clustered on a coarse lattice so that many points lie within the thresholds
+        pts = (rng.integers(-3, 4, (n, 3)) * 0.1 + rng.normal(0, 0.03, (n, 3))
+               ).astype(np.float32)
+        labels = {"movable": rng.integers(0, 3, n)}
+        if rng.random() < 0.7:  # some scans without the second objective
+            labels["moving"] = rng.integers(0, 3, n)
+        scans.append((pts, labels, rng.random(n) < 0.6))
+    world = np.concatenate([s[0] for s in scans]).astype(np.float64)
+    kept = np.concatenate([s[2] for s in scans])
+    for thr in (DMB_THRESHOLD, 0.02, 0.12, 0.0):
+        got = _stream(scans, thr)
+        for obj in ("movable", "moving"):
+            lab = np.concatenate([s[1].get(obj, np.full(len(s[0]), 2)) for s in scans])
+            if not (lab != 2).any():
+                assert obj not in got
+                continue
+            want = brute_kept(world, world[kept], thr)
+            s, d = want[lab == 0], want[lab == 1]
+            assert got[obj].n_static_points == len(s)
+            assert got[obj].n_dynamic_points == len(d)
+            assert got[obj].output_points == int(kept.sum())
+            plain = point_rule_scores(world, lab, world[kept], thr)
+            assert got[obj] == plain
+
+
+def test_streaming_accumulator_external_truth_and_edges():
+    """``gt_cloud.pcd`` as the moving truth (every point searched); no output at all; no
+    ground truth; far-apart points (the cell keys' range); misuse is refused."""
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-2, 2, (120, 3)).astype(np.float32)
+    kept = rng.random(120) < 0.5
+    cloud = (pts[::2] + rng.normal(0, 0.03, (60, 3))).astype(np.float32)
+    cloud_labels = rng.integers(0, 3, 60)
+    got = _stream([(pts, {"movable": rng.integers(0, 3, 120)}, kept)], 0.05,
+                  external=(cloud, cloud_labels))
+    assert got["moving"] == point_rule_scores(cloud.astype(np.float64), cloud_labels,
+                                              pts[kept].astype(np.float64), 0.05)
+    # nothing kept: every scored point removed
+    got = _stream([(pts, {"movable": np.zeros(120, int)}, np.zeros(120, bool))], 0.05)
+    assert got["movable"].SA == 0.0 and got["movable"].output_points == 0
+    # nothing scored
+    assert _stream([(pts, {"movable": np.full(120, 2)}, kept)], 0.05) == {}
+    # kilometres apart, one rescue across a cell border
+    far = np.array([[-3000.0, 5.0, 1.0], [4000.0, -7.0, 0.0], [4000.04, -7.0, 0.0]],
+                   np.float32)
+    got = _stream([(far, {"movable": np.array([0, 0, 1])}, np.array([True, False, True]))],
+                  0.05)
+    assert got["movable"] == point_rule_scores(far.astype(np.float64), [0, 0, 1],
+                                               far[[0, 2]].astype(np.float64), 0.05)
+    acc = PointRuleAccumulator(0.05)
+    acc.add_output(far)
+    with pytest.raises(RuntimeError, match="after add_output"):
+        acc.add_ground_truth(far, {"movable": np.zeros(3)}, np.ones(3, bool))
+    with pytest.raises(ValueError, match="in_output"):
+        PointRuleAccumulator(0.05).add_ground_truth(far, {"movable": np.zeros(3)},
+                                                    np.ones(2, bool))
+    with pytest.raises(ValueError, match="threshold"):
+        PointRuleAccumulator(-1.0)

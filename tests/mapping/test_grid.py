@@ -338,3 +338,31 @@ def test_real_scan_matches_reference(semantickitti_seq):
     assert_same_map(cells_dict(w.to_cells()), ref, with_p=False)
     assert abs(g.num_cells - w.num_cells) <= 0.01 * w.num_cells
     assert len(g.static_cells()) > 0.9 * len(w.static_cells())
+
+
+@pytest.mark.parametrize("track", [True, False])
+@pytest.mark.parametrize("block_size", [2, 8])
+def test_unsorted_cells_kernel_equals_plain_gather(track, block_size):
+    """The one-pass kernel behind ``to_cells(sort=False)`` and ``changed_cells`` gives the
+    cells, in the order and with the values, that the plain gather of every observed flat
+    index gives; the sorted path holds the same cells."""
+    cfg = MapConfig(block_size=block_size, max_range=9.0, track_probability=track)
+    grid = CountingGrid(cfg, capacity_blocks=16)
+    for seed in range(3):
+        origin, pts, p, dirs = _scene(20 + seed, n=200)
+        grid.insert_world(pts, origin, p, no_return_dirs=dirs)
+    used = grid.num_blocks * grid._ncell
+    seen = (grid._alpha[:used] + grid._beta[:used]) > 0
+    if track:
+        seen |= grid._end_count[:used] > 0
+    plain = grid._cells_at(np.flatnonzero(seen), sort=False)
+    fast = grid.to_cells(sort=False)
+    for name in ("keys", "alpha", "beta", "sum_p", "end_count"):
+        a, b = getattr(plain, name), getattr(fast, name)
+        if a is None:
+            assert b is None
+            continue
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    assert cells_dict(grid.to_cells(sort=True)) == cells_dict(fast)
+    assert len(grid._block_cells(np.zeros(0, np.int64))) == 0

@@ -15,7 +15,8 @@ from typer.testing import CliRunner
 from dynmap.cli import app
 from dynmap.io.mapfiles import load_map
 from dynmap.io.pointcloud import read_ply
-from dynmap.pipeline.mapping import RunState, make_run_config, run_maps
+from dynmap.pipeline.mapping import make_run_config, run_maps
+from dynmap.pipeline.mapping.state import Checkpoint
 
 runner = CliRunner()
 
@@ -108,16 +109,17 @@ def test_probabilities_folder_is_used_as_p(tiny_seq, tmp_path):
 
 KILL_SCRIPT = """
 import json, os, signal, sys
-from dynmap.pipeline.mapping import MapRunConfig, RunState, run_maps
+from dynmap.pipeline.mapping import MapRunConfig, run_maps
+from dynmap.pipeline.mapping.state import Checkpoint
 
-save = RunState.save
+write = Checkpoint.write
 
-def save_then_die(self, folder, next_position, cfg):
-    save(self, folder, next_position, cfg)
-    if next_position == 2:
+def write_then_die(self, folder):
+    write(self, folder)
+    if self.state["next_position"] == 2:
         os.kill(os.getpid(), signal.SIGKILL)  # no clean-up, as a crash or an OOM kill
 
-RunState.save = save_then_die
+Checkpoint.write = write_then_die
 run_maps(MapRunConfig(**json.loads(sys.argv[1])), sys.argv[2], progress=False)
 """
 
@@ -153,15 +155,15 @@ class _Stopped(Exception):
 def test_resume_refuses_other_settings(tiny_seq, tmp_path, monkeypatch):
     cfg = make_run_config(data=str(tiny_seq), methods=["all-static"], sensor="vlp16",
                           checkpoint_every=1)
-    save = RunState.save
+    write = Checkpoint.write
 
-    def save_then_stop(self, folder, next_position, config):
-        save(self, folder, next_position, config)
-        if next_position == 2:
-            raise _Stopped
+    def write_then_stop(self, folder):
+        write(self, folder)
+        if self.state["next_position"] == 2:
+            raise _Stopped  # in the checkpoint thread: the run stops at its next checkpoint
 
     with monkeypatch.context() as m:
-        m.setattr(RunState, "save", save_then_stop)
+        m.setattr(Checkpoint, "write", write_then_stop)
         with pytest.raises(_Stopped):
             run_maps(cfg, tmp_path, progress=False)
     state = json.loads((tmp_path / "checkpoint" / "state.json").read_text())

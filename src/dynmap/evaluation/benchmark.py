@@ -30,7 +30,8 @@ import numpy as np
 
 from dynmap.evaluation.map_metrics import point_figures
 
-__all__ = ["DMB_THRESHOLD", "PointRuleScores", "kept_by_nearest", "point_rule_scores"]
+__all__ = ["DMB_THRESHOLD", "PointRuleAccumulator", "PointRuleScores", "kept_by_nearest",
+           "point_rule_scores"]
 
 #: the benchmark's threshold [m] (its published tables)
 DMB_THRESHOLD = 0.05
@@ -144,3 +145,132 @@ def point_rule_scores(gt_points, gt_labels, output_points,
     return PointRuleScores(*point_figures(int((kept & (lab == 0)).sum()), n_s,
                                           int((~kept & (lab == 1)).sum()), n_d),
                            n_s, n_d, float(threshold), n_out)
+
+
+def _points32(points, name: str) -> np.ndarray:
+    """(N, 3) float32 finite points (the accumulator's checks, without a float64 copy)."""
+    a = np.ascontiguousarray(points, dtype=np.float32)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN or infinite coordinates")
+    return a
+
+
+class PointRuleAccumulator:
+    """The point rule over a sequence that does not fit in memory at once: the same figures
+    as :func:`point_rule_scores` on the stacked points, from two passes over the scans.
+
+    The ground truth of a run is its labelled scan points, and the output cloud the scan
+    points its map keeps; a scored point the map keeps is an output point itself (distance
+    0, kept), so only the scored points it does *not* keep need a search (the *queries*),
+    and only output points within ``threshold`` of one can answer it. So:
+
+    1. :meth:`add_ground_truth` per scan (its points, labels per objective, which it keeps):
+       counts the kept ones, holds the queries (once for all objectives);
+       :meth:`add_external_ground_truth` for a ground-truth cloud that is not the scans
+       (every point a query: ``gt_cloud.pcd``).
+    2. :meth:`add_output` per scan (its kept points): each answers the queries within the
+       threshold (:class:`~dynmap.evaluation.nearby.QueryCells`), and is then dropped.
+    3. :meth:`scores`.
+
+    Memory is the queries alone (16 bytes each with two objectives), not every point of the
+    run. Coordinates are rounded to float32 as they arrive, as the stacked path stores them.
+
+    Args:
+        threshold: [m], the benchmark's 0.05 by default.
+        objectives: names of the objectives scored (e.g. ``("movable", "moving")``).
+    """
+
+    def __init__(self, threshold: float = DMB_THRESHOLD,
+                 objectives: tuple[str, ...] = ("movable", "moving")) -> None:
+        thr = float(threshold)
+        if not (np.isfinite(thr) and thr >= 0):
+            raise ValueError(f"threshold must be a non-negative distance, got {threshold!r}")
+        self.threshold = thr
+        self.objectives = tuple(objectives)
+        #: per objective: [kept static, static, kept dynamic, dynamic] of the self-kept points
+        self._counts = np.zeros((len(self.objectives), 4), np.int64)
+        self._points: list[np.ndarray] = []
+        self._labels: list[np.ndarray] = []  # (n, objectives) uint8, 2 where not scored
+        self._cells = None
+        self.output_points = 0
+
+    # -- pass 1
+
+    def add_ground_truth(self, points, labels: dict[str, np.ndarray], in_output) -> None:
+        """One scan's ground truth.
+
+        Args:
+            points: (N, 3) world frame [m].
+            labels: objective → (N,) 0 static / 1 dynamic / 2 ignore; objectives not given
+                are not scored for this scan.
+            in_output: (N,) bool, the points the map keeps (output points themselves).
+        """
+        if self._cells is not None:
+            raise RuntimeError("add_ground_truth after add_output")
+        pts = _points32(points, "points")
+        keep = np.asarray(in_output, dtype=bool)
+        if keep.shape != (len(pts),):
+            raise ValueError(f"in_output must have shape ({len(pts)},), got {keep.shape}")
+        unknown = set(labels) - set(self.objectives)
+        if unknown:
+            raise ValueError(f"labels for unknown objectives {sorted(unknown)}")
+        table = np.full((len(pts), len(self.objectives)), 2, np.uint8)
+        for j, obj in enumerate(self.objectives):
+            if obj not in labels:
+                continue
+            lab = np.asarray(labels[obj])
+            if lab.shape != (len(pts),):
+                raise ValueError(f"labels[{obj!r}] must have shape ({len(pts)},), "
+                                 f"got {lab.shape}")
+            static, dynamic = lab == 0, lab == 1
+            self._counts[j] += (int((keep & static).sum()), int(static.sum()),
+                                int((keep & dynamic).sum()), int(dynamic.sum()))
+            table[static, j], table[dynamic, j] = 0, 1
+        ask = (table < 2).any(axis=1) & ~keep
+        if ask.any():
+            self._points.append(pts[ask])
+            self._labels.append(table[ask])
+
+    def add_external_ground_truth(self, objective: str, points, labels) -> None:
+        """A ground-truth cloud that is not made of the scans (none of it is an output
+        point): every scored point is searched."""
+        pts = _points32(points, "points")
+        self.add_ground_truth(pts, {objective: labels}, np.zeros(len(pts), bool))
+
+    # -- pass 2
+
+    def _queries(self):
+        if self._cells is None:
+            from dynmap.evaluation.nearby import QueryCells
+
+            pts = np.concatenate(self._points) if self._points else np.zeros((0, 3), np.float32)
+            self._points = []
+            self._cells = QueryCells(pts, self.threshold)
+        return self._cells
+
+    def add_output(self, points) -> None:
+        """One scan's kept points, (K, 3) world frame [m]."""
+        cells = self._queries()
+        pts = _points32(points, "output points")
+        self.output_points += len(pts)
+        cells.mark(pts)
+
+    # -- the figures
+
+    def scores(self) -> dict[str, PointRuleScores]:
+        """Objective → the point rule's figures (objectives with a scored point only)."""
+        found = self._queries().found
+        labels = np.concatenate(self._labels) if self._labels else \
+            np.zeros((0, len(self.objectives)), np.uint8)
+        out: dict[str, PointRuleScores] = {}
+        for j, obj in enumerate(self.objectives):
+            kept_s, n_s, kept_d, n_d = (int(v) for v in self._counts[j])
+            if n_s + n_d == 0:
+                continue
+            kept_s += int((found & (labels[:, j] == 0)).sum())
+            kept_d += int((found & (labels[:, j] == 1)).sum())
+            out[obj] = PointRuleScores(*point_figures(kept_s, n_s, n_d - kept_d, n_d),
+                                       n_s, n_d, self.threshold, self.output_points)
+        return out

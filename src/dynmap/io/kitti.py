@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from dynmap.errors import DataError
 from dynmap.geometry import rotation_error
@@ -111,30 +112,60 @@ def bin_layout_problem(raw: np.ndarray, layout: str = "kitti") -> str | None:
     n = len(raw)
     if n == 0:
         return None
-    finite = np.isfinite(raw).all(axis=1)
-    if finite.mean() < 0.5:
-        return f"{100 * (1 - finite.mean()):.0f} % of the points hold NaN or infinite values"
-    ok = raw[finite]
+    raw = np.ascontiguousarray(raw, dtype=np.float32)
+    n_finite, far, negative, over_kitti, over_255, bad_ring = (
+        int(v) for v in _layout_counts(raw, MAX_PLAUSIBLE_COORDINATE, raw.shape[1] >= 5))
+    if n_finite < 0.5 * n:
+        return f"{100 * (1 - n_finite / n):.0f} % of the points hold NaN or infinite values"
     limit = max(1, int(_MAX_IMPLAUSIBLE_SHARE * n))
-    far = int((np.abs(ok[:, :3]) > MAX_PLAUSIBLE_COORDINATE).any(axis=1).sum())
     if far > limit:
         return (f"{far} points have a coordinate beyond {MAX_PLAUSIBLE_COORDINATE:.0f} m, which "
                 "no LiDAR measures")
-    inten = ok[:, 3]
-    negative = int((inten < 0).sum())
     if negative > limit:
         return f"{negative} points have a negative reflectance"
+    inten_max = lambda: float(raw[np.isfinite(raw).all(axis=1), 3].max())  # noqa: E731
     if layout == "kitti":
-        if int((inten > 65535).sum()) > limit:
-            return f"reflectances up to {inten.max():.3g}, beyond any sensor's scale"
+        if over_kitti > limit:
+            return f"reflectances up to {inten_max():.3g}, beyond any sensor's scale"
         return None
-    if int((inten > 255).sum()) > limit:
-        return f"intensities up to {inten.max():.3g}, beyond nuScenes' 0-255"
-    ring = ok[:, 4]
-    bad_ring = int(((ring != np.round(ring)) | (ring < 0) | (ring > 127)).sum())
+    if over_255 > limit:
+        return f"intensities up to {inten_max():.3g}, beyond nuScenes' 0-255"
     if bad_ring > limit:
         return f"{bad_ring} ring indices are not whole numbers from 0 to 127"
     return None
+
+
+@njit(cache=True, nogil=True)
+def _layout_counts(raw, max_coordinate, has_ring):
+    """One pass over (N, C) float32 records for :func:`bin_layout_problem`: finite records,
+    and among them those with a coordinate beyond ``max_coordinate``, a negative value in
+    column 3, one above 65535, one above 255, and (``has_ring``) a column 4 that is not a
+    whole number from 0 to 127."""
+    out = np.zeros(6, np.int64)
+    for i in range(raw.shape[0]):
+        ok = True
+        for j in range(raw.shape[1]):
+            if not np.isfinite(raw[i, j]):
+                ok = False
+                break
+        if not ok:
+            continue
+        out[0] += 1
+        if abs(raw[i, 0]) > max_coordinate or abs(raw[i, 1]) > max_coordinate or \
+                abs(raw[i, 2]) > max_coordinate:
+            out[1] += 1
+        v = raw[i, 3]
+        if v < 0:
+            out[2] += 1
+        if v > 65535:
+            out[3] += 1
+        if v > 255:
+            out[4] += 1
+        if has_ring:
+            r = raw[i, 4]
+            if r != np.round(r) or r < 0 or r > 127:
+                out[5] += 1
+    return out
 
 
 def _check_layout(path: Path, raw: np.ndarray, layout: str) -> None:

@@ -78,6 +78,9 @@ from dynmap.mapping.kernels import (
     LIMIT,
     _accumulate_cells_kernel,
     _add_blocks_kernel,
+    _count_block_cells_kernel,
+    _count_observed_kernel,
+    _fill_block_cells_kernel,
     _flat_index_kernel,
     _rebuild_table,
 )
@@ -244,8 +247,8 @@ class CountingGrid:
     @property
     def num_cells(self) -> int:
         """Observed cells (alpha + beta > 0)."""
-        n = self.num_blocks * self._ncell
-        return int(np.count_nonzero((self._alpha[:n] + self._beta[:n]) > 0))
+        return int(_count_observed_kernel(self._alpha, self._beta,
+                                          self.num_blocks * self._ncell))
 
     @property
     def needed_bytes(self) -> int:
@@ -485,6 +488,8 @@ class CountingGrid:
             sort: order the cells by key (x, y, z); otherwise block allocation order.
             ends_only: only the cells where beams ended (needs ``track_probability``).
         """
+        if not sort and not ends_only:
+            return self._block_cells(np.arange(self.num_blocks, dtype=np.int64))
         used = self.num_blocks * self._ncell
         if ends_only:
             if not self.config.track_probability:
@@ -495,6 +500,22 @@ class CountingGrid:
             if self.config.track_probability:
                 seen |= self._end_count[:used] > 0
         return self._cells_at(np.flatnonzero(seen), sort)
+
+    def _block_cells(self, sel: np.ndarray, key_dtype=np.int64) -> GridCells:
+        """The observed cells of blocks ``sel`` (indices into the block table), in storage
+        order, as :meth:`to_cells` gives them unsorted (kernels, no temporaries); keys of
+        ``key_dtype`` (int32 for files, whose keys are int32)."""
+        track = self.config.track_probability
+        sel = np.ascontiguousarray(sel, dtype=np.int64)
+        n = _count_block_cells_kernel(sel, self._alpha, self._beta, self._end_count, track,
+                                      self._shift)
+        keys = np.empty((n, 3), dtype=key_dtype)
+        a, b = np.empty(n, np.float32), np.empty(n, np.float32)
+        sp = np.empty(n if track else 0, np.float32)
+        cnt = np.empty(n if track else 0, np.float32)
+        _fill_block_cells_kernel(sel, self._blocks, self._alpha, self._beta, self._sum_p,
+                                 self._end_count, track, self._shift, keys, a, b, sp, cnt)
+        return GridCells(keys, a, b, sp if track else None, cnt if track else None)
 
     def _cells_at(self, flat: np.ndarray, sort: bool) -> GridCells:
         """The cells at flat storage indices ``flat``: about 60 bytes per cell at the peak
@@ -565,19 +586,20 @@ class CountingGrid:
         self._origins = []
         self._all_changed = False
 
-    def changed_cells(self) -> GridCells:
+    def changed_cells(self, key_dtype=np.int64) -> GridCells:
         """The observed cells of every block that may have changed since
         :meth:`mark_changes` (unsorted; all observed cells before the first mark and after
         :meth:`add_`, :meth:`from_cells` or :meth:`set_cells`).
 
         The blocks within reach of a scan inserted since: those inside the box around its
         sensor origins grown by the longest beam (``max_range``, ``no_return_range``) and the
-        hit inflation, so the kernels need not record their writes.
+        hit inflation, so the kernels need not record their writes. ``key_dtype``: the
+        keys' type (int32 for checkpoint files).
         """
         if self._all_changed:
-            return self.to_cells(sort=False)
+            return self._block_cells(np.arange(self.num_blocks), key_dtype)
         if not self._origins:
-            return self._cells_at(np.zeros(0, np.int64), sort=False)
+            return self._block_cells(np.zeros(0, np.int64), key_dtype)
         cfg = self.config
         reach = max(cfg.max_range, self._no_return_range) \
             + (cfg.hit_inflation + 2) * cfg.voxel_size
@@ -586,12 +608,7 @@ class CountingGrid:
         blocks = self._blocks[:self.num_blocks].astype(np.float64) * edge
         near = ((blocks + edge >= origins.min(axis=0) - reach)
                 & (blocks <= origins.max(axis=0) + reach)).all(axis=1)
-        sel = np.flatnonzero(near)
-        flat = (sel[:, None] * self._ncell + np.arange(self._ncell)[None, :]).ravel()
-        seen = (self._alpha[flat] + self._beta[flat]) > 0
-        if cfg.track_probability:
-            seen |= self._end_count[flat] > 0
-        return self._cells_at(flat[seen], sort=False)
+        return self._block_cells(np.flatnonzero(near), key_dtype)
 
     def partition(self, n_parts: int) -> list[CountingGrid]:
         """Split the map into ``n_parts`` maps by block (see :func:`block_shard`).

@@ -158,3 +158,55 @@ def _flat_index_kernel(keys, table_keys, table_vals, bits, shift):
         else:
             out[i] = (b << s3) + ((kz & lmask) << s2) + ((ky & lmask) << shift) + (kx & lmask)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _count_block_cells_kernel(sel, alpha, beta, end_count, track_p, shift):
+    """Observed cells (α + β > 0, or an end counted) in blocks ``sel``."""
+    ncell = np.int64(1) << (3 * shift)
+    n = 0
+    for j in range(sel.shape[0]):
+        base = np.int64(sel[j]) * ncell
+        for c in range(ncell):
+            if alpha[base + c] + beta[base + c] > 0 or (track_p and end_count[base + c] > 0):
+                n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _fill_block_cells_kernel(sel, blocks, alpha, beta, sum_p, end_count, track_p, shift,
+                             keys, a, b, sp, cnt):
+    """Write the observed cells of blocks ``sel`` in storage order (block by block, x
+    fastest) into ``keys`` ((M, 3), int32 or int64) and the value arrays (M from
+    :func:`_count_block_cells_kernel`)."""
+    ncell = np.int64(1) << (3 * shift)
+    lmask = (np.int64(1) << shift) - 1
+    i = 0
+    for j in range(sel.shape[0]):
+        blk = np.int64(sel[j])
+        base = blk * ncell
+        bx = np.int64(blocks[blk, 0]) << shift
+        by = np.int64(blocks[blk, 1]) << shift
+        bz = np.int64(blocks[blk, 2]) << shift
+        for c in range(ncell):
+            f = base + c
+            if alpha[f] + beta[f] > 0 or (track_p and end_count[f] > 0):
+                keys[i, 0] = bx + (c & lmask)
+                keys[i, 1] = by + ((c >> shift) & lmask)
+                keys[i, 2] = bz + (c >> (2 * shift))
+                a[i] = alpha[f]
+                b[i] = beta[f]
+                if track_p:
+                    sp[i] = sum_p[f]
+                    cnt[i] = end_count[f]
+                i += 1
+
+
+@njit(cache=True, nogil=True)
+def _count_observed_kernel(alpha, beta, n):
+    """Cells among the first ``n`` of storage with α + β > 0 (no temporaries)."""
+    count = 0
+    for i in range(n):
+        if alpha[i] + beta[i] > 0:
+            count += 1
+    return count

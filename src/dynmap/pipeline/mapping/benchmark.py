@@ -11,14 +11,14 @@ Ground truth of the point rule, per objective: the run's labelled scan points; f
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from dynmap.classes import IGNORE, OBJECTIVES
-from dynmap.evaluation.benchmark import PointRuleScores, point_rule_scores
+from dynmap.evaluation.benchmark import PointRuleAccumulator, PointRuleScores
 from dynmap.io.frame import Frame
 from dynmap.mapping.grid import CountingGrid
 from dynmap.pipeline.mapping.inputs import frame_truth
@@ -103,24 +103,41 @@ def read_benchmark_truth(data: str | Path) -> tuple[np.ndarray, np.ndarray] | No
     return read_gt_cloud(path) if path.is_file() else None
 
 
-def score_point_rule(outputs: PointOutputs, threshold: float,
-                     gt_cloud: tuple[np.ndarray, np.ndarray] | None = None,
-                     workers: int = 1) -> dict[str, dict[str, tuple[PointRuleScores, str]]]:
+def score_point_rule(methods: MethodSet, grids: dict[str, CountingGrid],
+                     outcomes: dict[str, MethodOutcome],
+                     frames_again: Callable[[], Iterable[Frame]], threshold: float,
+                     gt_cloud: tuple[np.ndarray, np.ndarray] | None = None
+                     ) -> dict[str, dict[str, tuple[PointRuleScores, str]]]:
     """Method key → objective → (the point rule's figures, the ground truth's source:
-    ``gt_cloud.pcd`` or ``scans``). One KD-tree per method serves both objectives; scan
-    points the method keeps are output points themselves, so only the others are searched."""
-    from scipy.spatial import cKDTree
-
-    truths: dict[str, tuple[np.ndarray, np.ndarray, str]] = {
-        obj: (outputs.world, labels, "scans") for obj, labels in outputs.truth.items()}
+    ``gt_cloud.pcd`` or ``scans``), from two passes over the scans
+    (:class:`~dynmap.evaluation.benchmark.PointRuleAccumulator`): the first gathers the
+    labelled points each method does not keep, the second lets every kept point answer
+    those near it, so memory follows what the methods remove, not the run's length. With
+    ``gt_cloud`` it is the moving objective's ground truth instead of the scans' labels."""
+    acc = {key: PointRuleAccumulator(threshold, OBJECTIVES) for key in outcomes}
     if gt_cloud is not None:
-        truths["moving"] = (gt_cloud[0], gt_cloud[1], "gt_cloud.pcd")
-    scores: dict[str, dict[str, tuple[PointRuleScores, str]]] = {}
-    for key in outputs.kept:
-        cloud = outputs.cloud(key).astype(np.float64)
-        tree = cKDTree(cloud) if len(cloud) else None
-        scores[key] = {obj: (point_rule_scores(
-            pts, labels, cloud, threshold, tree=tree, workers=workers,
-            in_output=outputs.kept[key] if source == "scans" else None), source)
-            for obj, (pts, labels, source) in truths.items()}
-    return scores
+        for a in acc.values():
+            a.add_external_ground_truth("moving", *gt_cloud)
+    for frame in frames_again():
+        labels = frame_truth(frame)
+        if gt_cloud is not None:
+            labels.pop("moving", None)
+        if not labels:
+            continue
+        world = frame.world_points()
+        pts = world.astype(np.float32)
+        for key, a in acc.items():
+            a.add_ground_truth(pts, labels, methods.methods[key].kept_mask(
+                grids, outcomes[key], frame, world))
+    for frame in frames_again():
+        world = frame.world_points()
+        pts = world.astype(np.float32)
+        for key, a in acc.items():
+            kept = np.asarray(methods.methods[key].kept_mask(grids, outcomes[key], frame,
+                                                             world), dtype=bool)
+            a.add_output(pts[kept])
+    source = {obj: "scans" for obj in OBJECTIVES}
+    if gt_cloud is not None:
+        source["moving"] = "gt_cloud.pcd"
+    return {key: {obj: (s, source[obj]) for obj, s in a.scores().items()}
+            for key, a in acc.items()}

@@ -52,7 +52,8 @@ class MapRunConfig(Strict):
     threads: int | None = Field(None, ge=1, description="Inference threads (None: default).")
     insert_threads: int | None = Field(
         None, ge=1, le=2, description="Threads one scan's map insertion uses, 1 or 2 (None: "
-        "2 where the process may use 2 cores); the maps are the same bit for bit.")
+        "2 where it has 2 cores to itself: 4 cores with overlap, 2 without); the maps are "
+        "the same bit for bit.")
     sensor: SensorName | None = Field(None, description="Sensor model; default the model's "
                                       "or HDL-64E.")
     ordered: Literal["auto", "yes", "no"] = Field(

@@ -62,11 +62,14 @@ class MappedScan:
         result: p per point, range image, normals and no-return directions.
         truth: objective (``movable``, ``moving``) → (N,) uint8 ground truth 0 static /
             1 dynamic / 2 ignore, for the objectives the frame has labels for.
+        world: (N, 3) float64 the frame's points in the world frame [m] where the network's
+            thread computed them for the ground truth (None: computed where needed).
     """
 
     frame: Frame
     result: ScanResult
     truth: dict[str, np.ndarray] = field(default_factory=dict)
+    world: np.ndarray | None = None
 
     @property
     def labels(self) -> np.ndarray | None:

@@ -488,13 +488,14 @@ def _point_outputs(out: Path, cfg: MapRunConfig, methods: MethodSet, state: RunS
                ": their maps lived in another process")
         log.warning(why)
         notices.append(why)
-    outputs = collect_point_outputs(methods, state.grids, here, frames_again())
     dmb = None
     if export:
+        outputs = collect_point_outputs(methods, state.grids, here, frames_again())
         folder = dmb_output_folder(cfg, out)
         files = write_dmb_outputs(folder, outputs)
         dmb = DmbOutputs(folder=str(folder), files={
             k: ExportInfo(path=path.name, points=n) for k, (path, n) in files.items()})
+        del outputs
     if not score:
         return {}, dmb
     gt_cloud = read_benchmark_truth(cfg.data)
@@ -504,7 +505,8 @@ def _point_outputs(out: Path, cfg: MapRunConfig, methods: MethodSet, state: RunS
                 "point lies near them (moving objective, point rule)")
         log.warning(note)
         notices.append(note)
-    return score_point_rule(outputs, cfg.point_threshold, gt_cloud), dmb
+    return score_point_rule(methods, state.grids, here, frames_again, cfg.point_threshold,
+                            gt_cloud), dmb
 
 
 def _scan_files(data: str) -> list[Path]:

@@ -38,7 +38,7 @@ from dynmap.pipeline.mapping.inputs import (
 )
 from dynmap.pipeline.mapping.methods import MappedScan, MethodSet, build_methods
 from dynmap.pipeline.mapping.results import GridStore, write_results
-from dynmap.pipeline.mapping.state import RunState
+from dynmap.pipeline.mapping.state import RunState, insert_threads
 from dynmap.pipeline.outdir import MAP_RUN_OUTPUTS, check_output_folder
 from dynmap.pipeline.predict import MissingInputs
 from dynmap.pipeline.progress import progress_bar
@@ -109,7 +109,10 @@ class ScanStep:
         with state.timer("normals"):
             result.add_geometry(self.cfg.no_return_beams)
         self.methods.charge(state.method_seconds, time.perf_counter() - t)
-        return MappedScan(frame, result, frame_truth(frame) if self.labels else {})
+        truth = frame_truth(frame) if self.labels else {}
+        # the ground truth's world points, here in the network's thread, off the insertion's
+        world = frame.world_points() if truth and frame.pose is not None else None
+        return MappedScan(frame, result, truth, world)
 
     def project(self, frame: Frame, state: RunState | None = None) -> ScanResult:
         """The frame's range image without the network (p = 0)."""
@@ -239,9 +242,47 @@ class _Inserter:
                 self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _checkpoint(state: RunState, folder: Path, next_position: int, cfg: MapRunConfig) -> None:
-    with state.timer("checkpoint"):
-        state.save(folder, next_position, cfg)
+class _CheckpointWriter:
+    """Writes checkpoints in a thread of its own, one after the other: the insertion thread
+    only copies out what changed (:meth:`RunState.snapshot`, tens of ms) and goes on while
+    the files are written (disk time, hundreds of ms). At most one write waits; an error
+    of a write is raised by the next checkpoint or at the end."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynmap-ckpt")
+        self.pending: Future | None = None
+
+    def checkpoint(self, state: RunState, next_position: int, cfg: MapRunConfig) -> None:
+        """In the insertion thread, after the scan before ``next_position``."""
+        self.wait()
+        with state.timer("checkpoint"):
+            snap = state.snapshot(next_position, cfg)
+        self.pending = self.pool.submit(self._write, state, snap)
+
+    def _write(self, state: RunState, snap) -> None:
+        with state.timer("checkpoint write"):
+            snap.write(self.folder)
+
+    def wait(self) -> None:
+        if self.pending is not None:
+            pending, self.pending = self.pending, None
+            pending.result()  # re-raises an error of the write
+
+    def __enter__(self) -> _CheckpointWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        """Waits for the last write (so a run stopped by an error or Ctrl-C keeps its last
+        checkpoint whole); its own error is raised unless another one is on its way."""
+        try:
+            self.wait()
+        except Exception:
+            if exc_type is None:
+                raise
+            log.warning("the last checkpoint could not be written", exc_info=True)
+        finally:
+            self.pool.shutdown(wait=True)
 
 
 def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress: bool = True,
@@ -278,7 +319,8 @@ def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress:
     if threads is None and cfg.overlap:
         from dynmap.resources import available_cores
 
-        threads = max(1, available_cores() - 1)  # one core is the insertion thread's
+        # the insertion threads keep their cores, the network takes the others
+        threads = max(1, available_cores() - insert_threads(cfg))
     inputs = open_inputs(cfg, out, threads=threads, reader=reader, predictor=predictor)
     methods = build_methods(cfg)
     for name, why in methods.skipped.items():
@@ -297,17 +339,18 @@ def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress:
     save_config(out / "config.yaml", cfg)
     figures = figure_positions(cfg, len(positions))
     wall = time.perf_counter()
-    with _Inserter(step, cfg.overlap) as inserter, \
+    with _CheckpointWriter(ckpt) as writer, _Inserter(step, cfg.overlap) as inserter, \
             progress_bar(progress, "[bold]mapping", "{task.fields[rate]}") as bar:
         task = bar.add_task("map", total=len(positions), completed=start, rate="")
         for k in range(start, len(positions)):
             step.map_scan(state, k, positions[k], figures, inserter.insert)
             if (k + 1) % cfg.checkpoint_every == 0 and k + 1 < len(positions):
                 # in the insertion thread, after scan k: the network goes on meanwhile
-                inserter.run(_checkpoint, state, ckpt, k + 1, cfg)
+                inserter.run(writer.checkpoint, state, k + 1, cfg)
             rate = (k + 1 - start) / max(time.perf_counter() - wall, 1e-9)
             bar.update(task, advance=1, rate=f"{rate:.1f} scans/s")
         inserter.drain()
+        writer.wait()
     stream = (len(positions) - start) / max(time.perf_counter() - wall, 1e-9)
 
     def frames_again():

@@ -42,20 +42,48 @@ from dynmap.pipeline.mapping.config import MapRunConfig
 from dynmap.pipeline.mapping.methods import MappedScan, MethodSet
 from dynmap.timing import StageTimer
 
-__all__ = ["RunState"]
+__all__ = ["Checkpoint", "RunState"]
 
 #: settings a resumed run may change
 _MAY_CHANGE_ON_RESUME = {"threads", "device", "insert_threads"}
 
 
 def insert_threads(cfg: MapRunConfig) -> int:
-    """Threads one scan's map insertion uses: the configured number, else 2 where this
-    process may run on two or more cores (the maps are the same either way)."""
+    """Threads one scan's map insertion uses: the configured number, else 2 where both can
+    have a core of their own: 2 or more cores when insertion runs alone, 4 or more when it
+    overlaps the network (which keeps the other cores). On two cores a second insertion
+    thread only competes with the network's (measured: 8.5 against 10.6 scans/s on the
+    simulated street; the maps are the same either way)."""
     if cfg.insert_threads is not None:
         return cfg.insert_threads
     from dynmap.resources import available_cores
 
-    return 2 if available_cores() >= 2 else 1
+    return 2 if available_cores() >= (4 if cfg.overlap else 2) else 1
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """One checkpoint of a :class:`RunState` (:meth:`RunState.snapshot`), ready to write.
+
+    Attributes:
+        part: the new part's file name; arrays: what it holds (copies, not the state's).
+        state: what ``state.json`` holds (it names the parts that make the checkpoint).
+        drop: parts the new ``state.json`` no longer names, deleted after it is written.
+    """
+
+    part: str
+    arrays: dict[str, np.ndarray]
+    state: dict
+    drop: list[str]
+
+    def write(self, folder: Path) -> None:
+        """Write into ``folder``: the part, then ``state.json`` (atomic, last: it names a
+        complete checkpoint), then the dropped parts go."""
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_save_npz(folder / self.part, compress=False, **self.arrays)
+        atomic_write_text(folder / "state.json", json.dumps(self.state))
+        for name in self.drop:
+            (folder / name).unlink(missing_ok=True)
 
 
 @dataclass
@@ -116,7 +144,7 @@ class RunState:
         if not scan.truth:
             return
         self.labelled_scans += 1
-        world = scan.frame.world_points()
+        world = scan.world if scan.world is not None else scan.frame.world_points()
         for objective, labels in scan.truth.items():
             self.gt[objective].add(world, labels)
         labels = scan.truth.get("movable")
@@ -132,7 +160,11 @@ class RunState:
     def save(self, folder: Path, next_position: int, cfg: MapRunConfig) -> None:
         """Checkpoint into ``folder`` (see the module docstring); ``next_position``: the
         index of the first scan not in this state."""
-        folder.mkdir(parents=True, exist_ok=True)
+        self.snapshot(next_position, cfg).write(folder)
+
+    def snapshot(self, next_position: int, cfg: MapRunConfig) -> Checkpoint:
+        """What the next checkpoint writes, copied out of this state (so the files can be
+        written while mapping goes on), and this state's change tracking restarted."""
         total = sum(len(g) for g in self.gt.values()) + \
             sum(g.num_cells for g in self.grids.values())
         whole = not self.parts or self.part_cells > 2 * total
@@ -143,9 +175,9 @@ class RunState:
         arrays: dict[str, np.ndarray] = {}
         cells_written = 0
         for name, grid in self.grids.items():
-            cells = grid.changed_cells()
+            cells = grid.changed_cells(key_dtype=np.int32)  # the file's keys are int32
             cells_written += len(cells)
-            arrays[f"{name}/keys"] = cells.keys.astype(np.int32)
+            arrays[f"{name}/keys"] = cells.keys
             arrays[f"{name}/alpha"] = cells.alpha
             arrays[f"{name}/beta"] = cells.beta
             if cells.sum_p is not None:
@@ -158,7 +190,6 @@ class RunState:
                            f"gt/{objective}/n_static": n_sta,
                            f"gt/{objective}/n_dynamic": n_dyn})
         part = f"part-{next_position:07d}.npz"
-        atomic_save_npz(folder / part, compress=False, **arrays)
         old = self.parts
         self.parts = [part] if whole else [*self.parts, part]
         self.part_cells = cells_written if whole else self.part_cells + cells_written
@@ -169,18 +200,15 @@ class RunState:
                  # the network may be ahead of this state (run_maps saves in the insertion
                  # thread): keep the samples and pictures of its scans only
                  "timer": {k: list(v[:next_position])
-                           for k, v in list(self.timer.samples.items()) if k != "checkpoint"},
+                           for k, v in list(self.timer.samples.items())
+                           if not k.startswith("checkpoint")},
                  "figures": [f for f in list(self.figures) if f[0] < next_position],
-                 "parts": self.parts, "part_cells": self.part_cells,
+                 "parts": list(self.parts), "part_cells": self.part_cells,
                  "config": cfg.model_dump(mode="json")}
-        # the state file is written last: it names a complete checkpoint
-        atomic_write_text(folder / "state.json", json.dumps(state))
-        for name in old:
-            if name not in self.parts:
-                (folder / name).unlink(missing_ok=True)
         for grid in self.grids.values():
             grid.mark_changes()
         self.gt_epoch = {objective: gt.next_epoch() for objective, gt in self.gt.items()}
+        return Checkpoint(part, arrays, state, [n for n in old if n not in self.parts])
 
     @staticmethod
     def exists(folder: Path) -> bool:
