@@ -366,3 +366,50 @@ def test_unsorted_cells_kernel_equals_plain_gather(track, block_size):
         np.testing.assert_array_equal(a, b)
     assert cells_dict(grid.to_cells(sort=True)) == cells_dict(fast)
     assert len(grid._block_cells(np.zeros(0, np.int64))) == 0
+
+
+def test_cell_chunks_are_every_cell_in_one_order_whatever_the_allocation():
+    """The chunks hold exactly the observed cells; a map built with its blocks allocated in
+    another order (scans inserted in reverse, other capacities) gives the same chunks."""
+    cfg = MapConfig(block_size=4, max_range=9.0, track_probability=True)
+    scans = [_scene(30 + s, n=150) for s in range(4)]
+    a = CountingGrid(cfg, capacity_blocks=16)
+    for origin, pts, p, dirs in scans:
+        a.insert_world(pts, origin, p, no_return_dirs=dirs)
+    b = CountingGrid.from_cells(*[getattr(a.to_cells(), f) for f in ("keys", "alpha", "beta")],
+                                cfg, sum_p=a.to_cells().sum_p,
+                                end_count=a.to_cells().end_count)
+    # from_cells allocates in key order, a in beam order: the block tables differ
+    assert not np.array_equal(a._blocks[:a.num_blocks], b._blocks[:b.num_blocks])
+    chunks_a = list(a.cell_chunks(chunk_blocks=7))
+    chunks_b = list(b.cell_chunks(chunk_blocks=100_000))
+    assert len(chunks_a) > 1 and len(chunks_b) == 1
+    for name in ("keys", "alpha", "beta", "sum_p", "end_count"):
+        np.testing.assert_array_equal(np.concatenate([getattr(c, name) for c in chunks_a]),
+                                      getattr(chunks_b[0], name))
+    assert chunks_a[0].keys.dtype == np.int32
+    whole = np.concatenate([c.keys for c in chunks_a]).astype(np.int64)
+    assert cells_dict(a.to_cells()) == cells_dict(type(a.to_cells())(
+        whole, *[np.concatenate([getattr(c, f) for c in chunks_a])
+                 for f in ("alpha", "beta", "sum_p", "end_count")]))
+    assert a.count_observed() == len(whole) == len(a.to_cells())
+
+
+@pytest.mark.parametrize("threshold", [None, 0.5, 0.0, 1.0])
+def test_static_at_equals_the_lookup(threshold):
+    """The one-pass kernel against ``lookup(points).reflectance >= threshold``, on points in
+    observed, unobserved and unallocated cells, on cell faces and far away."""
+    cfg = MapConfig(block_size=4, max_range=9.0)
+    grid = CountingGrid(cfg)
+    for seed in range(3):
+        origin, pts, p, dirs = _scene(40 + seed, n=300)
+        grid.insert_world(pts, origin, p, no_return_dirs=dirs)
+    rng = np.random.default_rng(5)
+    query = np.vstack([rng.uniform(-12, 12, (5000, 3)),
+                       rng.integers(-20, 20, (500, 3)) * cfg.voxel_size,  # on cell faces
+                       [[1e9, 0.0, 0.0], [-3e8, 2.0, 1.0]]])  # beyond the packable blocks
+    thr = cfg.static_threshold if threshold is None else threshold
+    want = grid.lookup(query).reflectance >= thr
+    got = grid.static_at(query, threshold)
+    np.testing.assert_array_equal(got, want)
+    assert not got.all() and (got.any() or thr >= 1.0)

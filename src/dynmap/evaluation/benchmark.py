@@ -198,7 +198,8 @@ class PointRuleAccumulator:
 
     # -- pass 1
 
-    def add_ground_truth(self, points, labels: dict[str, np.ndarray], in_output) -> None:
+    def add_ground_truth(self, points, labels: dict[str, np.ndarray], in_output,
+                         searchable=None) -> None:
         """One scan's ground truth.
 
         Args:
@@ -206,6 +207,9 @@ class PointRuleAccumulator:
             labels: objective → (N,) 0 static / 1 dynamic / 2 ignore; objectives not given
                 are not scored for this scan.
             in_output: (N,) bool, the points the map keeps (output points themselves).
+            searchable: optional (N,) bool, False where no output point can lie within the
+                threshold (the caller knows from the map): such points count as removed
+                without being held for a search.
         """
         if self._cells is not None:
             raise RuntimeError("add_ground_truth after add_output")
@@ -229,6 +233,11 @@ class PointRuleAccumulator:
                                 int((keep & dynamic).sum()), int(dynamic.sum()))
             table[static, j], table[dynamic, j] = 0, 1
         ask = (table < 2).any(axis=1) & ~keep
+        if searchable is not None:
+            near = np.asarray(searchable, dtype=bool)
+            if near.shape != (len(pts),):
+                raise ValueError(f"searchable must have shape ({len(pts)},), got {near.shape}")
+            ask &= near
         if ask.any():
             self._points.append(pts[ask])
             self._labels.append(table[ask])

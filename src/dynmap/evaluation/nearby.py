@@ -47,9 +47,14 @@ def _find(key, keys, values, bits):
         h = (h + 1) & mask
 
 
+#: coarse cells of 2^COARSE query cells per axis: a streamed point far from every query
+#: costs one lookup there instead of 27
+COARSE = 3
+
+
 @njit(cache=True, nogil=True)
 def _mark_kernel(points, cell_size, threshold, keys, values, bits, starts, queries, found,
-                 remaining):
+                 remaining, coarse_keys, coarse_values, coarse_bits):
     """Mark every query within ``threshold`` of one of ``points`` (Euclidean, float64, a
     distance of exactly the threshold counts); returns how many it newly marked."""
     marked = 0
@@ -62,6 +67,9 @@ def _mark_kernel(points, cell_size, threshold, keys, values, bits, starts, queri
         kz = np.int64(np.floor(pz / cell_size)) + _LIMIT
         if kx < 1 or ky < 1 or kz < 1 or kx >= _MASK or ky >= _MASK or kz >= _MASK:
             continue  # beyond every query's neighbourhood (queries were range-checked)
+        ckey = ((kx >> COARSE) << (2 * _BITS)) | ((ky >> COARSE) << _BITS) | (kz >> COARSE)
+        if _find(ckey, coarse_keys, coarse_values, coarse_bits) < 0:
+            continue  # no query's neighbourhood reaches this coarse cell
         for dx in range(-1, 2):
             for dy in range(-1, 2):
                 for dz in range(-1, 2):
@@ -80,6 +88,15 @@ def _mark_kernel(points, cell_size, threshold, keys, values, bits, starts, queri
                             remaining[c] -= 1
                             marked += 1
     return marked
+
+
+def _table(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """A hash table of unique packed ``keys`` → their index, at a load of at most 0.7."""
+    bits = max(4, int(np.ceil(np.log2(max(len(keys), 1) / 0.7 + 1))))
+    table = np.full(1 << bits, _EMPTY, np.int64)
+    values = np.zeros(1 << bits, np.int64)
+    _fill_table(keys, table, values, bits)
+    return table, values, bits
 
 
 class QueryCells:
@@ -109,10 +126,16 @@ class QueryCells:
         unique = sorted_keys[starts]
         self.starts = np.r_[starts, len(sorted_keys)].astype(np.int64)
         self.remaining = np.diff(self.starts).astype(np.int64)
-        self.bits = max(4, int(np.ceil(np.log2(max(len(unique), 1) / 0.7 + 1))))
-        self.keys = np.full(1 << self.bits, _EMPTY, np.int64)
-        self.values = np.zeros(1 << self.bits, np.int64)
-        _fill_table(unique, self.keys, self.values, self.bits)
+        self.keys, self.values, self.bits = _table(unique)
+        # the coarse cells that the 27-cell neighbourhood of some query cell reaches (two
+        # per axis at most: the neighbourhood spans 3 cells, a coarse cell 2^COARSE)
+        cells = np.stack([(unique >> (2 * _BITS)) & _MASK, (unique >> _BITS) & _MASK,
+                          unique & _MASK], axis=1)
+        coarse = [((cells[:, 0] + dx) >> COARSE) << (2 * _BITS)
+                  | ((cells[:, 1] + dy) >> COARSE) << _BITS | ((cells[:, 2] + dz) >> COARSE)
+                  for dx in (-1, 1) for dy in (-1, 1) for dz in (-1, 1)]
+        coarse = np.unique(np.concatenate(coarse)) if len(unique) else unique
+        self.coarse_keys, self.coarse_values, self.coarse_bits = _table(coarse)
         self._found = np.zeros(len(q), dtype=bool)
 
     def mark(self, points: np.ndarray) -> int:
@@ -123,7 +146,8 @@ class QueryCells:
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         return int(_mark_kernel(pts, self.cell_size, self.threshold, self.keys, self.values,
                                 self.bits, self.starts, self.queries, self._found,
-                                self.remaining))
+                                self.remaining, self.coarse_keys, self.coarse_values,
+                                self.coarse_bits))
 
     @property
     def found(self) -> np.ndarray:

@@ -19,6 +19,20 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
+def atomic_write_stream(path: str | Path, write) -> None:
+    """``write(f)`` into a binary file that replaces ``path`` once complete."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
 def atomic_save_npz(path: str | Path, compress: bool = True, **arrays) -> None:
     """``np.savez_compressed`` (``compress`` off: ``np.savez``) to ``path`` atomically."""
     import numpy as np

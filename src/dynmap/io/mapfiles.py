@@ -7,6 +7,9 @@
 * ``sum_p``, ``end_count``: (M,) float32, only when the map tracks probabilities;
 * ``config``: the :class:`dynmap.mapping.grid.MapConfig` as a JSON string.
 
+Cells are stored by block (blocks sorted by their x, y, z), x fastest within a block, then y,
+then z: one order for one map, however it was built.
+
 Point clouds hold one point per static cell, at the cell centre [m, world frame], with the
 fields ``m`` (reflectance α / (α + β)), ``alpha``, ``beta`` and, when tracked, ``mean_p``, all
 float32, written by :mod:`dynmap.io.pointcloud` (binary by default, or ASCII). A map split
@@ -17,6 +20,7 @@ into shards (``maps/<method>/shard_KK.npz``) is exported one shard at a time
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -24,7 +28,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from dynmap.errors import DataError
-from dynmap.io.atomic import atomic_save_npz
+from dynmap.io.atomic import atomic_write_stream
 from dynmap.io.pointcloud import write_cloud_stream, write_pcd, write_ply
 from dynmap.mapping.grid import CountingGrid, GridCells, MapConfig
 
@@ -43,20 +47,39 @@ MAP_VERSION = 1
 
 
 def save_map(path: str | Path, grid: CountingGrid) -> None:
-    """Save every observed cell of ``grid`` and its config to ``path`` (``.npz``, atomic)."""
-    cells = grid.to_cells(sort=True)
-    arrays = {
-        "format": np.array(MAP_FORMAT),
-        "version": np.array(MAP_VERSION),
-        "config": np.array(grid.config.model_dump_json()),
-        "keys": cells.keys.astype(np.int32),
-        "alpha": cells.alpha,
-        "beta": cells.beta,
-    }
-    if cells.sum_p is not None:
-        arrays["sum_p"] = cells.sum_p
-        arrays["end_count"] = cells.end_count
-    atomic_save_npz(path, **arrays)
+    """Save every observed cell of ``grid`` and its config to ``path`` (``.npz``, atomic).
+
+    The cells go in the grid's canonical order (:meth:`CountingGrid.cell_chunks`: by block,
+    then within the block), written chunk by chunk into the compressed archive, so saving
+    needs no copy of the whole map."""
+    track = grid.config.track_probability
+    n = grid.count_observed()
+    columns = [("keys", np.int32, (n, 3)), ("alpha", np.float32, (n,)),
+               ("beta", np.float32, (n,))]
+    if track:
+        columns += [("sum_p", np.float32, (n,)), ("end_count", np.float32, (n,))]
+    small = {"format": np.array(MAP_FORMAT), "version": np.array(MAP_VERSION),
+             "config": np.array(grid.config.model_dump_json())}
+
+    def write(f) -> None:
+        with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+            for name, value in small.items():
+                with zf.open(f"{name}.npy", "w", force_zip64=True) as entry:
+                    np.lib.format.write_array(entry, value, allow_pickle=False)
+            for name, dtype, shape in columns:
+                with zf.open(f"{name}.npy", "w", force_zip64=True) as entry:
+                    np.lib.format.write_array_header_1_0(entry, {
+                        "descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
+                        "fortran_order": False, "shape": shape})
+                    written = 0
+                    for cells in grid.cell_chunks():
+                        values = np.ascontiguousarray(getattr(cells, name), dtype=dtype)
+                        entry.write(values.tobytes())
+                        written += len(values)
+                    if written != n:  # the grid changed while it was written
+                        raise RuntimeError(f"{name}: wrote {written} cells of {n}")
+
+    atomic_write_stream(path, write)
 
 
 def load_map(path: str | Path) -> CountingGrid:

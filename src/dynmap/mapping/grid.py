@@ -83,6 +83,7 @@ from dynmap.mapping.kernels import (
     _fill_block_cells_kernel,
     _flat_index_kernel,
     _rebuild_table,
+    _static_at_kernel,
 )
 
 __all__ = [
@@ -517,6 +518,25 @@ class CountingGrid:
                                  self._end_count, track, self._shift, keys, a, b, sp, cnt)
         return GridCells(keys, a, b, sp if track else None, cnt if track else None)
 
+    def cell_chunks(self, chunk_blocks: int = 8192, key_dtype=np.int32):
+        """Every observed cell (as :meth:`to_cells`), in chunks of ``chunk_blocks`` blocks,
+        in a canonical order: blocks sorted by their (x, y, z), the cells of a block x
+        fastest, then y, then z. Same map, same order, whatever order the blocks were
+        allocated in (one process, resumed, merged); only a chunk is held at a time.
+
+        Yields:
+            :class:`GridCells` with keys of ``key_dtype``.
+        """
+        order = key_order(self._blocks[:self.num_blocks].astype(np.int64))
+        for start in range(0, len(order), chunk_blocks):
+            yield self._block_cells(order[start:start + chunk_blocks], key_dtype)
+
+    def count_observed(self) -> int:
+        """Cells :meth:`to_cells` and :meth:`cell_chunks` give (α + β > 0, or an end)."""
+        return int(_count_block_cells_kernel(
+            np.arange(self.num_blocks, dtype=np.int64), self._alpha, self._beta,
+            self._end_count, self.config.track_probability, self._shift))
+
     def _cells_at(self, flat: np.ndarray, sort: bool) -> GridCells:
         """The cells at flat storage indices ``flat``: about 60 bytes per cell at the peak
         (sorted: 90), so that a map of tens of millions of cells can be written out."""
@@ -681,6 +701,16 @@ class CountingGrid:
         m = np.full(len(k), np.nan, np.float32)
         m[observed] = a[observed] / tot[observed]
         return PointLookup(a, b, m, observed, k)
+
+    def static_at(self, points_world, threshold: float | None = None) -> np.ndarray:
+        """(N,) bool: the cell of each (N, 3) world point [m] is observed with m ≥
+        ``threshold`` (default ``config.static_threshold``): ``lookup(points).reflectance
+        >= threshold`` in one kernel pass."""
+        pts = _check_points("points_world", points_world)
+        thr = np.float32(self.config.static_threshold if threshold is None else threshold)
+        return _static_at_kernel(pts, self.voxel_size, thr, self._alpha, self._beta,
+                                 self._table_keys, self._table_vals, self._bits, self._shift,
+                                 LIMIT)
 
     def lookup(self, points_world) -> PointLookup:
         """α, β and m at (N, 3) world points [m] (their cells); unobserved: 0, 0, NaN, False."""

@@ -210,3 +210,33 @@ def _count_observed_kernel(alpha, beta, n):
         if alpha[i] + beta[i] > 0:
             count += 1
     return count
+
+
+@njit(cache=True, nogil=True)
+def _static_at_kernel(points, voxel_size, threshold, alpha, beta, table_keys, table_vals,
+                      bits, shift, limit):
+    """(N,) bool: the cell of each (N, 3) float64 world point is observed and its
+    m = α / (α + β) (float32) is at least ``threshold`` (float32), in one pass."""
+    lmask = (np.int64(1) << shift) - 1
+    s2 = 2 * shift
+    s3 = 3 * shift
+    out = np.zeros(points.shape[0], dtype=np.bool_)
+    for i in range(points.shape[0]):
+        kx = np.int64(np.floor(points[i, 0] / voxel_size))
+        ky = np.int64(np.floor(points[i, 1] / voxel_size))
+        kz = np.int64(np.floor(points[i, 2] / voxel_size))
+        bx = kx >> shift
+        by = ky >> shift
+        bz = kz >> shift
+        if bx < -limit or bx >= limit or by < -limit or by >= limit or bz < -limit \
+                or bz >= limit:
+            continue
+        b = _find(bx, by, bz, table_keys, table_vals, bits)
+        if b < 0:
+            continue
+        f = (b << s3) + ((kz & lmask) << s2) + ((ky & lmask) << shift) + (kx & lmask)
+        a = alpha[f]
+        tot = a + beta[f]
+        if tot > 0:
+            out[i] = np.float32(a / tot) >= threshold
+    return out

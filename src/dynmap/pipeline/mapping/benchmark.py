@@ -111,10 +111,14 @@ def score_point_rule(methods: MethodSet, grids: dict[str, CountingGrid],
     """Method key → objective → (the point rule's figures, the ground truth's source:
     ``gt_cloud.pcd`` or ``scans``), from two passes over the scans
     (:class:`~dynmap.evaluation.benchmark.PointRuleAccumulator`): the first gathers the
-    labelled points each method does not keep, the second lets every kept point answer
-    those near it, so memory follows what the methods remove, not the run's length. With
+    labelled points each method does not keep but might keep a point near
+    (:meth:`MapMethod.may_keep_near`), the second lets every kept point answer those near
+    it; memory is those points and one bit per scan point (what each method keeps), not the
+    points themselves. With
     ``gt_cloud`` it is the moving objective's ground truth instead of the scans' labels."""
     acc = {key: PointRuleAccumulator(threshold, OBJECTIVES) for key in outcomes}
+    radius = threshold * (1 + 1e-6) + 1e-9  # a margin for rounding: it only skips searches
+    kept_bits: dict[tuple[str, int], np.ndarray] = {}
     if gt_cloud is not None:
         for a in acc.values():
             a.add_external_ground_truth("moving", *gt_cloud)
@@ -126,15 +130,30 @@ def score_point_rule(methods: MethodSet, grids: dict[str, CountingGrid],
             continue
         world = frame.world_points()
         pts = world.astype(np.float32)
+        scored = np.zeros(len(pts), dtype=bool)
+        for lab in labels.values():
+            scored |= lab != IGNORE
         for key, a in acc.items():
-            a.add_ground_truth(pts, labels, methods.methods[key].kept_mask(
-                grids, outcomes[key], frame, world))
+            method = methods.methods[key]
+            kept = np.asarray(method.kept_mask(grids, outcomes[key], frame, world), dtype=bool)
+            ask = np.flatnonzero(scored & ~kept)
+            near = method.may_keep_near(grids, outcomes[key], frame, world[ask], radius)
+            searchable = None
+            if near is not None:  # removed points no kept point can be near need no search
+                searchable = np.ones(len(pts), dtype=bool)
+                searchable[ask] = near
+            a.add_ground_truth(pts, labels, kept, searchable)
+            kept_bits[key, frame.index] = np.packbits(kept)  # 1 bit a point, for pass 2
     for frame in frames_again():
         world = frame.world_points()
         pts = world.astype(np.float32)
         for key, a in acc.items():
-            kept = np.asarray(methods.methods[key].kept_mask(grids, outcomes[key], frame,
-                                                             world), dtype=bool)
+            bits = kept_bits.pop((key, frame.index), None)
+            if bits is not None:
+                kept = np.unpackbits(bits, count=len(pts)).astype(bool)
+            else:
+                kept = np.asarray(methods.methods[key].kept_mask(grids, outcomes[key], frame,
+                                                                 world), dtype=bool)
             a.add_output(pts[kept])
     source = {obj: "scans" for obj in OBJECTIVES}
     if gt_cloud is not None:

@@ -34,6 +34,7 @@ Every method ends as a :class:`MethodOutcome` (its static cells, time, memory), 
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -170,8 +171,28 @@ class MapMethod:
         finished map keeps, i.e. its cleaned point cloud (what the Dynamic Map Benchmark
         scores). Grid methods keep a point whose cell is static (m at the threshold or
         above)."""
-        grid = grids[self.map_grid]
-        return grid.lookup(world).reflectance >= grid.config.static_threshold
+        return grids[self.map_grid].static_at(world)
+
+    def kept_cell_size(self, grids: dict[str, CountingGrid]) -> float | None:
+        """Edge [m] of the cells that decide :meth:`kept_mask` (a point is kept exactly when
+        its cell is), or None where it is decided point by point."""
+        return grids[self.map_grid].voxel_size
+
+    def may_keep_near(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
+                      frame: Frame, world: np.ndarray, radius: float) -> np.ndarray | None:
+        """(N,) bool, False where no point the finished map keeps can lie within ``radius``
+        of ``world``'s point (None: unknown, every point may have one). Where a cell decides
+        (:meth:`kept_cell_size` > twice ``radius``), the cube of half-width ``radius`` around
+        a point meets at most two cells per axis, the cells of its eight corners: when none
+        of them is kept, nothing near is."""
+        cell = self.kept_cell_size(grids)
+        if cell is None or not 2 * radius < cell:
+            return None
+        near = np.zeros(len(world), dtype=bool)
+        for corner in itertools.product((-radius, radius), repeat=3):
+            near |= np.asarray(self.kept_mask(grids, outcome, frame, world + corner),
+                               dtype=bool)
+        return near
 
 
 class DynmapMethod(MapMethod):
@@ -305,6 +326,9 @@ class _PeerMethod(MapMethod):
     def make_peer(self) -> Any:
         raise NotImplementedError
 
+    def kept_cell_size(self, grids: dict[str, CountingGrid]) -> float | None:
+        return None  # a peer's own rule, unless it says otherwise
+
 
 class OctoMapMethod(_PeerMethod):
     key, label = "octomap", "OctoMap"
@@ -328,6 +352,9 @@ class OctoMapMethod(_PeerMethod):
                   frame: Frame, world: np.ndarray) -> np.ndarray:
         """OctoMap's own classification: a point is kept when its leaf is occupied."""
         return _in_cells(world, outcome.static.keys, self.peer.voxel_size)
+
+    def kept_cell_size(self, grids: dict[str, CountingGrid]) -> float | None:
+        return self.peer.voxel_size
 
 
 class DufoMapMethod(_PeerMethod):
