@@ -12,9 +12,10 @@ a real drive does, and the map grows with the distance driven (0.8 m per scan).
 
 Reported per length: the stream rate and its ms per scan; the *marginal* ms per scan of the
 scans beyond the previous length ((T_N - T_prev) / (N - prev), from the stream times), which
-stays flat if nothing per scan grows with the map; the median insertion and checkpoint
-times; peak RSS of the process and the map's memory; and a linear fit of peak RSS against N,
-extrapolated to 4,500 scans (KITTI 00 has 4,541).
+stays flat if nothing per scan grows with the map; the median insertion time, a checkpoint's
+copy (in the insertion thread) and write (in its own thread); the whole command's wall time
+(start, model, scans, scoring, files); peak RSS of the process and the map's memory; and a
+linear fit of peak RSS against N, extrapolated to 4,500 scans (KITTI 00 has 4,541).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +35,12 @@ import numpy as np
 def run(data: Path, n: int, out: Path) -> dict:
     cmd = [sys.executable, "-m", "dynmap", "run", "--data", str(data), "--max-scans", str(n),
            "--out", str(out), "--no-progress"]
+    t = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t
     if p.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")
-    return json.loads((out / "metrics.json").read_text())
+    return {**json.loads((out / "metrics.json").read_text()), "wall_s": wall}
 
 
 def main() -> int:
@@ -59,17 +63,21 @@ def main() -> int:
                          "map": m["methods"]["dynmap"]["map_MB"],
                          "insert": t["insert dynmap"]["median_ms"],
                          "inference": t["inference"]["median_ms"],
-                         "checkpoint": t.get("checkpoint", {}).get("median_ms", float("nan"))})
+                         "checkpoint": t.get("checkpoint", {}).get("median_ms", float("nan")),
+                         "write": t.get("checkpoint write", {}).get("median_ms", float("nan")),
+                         "wall": m["wall_s"]})
     print(f"load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after (2 cores)\n")
     print("| scans | stream Hz | ms/scan | marginal ms/scan | insert median ms | "
-          "inference median ms | checkpoint median ms | peak RSS MB | map MB |")
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "inference median ms | checkpoint copy / write median ms | whole command s | "
+          "peak RSS MB | map MB |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     prev = None
     for r in rows:
         marginal = "" if prev is None else \
             f"{1e3 * (r['stream_s'] - prev['stream_s']) / (r['n'] - prev['n']):.0f}"
         print(f"| {r['n']} | {r['n'] / r['stream_s']:.1f} | {1e3 * r['stream_s'] / r['n']:.0f} |"
-              f" {marginal} | {r['insert']:.1f} | {r['inference']:.1f} | {r['checkpoint']:.0f} |"
+              f" {marginal} | {r['insert']:.1f} | {r['inference']:.1f} |"
+              f" {r['checkpoint']:.0f} / {r['write']:.0f} | {r['wall']:.0f} |"
               f" {r['rss']:.0f} | {r['map']:.0f} |")
         prev = r
     if len(rows) >= 2:

@@ -16,7 +16,7 @@ a simulated street of 200 labelled scans (``dynmap simulate --scene street --sca
    per second over the scan loop, checkpoints included: what the progress bar shows) and the
    whole command's wall time per scan (opening the model, writing maps, pictures, report).
    ``--splits INFxINS,…`` adds runs with other thread splits (inference threads x insertion
-   threads; the default is 1x2 on two cores).
+   threads; the default is 1x1 on two cores, 2 insertion threads from four).
 2. Map insertion alone, on the same scans read up front, with the same p, normals and
    no-return beams `run` inserts: the ``dynmap`` preset with 1 and 2 threads, DUFOMap with
    1 and 2 threads, OctoMap (1 thread, it has no other), each timed around its insert call
@@ -161,7 +161,7 @@ def main() -> int:
         n = rs[0]["scans"]
         stream = float(np.median([r["stream_scans_per_second"] for r in rs]))
         whole = float(np.median([r["wall"] for r in rs])) / n * 1e3
-        label = "default (1 x 2)" if split is None else f"{split[0]} x {split[1]}"
+        label = "default" if split is None else f"{split[0]} x {split[1]}"
         print(f"| {name} | {n} | {label} | {stream:.1f} | {whole:.0f} |")
     if args.no_peers:
         return 0

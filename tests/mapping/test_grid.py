@@ -413,3 +413,28 @@ def test_static_at_equals_the_lookup(threshold):
     got = grid.static_at(query, threshold)
     np.testing.assert_array_equal(got, want)
     assert not got.all() and (got.any() or thr >= 1.0)
+
+
+@pytest.mark.parametrize("threshold,min_obs", [(None, None), (0.3, 0), (0.05, 2), (0.0, 0)])
+def test_kernel_selections_equal_the_plain_masks(threshold, min_obs):
+    """``static_cells`` and ``to_cells(ends_only=True)``, selected by kernels, are the cells
+    the plain storage-wide masks select, sorted by key, with the same values."""
+    cfg = MapConfig(block_size=4, max_range=9.0, track_probability=True)
+    grid = CountingGrid(cfg, capacity_blocks=16)
+    for seed in range(3):
+        origin, pts, p, dirs = _scene(60 + seed, n=250)
+        grid.insert_world(pts, origin, p, no_return_dirs=dirs)
+    used = grid.num_blocks * grid._ncell
+    a, b = grid._alpha[:used], grid._beta[:used]
+    tot = a + b
+    thr = cfg.static_threshold if threshold is None else threshold
+    mo = cfg.min_observations if min_obs is None else min_obs
+    masks = {"static": (tot > 0) & (tot >= mo) & (a >= np.float32(thr) * tot),
+             "ends": grid._end_count[:used] > 0}
+    got = {"static": grid.static_cells(threshold, min_obs),
+           "ends": grid.to_cells(ends_only=True)}
+    for name, mask in masks.items():
+        want = grid._cells_at(np.flatnonzero(mask), sort=True)
+        assert len(want) > 0
+        for f in ("keys", "alpha", "beta", "sum_p", "end_count"):
+            np.testing.assert_array_equal(getattr(got[name], f), getattr(want, f))

@@ -21,7 +21,10 @@ BITS = 21
 LIMIT = 1 << (BITS - 1)
 MASK = (1 << BITS) - 1
 EMPTY = -1
+#: log2 of the entries of the per-call cell cache of :func:`count_points_kernel`
+CACHE_BITS = 14
 _BITS, _LIMIT, _MASK, _EMPTY = BITS, LIMIT, MASK, EMPTY  # numba reads module globals
+_CACHE_BITS = CACHE_BITS
 
 
 def pack_cells(cells: np.ndarray) -> np.ndarray:
@@ -78,6 +81,11 @@ def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch,
     limit = max_load(keys.shape[0])
     last_key = np.int64(_EMPTY)  # consecutive points of a scan often share a cell
     h = np.int64(0)
+    # a small direct-mapped cache of this call's cells (key → slot): the points of one
+    # cell come back a beam row later, and the cache stays in the CPU's cache where a large
+    # table does not (a 20 M-cell table was 6x slower per scan without it)
+    cache_keys = np.full(1 << _CACHE_BITS, _EMPTY, np.int64)
+    cache_slots = np.zeros(1 << _CACHE_BITS, np.int64)
     for i in range(start, points.shape[0]):
         lab = labels[i]
         if lab > 1:
@@ -91,7 +99,13 @@ def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch,
             return -1 - i
         key = (kx << (2 * _BITS)) | (ky << _BITS) | kz
         if key != last_key:
-            h = _find_or_insert(key, keys, used, bits)
+            c = _slot(key, _CACHE_BITS)
+            if cache_keys[c] == key:
+                h = cache_slots[c]
+            else:
+                h = _find_or_insert(key, keys, used, bits)
+                cache_keys[c] = key
+                cache_slots[c] = h
             last_key = key
         counts[h, lab] += 1
         epochs[h] = epoch

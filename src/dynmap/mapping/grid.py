@@ -75,10 +75,14 @@ from dynmap.mapping.insertion import (
 )
 from dynmap.mapping.kernels import (
     EMPTY,
+    ENDS,
     LIMIT,
+    OBSERVED,
+    STATIC,
     _accumulate_cells_kernel,
     _add_blocks_kernel,
     _count_block_cells_kernel,
+    _count_observed_blocks_kernel,
     _count_observed_kernel,
     _fill_block_cells_kernel,
     _flat_index_kernel,
@@ -263,8 +267,7 @@ class CountingGrid:
         n = self.num_blocks
         if n == 0:
             return 0
-        observed = (self._alpha[:n * self._ncell] + self._beta[:n * self._ncell]) > 0
-        blocks = int(observed.reshape(n, self._ncell).any(axis=1).sum())
+        blocks = int(_count_observed_blocks_kernel(self._alpha, self._beta, n, self._ncell))
         per_cell = 8 + (8 if self.config.track_probability else 0)
         per_block = 3 * 4 + 2 * (8 + 4)  # int32 block coordinates; 2 × (int64 key, int32 slot)
         if self.config.hit_precedence:
@@ -489,36 +492,40 @@ class CountingGrid:
             sort: order the cells by key (x, y, z); otherwise block allocation order.
             ends_only: only the cells where beams ended (needs ``track_probability``).
         """
-        if not sort and not ends_only:
-            return self._block_cells(np.arange(self.num_blocks, dtype=np.int64))
-        used = self.num_blocks * self._ncell
-        if ends_only:
-            if not self.config.track_probability:
-                raise ValueError("end cells are only known with track_probability")
-            seen = self._end_count[:used] > 0
-        else:
-            seen = (self._alpha[:used] + self._beta[:used]) > 0
-            if self.config.track_probability:
-                seen |= self._end_count[:used] > 0
-        return self._cells_at(np.flatnonzero(seen), sort)
+        if ends_only and not self.config.track_probability:
+            raise ValueError("end cells are only known with track_probability")
+        return self._block_cells(np.arange(self.num_blocks, dtype=np.int64),
+                                 mode=ENDS if ends_only else OBSERVED, sort=sort)
 
-    def _block_cells(self, sel: np.ndarray, key_dtype=np.int64) -> GridCells:
-        """The observed cells of blocks ``sel`` (indices into the block table), in storage
-        order, as :meth:`to_cells` gives them unsorted (kernels, no temporaries); keys of
+    def _block_cells(self, sel: np.ndarray, key_dtype=np.int64, mode: int = OBSERVED,
+                     threshold: float = 0.0, min_observations: float = 0.0,
+                     sort: bool = False) -> GridCells:
+        """The cells of blocks ``sel`` (indices into the block table) that ``mode`` selects
+        (observed, with ends, or static: :func:`~dynmap.mapping.kernels._selected`), in
+        storage order (as :meth:`to_cells` gives them unsorted) or sorted by key; kernels
+        select them, so nothing the size of the whole storage is allocated; keys of
         ``key_dtype`` (int32 for files, whose keys are int32)."""
         track = self.config.track_probability
         sel = np.ascontiguousarray(sel, dtype=np.int64)
+        thr, mo = np.float32(threshold), np.float32(min_observations)
         n = _count_block_cells_kernel(sel, self._alpha, self._beta, self._end_count, track,
-                                      self._shift)
+                                      self._shift, mode, thr, mo)
         keys = np.empty((n, 3), dtype=key_dtype)
         a, b = np.empty(n, np.float32), np.empty(n, np.float32)
         sp = np.empty(n if track else 0, np.float32)
         cnt = np.empty(n if track else 0, np.float32)
         _fill_block_cells_kernel(sel, self._blocks, self._alpha, self._beta, self._sum_p,
-                                 self._end_count, track, self._shift, keys, a, b, sp, cnt)
+                                 self._end_count, track, self._shift, keys, a, b, sp, cnt,
+                                 mode, thr, mo)
+        if sort and n:
+            order = key_order(keys)
+            keys = keys[order]
+            a, b = a[order], b[order]
+            if track:
+                sp, cnt = sp[order], cnt[order]
         return GridCells(keys, a, b, sp if track else None, cnt if track else None)
 
-    def cell_chunks(self, chunk_blocks: int = 8192, key_dtype=np.int32):
+    def cell_chunks(self, chunk_blocks: int = 1024, key_dtype=np.int32):
         """Every observed cell (as :meth:`to_cells`), in chunks of ``chunk_blocks`` blocks,
         in a canonical order: blocks sorted by their (x, y, z), the cells of a block x
         fastest, then y, then z. Same map, same order, whatever order the blocks were
@@ -674,12 +681,9 @@ class CountingGrid:
         """
         thr = self.config.static_threshold if threshold is None else float(threshold)
         mo = self.config.min_observations if min_observations is None else min_observations
-        used = self.num_blocks * self._ncell
-        a = self._alpha[:used]
-        tot = a + self._beta[:used]
         # alpha >= thr * total  <=>  m >= thr, without dividing by zero.
-        keep = (tot > 0) & (tot >= mo) & (a >= np.float32(thr) * tot)
-        return self._cells_at(np.flatnonzero(keep), sort=True)
+        return self._block_cells(np.arange(self.num_blocks, dtype=np.int64), mode=STATIC,
+                                 threshold=thr, min_observations=mo, sort=True)
 
     def lookup_cells(self, keys) -> PointLookup:
         """α, β and m of (N, 3) integer cells; unobserved cells give 0, 0, NaN, False."""

@@ -160,25 +160,44 @@ def _flat_index_kernel(keys, table_keys, table_vals, bits, shift):
     return out
 
 
+#: which cells :func:`_count_block_cells_kernel` / :func:`_fill_block_cells_kernel` select
+OBSERVED, ENDS, STATIC = 0, 1, 2
+
+
 @njit(cache=True, nogil=True)
-def _count_block_cells_kernel(sel, alpha, beta, end_count, track_p, shift):
-    """Observed cells (α + β > 0, or an end counted) in blocks ``sel``."""
+def _selected(f, alpha, beta, end_count, track_p, mode, threshold, min_obs):
+    """Cell ``f`` is observed (α + β > 0, or an end counted); has ends (``ENDS``); or is
+    static: observed with α + β ≥ ``min_obs`` and α ≥ ``threshold`` · (α + β), in float32
+    (``STATIC``, :meth:`CountingGrid.static_cells`)."""
+    if mode == 1:
+        return end_count[f] > 0
+    tot = alpha[f] + beta[f]
+    if mode == 2:
+        return tot > 0 and tot >= min_obs and alpha[f] >= threshold * tot
+    return tot > 0 or (track_p and end_count[f] > 0)
+
+
+@njit(cache=True, nogil=True)
+def _count_block_cells_kernel(sel, alpha, beta, end_count, track_p, shift, mode=0,
+                              threshold=np.float32(0.0), min_obs=np.float32(0.0)):
+    """Cells of blocks ``sel`` that :func:`_selected` selects."""
     ncell = np.int64(1) << (3 * shift)
     n = 0
     for j in range(sel.shape[0]):
         base = np.int64(sel[j]) * ncell
         for c in range(ncell):
-            if alpha[base + c] + beta[base + c] > 0 or (track_p and end_count[base + c] > 0):
+            if _selected(base + c, alpha, beta, end_count, track_p, mode, threshold, min_obs):
                 n += 1
     return n
 
 
 @njit(cache=True, nogil=True)
 def _fill_block_cells_kernel(sel, blocks, alpha, beta, sum_p, end_count, track_p, shift,
-                             keys, a, b, sp, cnt):
-    """Write the observed cells of blocks ``sel`` in storage order (block by block, x
-    fastest) into ``keys`` ((M, 3), int32 or int64) and the value arrays (M from
-    :func:`_count_block_cells_kernel`)."""
+                             keys, a, b, sp, cnt, mode=0, threshold=np.float32(0.0),
+                             min_obs=np.float32(0.0)):
+    """Write the selected cells of blocks ``sel`` (:func:`_selected`) in storage order
+    (block by block, x fastest) into ``keys`` ((M, 3), int32 or int64) and the value arrays
+    (M from :func:`_count_block_cells_kernel`)."""
     ncell = np.int64(1) << (3 * shift)
     lmask = (np.int64(1) << shift) - 1
     i = 0
@@ -190,7 +209,7 @@ def _fill_block_cells_kernel(sel, blocks, alpha, beta, sum_p, end_count, track_p
         bz = np.int64(blocks[blk, 2]) << shift
         for c in range(ncell):
             f = base + c
-            if alpha[f] + beta[f] > 0 or (track_p and end_count[f] > 0):
+            if _selected(f, alpha, beta, end_count, track_p, mode, threshold, min_obs):
                 keys[i, 0] = bx + (c & lmask)
                 keys[i, 1] = by + ((c >> shift) & lmask)
                 keys[i, 2] = bz + (c >> (2 * shift))
@@ -240,3 +259,16 @@ def _static_at_kernel(points, voxel_size, threshold, alpha, beta, table_keys, ta
         if tot > 0:
             out[i] = np.float32(a / tot) >= threshold
     return out
+
+
+@njit(cache=True, nogil=True)
+def _count_observed_blocks_kernel(alpha, beta, nblocks, ncell):
+    """Blocks among the first ``nblocks`` with a cell of α + β > 0."""
+    count = 0
+    for blk in range(nblocks):
+        base = blk * ncell
+        for c in range(ncell):
+            if alpha[base + c] + beta[base + c] > 0:
+                count += 1
+                break
+    return count
