@@ -83,7 +83,7 @@ def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch,
     h = np.int64(0)
     # a small direct-mapped cache of this call's cells (key → slot): the points of one
     # cell come back a beam row later, and the cache stays in the CPU's cache where a large
-    # table does not (a 20 M-cell table was 6x slower per scan without it)
+    # table does not (a scan into a 20 M-cell table: 6.0 ms without it, 4.8 with it)
     cache_keys = np.full(1 << _CACHE_BITS, _EMPTY, np.int64)
     cache_slots = np.zeros(1 << _CACHE_BITS, np.int64)
     for i in range(start, points.shape[0]):
