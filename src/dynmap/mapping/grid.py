@@ -501,7 +501,7 @@ class CountingGrid:
                      threshold: float = 0.0, min_observations: float = 0.0,
                      sort: bool = False) -> GridCells:
         """The cells of blocks ``sel`` (indices into the block table) that ``mode`` selects
-        (observed, with ends, or static: :func:`~dynmap.mapping.kernels._selected`), in
+        (observed, with ends, or static: :data:`~dynmap.mapping.kernels.OBSERVED`, …), in
         storage order (as :meth:`to_cells` gives them unsorted) or sorted by key; kernels
         select them, so nothing the size of the whole storage is allocated; keys of
         ``key_dtype`` (int32 for files, whose keys are int32)."""

@@ -160,34 +160,34 @@ def _flat_index_kernel(keys, table_keys, table_vals, bits, shift):
     return out
 
 
-#: which cells :func:`_count_block_cells_kernel` / :func:`_fill_block_cells_kernel` select
+#: which cells :func:`_count_block_cells_kernel` / :func:`_fill_block_cells_kernel` select:
+#: observed (α + β > 0, or an end counted); with ends; static: observed with α + β ≥
+#: ``min_obs`` and α ≥ ``threshold`` · (α + β), in float32 (``CountingGrid.static_cells``)
 OBSERVED, ENDS, STATIC = 0, 1, 2
-
-
-@njit(cache=True, nogil=True)
-def _selected(f, alpha, beta, end_count, track_p, mode, threshold, min_obs):
-    """Cell ``f`` is observed (α + β > 0, or an end counted); has ends (``ENDS``); or is
-    static: observed with α + β ≥ ``min_obs`` and α ≥ ``threshold`` · (α + β), in float32
-    (``STATIC``, :meth:`CountingGrid.static_cells`)."""
-    if mode == 1:
-        return end_count[f] > 0
-    tot = alpha[f] + beta[f]
-    if mode == 2:
-        return tot > 0 and tot >= min_obs and alpha[f] >= threshold * tot
-    return tot > 0 or (track_p and end_count[f] > 0)
 
 
 @njit(cache=True, nogil=True)
 def _count_block_cells_kernel(sel, alpha, beta, end_count, track_p, shift, mode=0,
                               threshold=np.float32(0.0), min_obs=np.float32(0.0)):
-    """Cells of blocks ``sel`` that :func:`_selected` selects."""
+    """Cells of blocks ``sel`` that ``mode`` selects (:data:`OBSERVED`, :data:`ENDS`,
+    :data:`STATIC`), one loop per mode so that each stays a plain counting loop."""
     ncell = np.int64(1) << (3 * shift)
     n = 0
     for j in range(sel.shape[0]):
         base = np.int64(sel[j]) * ncell
-        for c in range(ncell):
-            if _selected(base + c, alpha, beta, end_count, track_p, mode, threshold, min_obs):
-                n += 1
+        if mode == 1:
+            for c in range(ncell):
+                n += end_count[base + c] > 0
+        elif mode == 2:
+            for c in range(ncell):
+                tot = alpha[base + c] + beta[base + c]
+                n += tot > 0 and tot >= min_obs and alpha[base + c] >= threshold * tot
+        elif track_p:
+            for c in range(ncell):
+                n += alpha[base + c] + beta[base + c] > 0 or end_count[base + c] > 0
+        else:
+            for c in range(ncell):
+                n += alpha[base + c] + beta[base + c] > 0
     return n
 
 
@@ -195,7 +195,7 @@ def _count_block_cells_kernel(sel, alpha, beta, end_count, track_p, shift, mode=
 def _fill_block_cells_kernel(sel, blocks, alpha, beta, sum_p, end_count, track_p, shift,
                              keys, a, b, sp, cnt, mode=0, threshold=np.float32(0.0),
                              min_obs=np.float32(0.0)):
-    """Write the selected cells of blocks ``sel`` (:func:`_selected`) in storage order
+    """Write the cells of blocks ``sel`` that ``mode`` selects in storage order
     (block by block, x fastest) into ``keys`` ((M, 3), int32 or int64) and the value arrays
     (M from :func:`_count_block_cells_kernel`)."""
     ncell = np.int64(1) << (3 * shift)
@@ -209,7 +209,14 @@ def _fill_block_cells_kernel(sel, blocks, alpha, beta, sum_p, end_count, track_p
         bz = np.int64(blocks[blk, 2]) << shift
         for c in range(ncell):
             f = base + c
-            if _selected(f, alpha, beta, end_count, track_p, mode, threshold, min_obs):
+            if mode == 1:
+                take = end_count[f] > 0
+            elif mode == 2:
+                tot = alpha[f] + beta[f]
+                take = tot > 0 and tot >= min_obs and alpha[f] >= threshold * tot
+            else:
+                take = alpha[f] + beta[f] > 0 or (track_p and end_count[f] > 0)
+            if take:  # the predicate written out: a helper function was 5x slower here
                 keys[i, 0] = bx + (c & lmask)
                 keys[i, 1] = by + ((c >> shift) & lmask)
                 keys[i, 2] = bz + (c >> (2 * shift))
