@@ -229,3 +229,31 @@ def test_run_with_the_onnx_backend_never_imports_torch(tiny_seq, tmp_path):
     assert p.returncode == 0, p.stderr
     assert p.stdout.strip().splitlines()[-1] == "no torch", p.stdout
     assert (out / "metrics.json").exists()
+
+
+def test_a_checkpoint_lists_only_pictures_that_are_drawn(tiny_seq, tiny_model, tmp_path,
+                                                         monkeypatch):
+    """Fig. 1 pictures are drawn off the scan loop, but those of the scans a checkpoint
+    covers are drawn before it is written: a run stopped right after a checkpoint has every
+    picture its state lists, and the finished run every picture."""
+    cfg = make_run_config(data=str(tiny_seq), model=str(tiny_model), backend="torch",
+                          sensor="vlp16", threads=1, checkpoint_every=1, figure_scans=4,
+                          methods=["dynmap"])
+    write = Checkpoint.write
+
+    def write_then_stop(self, folder):
+        write(self, folder)
+        if self.state["next_position"] == 2:
+            raise _Stopped
+
+    with monkeypatch.context() as m:
+        m.setattr(Checkpoint, "write", write_then_stop)
+        with pytest.raises(_Stopped):
+            run_maps(cfg, tmp_path / "stopped", progress=False)
+    state = json.loads((tmp_path / "stopped" / "checkpoint" / "state.json").read_text())
+    listed = [f["path"] for _, f in state["figures"]]
+    assert len(listed) == 2  # the pictures of scans 0 and 1
+    assert all((tmp_path / "stopped" / p).is_file() for p in listed)
+    done = run_maps(cfg, tmp_path / "whole", progress=False)
+    assert len(done["figures"]) == 4
+    assert all((tmp_path / "whole" / f["path"]).is_file() for f in done["figures"])

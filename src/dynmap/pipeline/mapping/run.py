@@ -16,7 +16,9 @@ cannot be saved, are fed the finished scans again), and hands the finished state
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -177,8 +179,9 @@ class ScanStep:
             write_probability_pcd(self.out / "pcd" / f"{frame.frame_id}.pcd", frame.points,
                                   result.p, frame.intensity, pose=frame.pose)
 
-    def figure(self, state: RunState, k: int, scan: MappedScan) -> None:
-        """The Fig. 1 picture of scan ``k`` (range image above, p below)."""
+    def figure(self, state: RunState, k: int, scan: MappedScan, later=None) -> None:
+        """The Fig. 1 picture of scan ``k`` (range image above, p below); ``later(k, fn,
+        *args, **kwargs)``: draw it then instead of now (:class:`_Pictures`)."""
         from dynmap.viz.range_image import save_range_and_probability_png
 
         frame, result = scan.frame, scan.result
@@ -186,20 +189,57 @@ class ScanStep:
             return
         rel = f"pictures/fig1_{frame.frame_id}.png"
         (self.out / "pictures").mkdir(parents=True, exist_ok=True)
-        save_range_and_probability_png(self.out / rel, result.image.range, result.p_image,
-                                       result.image.valid, title=f"scan {frame.frame_id}:")
+        (later or _now)(k, save_range_and_probability_png, self.out / rel, result.image.range,
+                        result.p_image, result.image.valid, title=f"scan {frame.frame_id}:")
         state.figures.append((k, {"path": rel, "frame": frame.frame_id}))
 
     def map_scan(self, state: RunState, k: int, position: int, figures: frozenset[int],
-                 insert=None) -> MappedScan:
+                 insert=None, later=None) -> MappedScan:
         """Every step for scan ``k`` (reader index ``position``); ``insert`` replaces
-        :meth:`insert` (an overlapping inserter)."""
+        :meth:`insert` (an overlapping inserter), ``later`` draws the picture elsewhere
+        (:meth:`figure`)."""
         scan = self.prepare(state, self.read(state, position))
         (insert or self.insert)(state, scan)
         self.write_scan_outputs(scan)
         if k in figures:
-            self.figure(state, k, scan)
+            self.figure(state, k, scan, later)
         return scan
+
+
+def _now(k: int, fn, *args, **kwargs) -> None:
+    fn(*args, **kwargs)
+
+
+class _Pictures:
+    """Fig. 1 pictures drawn off the scan loop: matplotlib holds the GIL for most of the few
+    hundred ms a picture takes, which would stall both threads of the loop. The pictures of
+    the scans a checkpoint covers are drawn just before it (in the insertion thread, so a
+    checkpoint never lists a picture that is not there), the others after the last scan."""
+
+    def __init__(self) -> None:
+        self.pending: list[tuple[int, Any, tuple, dict]] = []
+        self.lock = threading.Lock()
+
+    def later(self, k: int, fn, *args, **kwargs) -> None:
+        with self.lock:
+            self.pending.append((k, fn, args, kwargs))
+
+    def draw(self, before: int | None = None) -> None:
+        """Draw the pictures of scans before ``before`` (None: all)."""
+        with self.lock:
+            now = [t for t in self.pending if before is None or t[0] < before]
+            self.pending = [t for t in self.pending if t not in now]
+        for _, fn, args, kwargs in now:
+            fn(*args, **kwargs)
+
+
+def _lower_priority() -> None:
+    """Give the calling thread a lower CPU priority (Linux: a thread is a task with its own
+    nice value), so that background work takes the cores the scan loop leaves idle."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+    except (AttributeError, OSError):  # not Linux, or not allowed: same priority
+        pass
 
 
 class _Inserter:
@@ -243,19 +283,24 @@ class _Inserter:
 
 
 class _CheckpointWriter:
-    """Writes checkpoints in a thread of its own, one after the other: the insertion thread
-    only copies out what changed (:meth:`RunState.snapshot`, tens of ms) and goes on while
-    the files are written (disk time, hundreds of ms). At most one write waits; an error
-    of a write is raised by the next checkpoint or at the end."""
+    """Checkpoint files written in a thread of their own: the insertion thread only copies
+    out what changed (:meth:`RunState.snapshot`, tens of ms) and goes on while the files are
+    written (disk time, hundreds of ms). At most one write waits; an error of a write is
+    raised by the next checkpoint or at the end."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder
-        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynmap-ckpt")
-        self.pending: Future | None = None
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynmap-bg",
+                                       initializer=_lower_priority)
+        self.pending: Future | None = None  # the last checkpoint write
 
-    def checkpoint(self, state: RunState, next_position: int, cfg: MapRunConfig) -> None:
-        """In the insertion thread, after the scan before ``next_position``."""
-        self.wait()
+    def checkpoint(self, state: RunState, next_position: int, cfg: MapRunConfig,
+                   pictures: _Pictures | None = None) -> None:
+        """In the insertion thread, after the scan before ``next_position`` (the pictures of
+        the scans it covers drawn first)."""
+        if pictures is not None:
+            pictures.draw(before=next_position)
+        self.wait()  # re-raises an error of the previous write
         with state.timer("checkpoint"):
             snap = state.snapshot(next_position, cfg)
         self.pending = self.pool.submit(self._write, state, snap)
@@ -265,9 +310,10 @@ class _CheckpointWriter:
             snap.write(self.folder)
 
     def wait(self) -> None:
+        """The last write done (its error raised)."""
         if self.pending is not None:
             pending, self.pending = self.pending, None
-            pending.result()  # re-raises an error of the write
+            pending.result()
 
     def __enter__(self) -> _CheckpointWriter:
         return self
@@ -339,19 +385,21 @@ def run_maps(cfg: MapRunConfig, out: str | Path, resume: bool = False, progress:
     save_config(out / "config.yaml", cfg)
     figures = figure_positions(cfg, len(positions))
     wall = time.perf_counter()
+    pictures = _Pictures()
     with _CheckpointWriter(ckpt) as writer, _Inserter(step, cfg.overlap) as inserter, \
             progress_bar(progress, "[bold]mapping", "{task.fields[rate]}") as bar:
         task = bar.add_task("map", total=len(positions), completed=start, rate="")
         for k in range(start, len(positions)):
-            step.map_scan(state, k, positions[k], figures, inserter.insert)
+            step.map_scan(state, k, positions[k], figures, inserter.insert, pictures.later)
             if (k + 1) % cfg.checkpoint_every == 0 and k + 1 < len(positions):
                 # in the insertion thread, after scan k: the network goes on meanwhile
-                inserter.run(writer.checkpoint, state, k + 1, cfg)
+                inserter.run(writer.checkpoint, state, k + 1, cfg, pictures)
             rate = (k + 1 - start) / max(time.perf_counter() - wall, 1e-9)
             bar.update(task, advance=1, rate=f"{rate:.1f} scans/s")
         inserter.drain()
         writer.wait()
     stream = (len(positions) - start) / max(time.perf_counter() - wall, 1e-9)
+    pictures.draw()
 
     def frames_again():
         return (inputs.reader[pos] for pos in positions)
