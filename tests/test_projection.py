@@ -396,3 +396,16 @@ def test_no_return_directions_skip_sampling_gaps_and_low_beams():
     np.testing.assert_array_equal(ri.valid, valid)
     got = no_return_directions(ri)
     np.testing.assert_allclose(got, dirs[0, 3:7], atol=1e-12)
+
+
+def test_ring_problem_does_not_depend_on_the_point_order():
+    """Rows from a ring field come in any order; the per-row medians are taken on the rows
+    sorted first, so points and rows permuted together give the verdict of the scan order."""
+    order = np.random.default_rng(3).permutation
+    pts, truth = _kitti_ordered_scan(HDL64E, per_ring=200)
+    perm = order(len(pts))
+    assert ring_problem(pts[perm], truth[perm], HDL64E) is None
+    pts32, truth32 = _kitti_ordered_scan(HDL32E, per_ring=200)
+    ring = rings_from_scan_order(pts32, HDL64E)
+    perm = order(len(pts32))
+    assert ring_problem(pts32[perm], ring[perm], HDL64E) == ring_problem(pts32, ring, HDL64E)

@@ -84,3 +84,22 @@ def test_checkpoint_parts_replay_bit_for_bit_and_stay_bounded(tmp_path):
         s.save(tmp_path / name, 13, cfg)
     _same(RunState.load(tmp_path / "a", cfg, methods)[0],
           RunState.load(tmp_path / "b", cfg, methods)[0])
+
+
+def test_insertion_threads_leave_the_network_a_core(monkeypatch):
+    """Two insertion threads only where they have two cores to themselves: 2 cores when the
+    insertion runs alone, 4 when it overlaps the network; an explicit number always wins."""
+    import pytest
+
+    from dynmap.pipeline.mapping.state import insert_threads
+
+    cases = [(1, True, 1), (2, True, 1), (3, True, 1), (4, True, 2), (8, True, 2),
+             (1, False, 1), (2, False, 2)]
+    for cores, overlap, want in cases:
+        monkeypatch.setattr("dynmap.resources.available_cores", lambda c=cores: c)
+        assert insert_threads(make_run_config(data=".", overlap=overlap)) == want, \
+            (cores, overlap)
+        assert insert_threads(make_run_config(data=".", overlap=overlap,
+                                              insert_threads=2)) == 2
+    with pytest.raises(ValueError):
+        make_run_config(data=".", insert_threads=3)

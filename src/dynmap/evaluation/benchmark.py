@@ -61,8 +61,10 @@ class PointRuleScores:
         return asdict(self)
 
 
-def _cloud(points, name: str) -> np.ndarray:
-    a = np.asarray(points, dtype=np.float64)
+def _cloud(points, name: str, dtype=np.float64) -> np.ndarray:
+    """(N, 3) finite points of ``dtype`` (float32: the accumulator's, without a float64
+    copy)."""
+    a = np.ascontiguousarray(points, dtype=dtype)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
     if not np.isfinite(a).all():
@@ -147,16 +149,6 @@ def point_rule_scores(gt_points, gt_labels, output_points,
                            n_s, n_d, float(threshold), n_out)
 
 
-def _points32(points, name: str) -> np.ndarray:
-    """(N, 3) float32 finite points (the accumulator's checks, without a float64 copy)."""
-    a = np.ascontiguousarray(points, dtype=np.float32)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ValueError(f"{name} contains NaN or infinite coordinates")
-    return a
-
-
 class PointRuleAccumulator:
     """The point rule over a sequence that does not fit in memory at once: the same figures
     as :func:`point_rule_scores` on the stacked points, from two passes over the scans.
@@ -213,7 +205,7 @@ class PointRuleAccumulator:
         """
         if self._cells is not None:
             raise RuntimeError("add_ground_truth after add_output")
-        pts = _points32(points, "points")
+        pts = _cloud(points, "points", np.float32)
         keep = np.asarray(in_output, dtype=bool)
         if keep.shape != (len(pts),):
             raise ValueError(f"in_output must have shape ({len(pts)},), got {keep.shape}")
@@ -245,7 +237,7 @@ class PointRuleAccumulator:
     def add_external_ground_truth(self, objective: str, points, labels) -> None:
         """A ground-truth cloud that is not made of the scans (none of it is an output
         point): every scored point is searched."""
-        pts = _points32(points, "points")
+        pts = _cloud(points, "points", np.float32)
         self.add_ground_truth(pts, {objective: labels}, np.zeros(len(pts), bool))
 
     # -- pass 2
@@ -262,7 +254,7 @@ class PointRuleAccumulator:
     def add_output(self, points) -> None:
         """One scan's kept points, (K, 3) world frame [m]."""
         cells = self._queries()
-        pts = _points32(points, "output points")
+        pts = _cloud(points, "output points", np.float32)
         self.output_points += len(pts)
         cells.mark(pts)
 

@@ -54,6 +54,20 @@ def _slot(key, bits):
 
 
 @njit(cache=True, nogil=True)
+def _find_slot(key, keys, bits):
+    """Slot of ``key``, or -1 when it is not in the table."""
+    mask = (np.int64(1) << bits) - 1
+    h = _slot(key, bits)
+    while True:
+        k = keys[h]
+        if k == key:
+            return h
+        if k == _EMPTY:
+            return np.int64(-1)
+        h = (h + 1) & mask
+
+
+@njit(cache=True, nogil=True)
 def _find_or_insert(key, keys, used, bits):
     """Slot of ``key``, claiming an empty one (the caller keeps the load below 0.7)."""
     mask = (np.int64(1) << bits) - 1

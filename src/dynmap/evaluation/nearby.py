@@ -19,7 +19,7 @@ from dynmap.evaluation.cell_counts import (
     _LIMIT,
     _MASK,
     _find_or_insert,
-    _slot,
+    _find_slot,
     pack_cells,
 )
 
@@ -36,15 +36,9 @@ def _fill_table(cell_keys, keys, values, bits):
 
 @njit(cache=True, nogil=True)
 def _find(key, keys, values, bits):
-    mask = (np.int64(1) << bits) - 1
-    h = _slot(key, bits)
-    while True:
-        k = keys[h]
-        if k == key:
-            return values[h]
-        if k == _EMPTY:
-            return -1
-        h = (h + 1) & mask
+    """The value stored for ``key``, or -1."""
+    h = _find_slot(key, keys, bits)
+    return values[h] if h >= 0 else np.int64(-1)
 
 
 #: coarse cells of 2^COARSE query cells per axis: a streamed point far from every query

@@ -8,11 +8,7 @@ from pathlib import Path
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file and rename, so readers never see half."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    atomic_write_stream(path, lambda f: f.write(data))
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -20,7 +16,8 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 
 def atomic_write_stream(path: str | Path, write) -> None:
-    """``write(f)`` into a binary file that replaces ``path`` once complete."""
+    """``write(f)`` into a binary temporary file beside ``path`` that replaces it once
+    complete (removed if ``write`` fails)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -37,9 +34,6 @@ def atomic_save_npz(path: str | Path, compress: bool = True, **arrays) -> None:
     """``np.savez_compressed`` (``compress`` off: ``np.savez``) to ``path`` atomically."""
     import numpy as np
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:  # streamed: no second copy of the arrays in memory
-        (np.savez_compressed if compress else np.savez)(f, **arrays)
-    os.replace(tmp, path)
+    # streamed into the file: no second copy of the arrays in memory
+    atomic_write_stream(path, lambda f: (np.savez_compressed if compress else np.savez)(
+        f, **arrays))

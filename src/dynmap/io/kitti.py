@@ -123,7 +123,10 @@ def bin_layout_problem(raw: np.ndarray, layout: str = "kitti") -> str | None:
                 "no LiDAR measures")
     if negative > limit:
         return f"{negative} points have a negative reflectance"
-    inten_max = lambda: float(raw[np.isfinite(raw).all(axis=1), 3].max())  # noqa: E731
+
+    def inten_max() -> float:  # only for the message: the finite records' largest value
+        return float(raw[np.isfinite(raw).all(axis=1), 3].max())
+
     if layout == "kitti":
         if over_kitti > limit:
             return f"reflectances up to {inten_max():.3g}, beyond any sensor's scale"

@@ -83,7 +83,6 @@ from dynmap.mapping.kernels import (
     _add_blocks_kernel,
     _count_block_cells_kernel,
     _count_observed_blocks_kernel,
-    _count_observed_kernel,
     _fill_block_cells_kernel,
     _flat_index_kernel,
     _rebuild_table,
@@ -251,9 +250,9 @@ class CountingGrid:
 
     @property
     def num_cells(self) -> int:
-        """Observed cells (alpha + beta > 0)."""
-        return int(_count_observed_kernel(self._alpha, self._beta,
-                                          self.num_blocks * self._ncell))
+        """Observed cells (alpha + beta > 0; :meth:`count_observed` also counts cells with
+        only ends)."""
+        return self._count(track_ends=False)
 
     @property
     def needed_bytes(self) -> int:
@@ -540,9 +539,12 @@ class CountingGrid:
 
     def count_observed(self) -> int:
         """Cells :meth:`to_cells` and :meth:`cell_chunks` give (α + β > 0, or an end)."""
+        return self._count(track_ends=self.config.track_probability)
+
+    def _count(self, track_ends: bool) -> int:
         return int(_count_block_cells_kernel(
             np.arange(self.num_blocks, dtype=np.int64), self._alpha, self._beta,
-            self._end_count, self.config.track_probability, self._shift))
+            self._end_count, track_ends, self._shift))
 
     def _cells_at(self, flat: np.ndarray, sort: bool) -> GridCells:
         """The cells at flat storage indices ``flat``: about 60 bytes per cell at the peak

@@ -229,16 +229,6 @@ def _fill_block_cells_kernel(sel, blocks, alpha, beta, sum_p, end_count, track_p
 
 
 @njit(cache=True, nogil=True)
-def _count_observed_kernel(alpha, beta, n):
-    """Cells among the first ``n`` of storage with α + β > 0 (no temporaries)."""
-    count = 0
-    for i in range(n):
-        if alpha[i] + beta[i] > 0:
-            count += 1
-    return count
-
-
-@njit(cache=True, nogil=True)
 def _static_at_kernel(points, voxel_size, threshold, alpha, beta, table_keys, table_vals,
                       bits, shift, limit):
     """(N,) bool: the cell of each (N, 3) float64 world point is observed and its

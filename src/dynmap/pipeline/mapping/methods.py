@@ -63,8 +63,8 @@ class MappedScan:
         result: p per point, range image, normals and no-return directions.
         truth: objective (``movable``, ``moving``) → (N,) uint8 ground truth 0 static /
             1 dynamic / 2 ignore, for the objectives the frame has labels for.
-        world: (N, 3) float64 the frame's points in the world frame [m] where the network's
-            thread computed them for the ground truth (None: computed where needed).
+        world: (N, 3) float64 the frame's points in the world frame [m] once computed
+            (the network's thread does it for labelled scans; :meth:`world_points` else).
     """
 
     frame: Frame
@@ -85,6 +85,13 @@ class MappedScan:
         if labels is None:
             raise DataError(self.frame.source, "method 'oracle' needs labelled scans")
         return (labels == 1).astype(np.float32)
+
+    def world_points(self) -> np.ndarray:
+        """(N, 3) float64 :attr:`world`, computed on first use and kept for the methods and
+        the ground truth that follow."""
+        if self.world is None:
+            self.world = self.frame.world_points()
+        return self.world
 
     def world_no_return(self) -> np.ndarray | None:
         """(K, 3) no-return directions rotated to the world frame, or None."""
@@ -341,7 +348,7 @@ class OctoMapMethod(_PeerMethod):
                            no_return_range=m.no_return_range)
 
     def insert(self, scan: MappedScan) -> None:
-        self.peer.insert(scan.frame.world_points(), scan.frame.pose[:3, 3],
+        self.peer.insert(scan.world_points(), scan.frame.pose[:3, 3],
                          scan.world_no_return())
 
     def outcome(self, grids, seconds, frames_again) -> MethodOutcome:
@@ -366,7 +373,7 @@ class DufoMapMethod(_PeerMethod):
         return DufoMapPeer(self.cfg.mapping.voxel_size)
 
     def insert(self, scan: MappedScan) -> None:
-        self.peer.insert(scan.frame.world_points(), scan.frame.pose)
+        self.peer.insert(scan.world_points(), scan.frame.pose)
 
     def outcome(self, grids, seconds, frames_again) -> MethodOutcome:
         """DUFOMap labels the points of every scan again once it has seen them all."""

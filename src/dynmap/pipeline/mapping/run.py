@@ -226,9 +226,11 @@ class _Pictures:
 
     def draw(self, before: int | None = None) -> None:
         """Draw the pictures of scans before ``before`` (None: all)."""
+        now, keep = [], []
         with self.lock:
-            now = [t for t in self.pending if before is None or t[0] < before]
-            self.pending = [t for t in self.pending if t not in now]
+            for task in self.pending:
+                (now if before is None or task[0] < before else keep).append(task)
+            self.pending = keep
         for _, fn, args, kwargs in now:
             fn(*args, **kwargs)
 
@@ -290,7 +292,7 @@ class _CheckpointWriter:
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder
-        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynmap-bg",
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dynmap-ckpt",
                                        initializer=_lower_priority)
         self.pending: Future | None = None  # the last checkpoint write
 

@@ -144,7 +144,7 @@ class RunState:
         if not scan.truth:
             return
         self.labelled_scans += 1
-        world = scan.world if scan.world is not None else scan.frame.world_points()
+        world = scan.world_points()
         for objective, labels in scan.truth.items():
             self.gt[objective].add(world, labels)
         labels = scan.truth.get("movable")
