@@ -136,6 +136,34 @@ def test_streaming_counts_match_evaluate_map():
         assert got.as_dict() == pytest.approx(ref.as_dict(), nan_ok=True)
 
 
+@pytest.mark.parametrize("rule", ["exclude", "majority", "any_dynamic"])
+def test_table_lookup_scores_equal_the_sorted_path(rule):
+    """evaluate() looks the map's cells up in the table; the same figures as matching
+    against the classified, sorted cells, on duplicated, int32, far-away and no cells."""
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(-4, 4, (3000, 3))
+    lab = rng.choice([0, 0, 0, 1, 2], 3000)
+    counts = CellLabelCounts(0.5, capacity=16)
+    counts.add(pts, lab)
+    counts.add_counts(np.array([[40, 40, 40]]), [0], [0])  # a cell without points: neither
+    gt = ground_truth_cells(pts, lab, 0.5, mixed=rule)
+    mine = counts.ground_truth(rule)
+    assert np.array_equal(mine.dynamic, gt.dynamic) and np.array_equal(mine.static, gt.static)
+    assert mine.mixed.tolist() == sorted(gt.mixed.tolist() + [[40, 40, 40]])
+    cells = np.floor(pts[rng.random(3000) < 0.4] / 0.5).astype(np.int64)
+    far = np.array([[2 ** 22, 0, 0], [-(2 ** 22), 5, 5], [100, 100, 100]])
+    for static_keys in (cells, cells.astype(np.int32), np.concatenate([cells, cells, far]),
+                        np.zeros((0, 3), np.int64), far):
+        near = static_keys[np.abs(static_keys).max(axis=1) < 2 ** 20]  # the sorted path
+        ref = counts.evaluate(near, mixed=rule, gt=counts.ground_truth(rule))  # packs them
+        got = counts.evaluate(static_keys, mixed=rule)
+        assert got.as_dict() == pytest.approx(ref.as_dict(), rel=0, abs=0, nan_ok=True)
+    with pytest.raises(ValueError, match="mixed must be one of"):
+        counts.evaluate(cells, mixed="most")
+    with pytest.raises(ValueError, match="integer"):
+        counts.evaluate(cells.astype(float))
+
+
 def test_label_counts_sum_like_one_accumulator():
     rng = np.random.default_rng(1)
     whole = CellLabelCounts(0.5)

@@ -144,3 +144,27 @@ def test_fig1_no_data_has_its_own_colour(tmp_path):
     plt.close(fig)
     range_image.save_range_and_probability_png(tmp_path / "f1.png", rng, prob, valid)
     assert (tmp_path / "f1.png").stat().st_size > 1000
+
+
+def test_bounds_and_selection_match_their_definitions():
+    """data_bounds and the cell selection work a coordinate at a time (no copies of a long
+    run's maps); the same values as the plain definitions, for int32 and int64 cells."""
+    from dynmap.viz.maps import _Raster, _select
+
+    rng = np.random.default_rng(3)
+    parts = [rng.integers(-500, 500, (n, 3)) for n in (700, 1, 300)]
+    v = 0.25
+    xy = (np.concatenate(parts)[:, :2] + 0.5) * v
+    lo, hi = np.quantile(xy, 0.002, axis=0) - 3.0, np.quantile(xy, 0.998, axis=0) + 3.0
+    for dtype in (np.int64, np.int32):
+        keys = [p.astype(dtype) for p in parts]
+        assert data_bounds(keys, v) == (lo[0], hi[0], lo[1], hi[1])
+        bounds, z = (-20.0, 30.0, -50.0, 10.0), (-5.0, 40.0)
+        c = (keys[0] + 0.5) * v
+        ref = ((c[:, 0] >= bounds[0]) & (c[:, 0] <= bounds[1]) & (c[:, 1] >= bounds[2])
+               & (c[:, 1] <= bounds[3]) & (c[:, 2] >= z[0]) & (c[:, 2] <= z[1]))
+        assert np.array_equal(_select(keys[0], v, z, bounds), ref)
+        assert _select(keys[0], v, None).all()
+        r = _Raster(keys, v, 2000)
+        assert r.lo.tolist() == (np.concatenate(parts)[:, :2].min(axis=0) - 4).tolist()
+    assert data_bounds([np.zeros((0, 3), int)], v) is None

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["EMPTY", "LIMIT", "max_load", "pack_cells", "unpack_cells"]
+__all__ = ["EMPTY", "LIMIT", "MIXED_RULE_CODES", "max_load", "pack_cells", "unpack_cells"]
 
 BITS = 21
 LIMIT = 1 << (BITS - 1)
@@ -161,3 +161,100 @@ def rehash_kernel(keys, counts, epochs, new_keys, new_counts, new_epochs, bits):
         new_counts[h, 0] = counts[s, 0]
         new_counts[h, 1] = counts[s, 1]
         new_epochs[h] = epochs[s]
+
+
+# ----------------------------------------------------------------------------- scoring
+#: the kernels' numbers for the rules for cells holding both kinds of points
+MIXED_RULE_CODES = {"exclude": 0, "majority": 1, "any_dynamic": 2}
+
+
+@njit(cache=True, nogil=True)
+def _cell_class(n_sta, n_dyn, rule):
+    """1 dynamic, 0 static, -1 neither (mixed, or a cell without points) by ``rule``: the
+    classes of ``map_metrics._classify_cells``."""
+    if rule == 0:
+        if n_dyn > 0 and n_sta > 0:
+            return -1
+        if n_dyn > 0:
+            return 1
+        return 0 if n_sta > 0 else -1
+    if rule == 1:
+        if n_dyn > n_sta:
+            return 1
+        return 0 if n_sta > n_dyn else -1
+    if n_dyn > 0:
+        return 1
+    return 0 if n_sta > 0 else -1
+
+
+@njit(cache=True, nogil=True)
+def class_totals_kernel(keys, counts, rule):
+    """(dynamic cells, static cells, mixed cells, static points, dynamic points) of the
+    table by ``rule``."""
+    out = np.zeros(5, np.int64)
+    for h in range(keys.shape[0]):
+        if keys[h] == _EMPTY:
+            continue
+        c = _cell_class(counts[h, 0], counts[h, 1], rule)
+        if c == 1:
+            out[0] += 1
+        elif c == 0:
+            out[1] += 1
+        else:
+            out[2] += 1
+        out[3] += counts[h, 0]
+        out[4] += counts[h, 1]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def kept_totals_kernel(cells, keys, counts, bits, rule):
+    """What a map keeps of the table: (its dynamic cells, its static cells, the static
+    points and the dynamic points in them) for the map's static ``cells`` (M, 3) (any
+    order; a cell listed twice counts once; cells outside the table's range hold nothing)."""
+    out = np.zeros(4, np.int64)
+    seen = np.zeros(keys.shape[0], np.bool_)
+    for i in range(cells.shape[0]):
+        kx = np.int64(cells[i, 0]) + _LIMIT
+        ky = np.int64(cells[i, 1]) + _LIMIT
+        kz = np.int64(cells[i, 2]) + _LIMIT
+        if kx < 0 or ky < 0 or kz < 0 or kx > _MASK or ky > _MASK or kz > _MASK:
+            continue
+        h = _find_slot((kx << (2 * _BITS)) | (ky << _BITS) | kz, keys, bits)
+        if h < 0 or seen[h]:
+            continue
+        seen[h] = True
+        c = _cell_class(counts[h, 0], counts[h, 1], rule)
+        if c == 1:
+            out[0] += 1
+        elif c == 0:
+            out[1] += 1
+        out[2] += counts[h, 0]
+        out[3] += counts[h, 1]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def class_keys_kernel(keys, counts, rule, n_dyn_cells, n_sta_cells, n_mix_cells):
+    """The table's packed keys by class (dynamic, static, mixed), unsorted; the sizes from
+    :func:`class_totals_kernel`."""
+    dyn = np.empty(n_dyn_cells, np.int64)
+    sta = np.empty(n_sta_cells, np.int64)
+    mix = np.empty(n_mix_cells, np.int64)
+    a = 0
+    b = 0
+    m = 0
+    for h in range(keys.shape[0]):
+        if keys[h] == _EMPTY:
+            continue
+        c = _cell_class(counts[h, 0], counts[h, 1], rule)
+        if c == 1:
+            dyn[a] = keys[h]
+            a += 1
+        elif c == 0:
+            sta[b] = keys[h]
+            b += 1
+        else:
+            mix[m] = keys[h]
+            m += 1
+    return dyn, sta, mix

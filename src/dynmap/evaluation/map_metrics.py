@@ -121,6 +121,22 @@ def _keys(keys, name: str) -> np.ndarray:
     return k.astype(np.int64)
 
 
+def _int_cells(keys, name: str) -> np.ndarray:
+    """``keys`` checked like :func:`_keys` but kept in their integer type (no copy)."""
+    k = np.asarray(keys)
+    if k.size == 0:
+        return np.zeros((0, 3), np.int64)
+    if k.ndim != 2 or k.shape[1] != 3 or not np.issubdtype(k.dtype, np.integer):
+        raise ValueError(f"{name} must be an (M, 3) integer array, got {k.dtype} {k.shape}")
+    return np.ascontiguousarray(k)
+
+
+def _rule_code(mixed: str) -> int:
+    if mixed not in _MIXED_RULES:
+        raise ValueError(f"mixed must be one of {_MIXED_RULES}, got {mixed!r}")
+    return _cc.MIXED_RULE_CODES[mixed]
+
+
 def _check_voxel(voxel_size) -> float:
     v = float(voxel_size)
     if not (np.isfinite(v) and v > 0):
@@ -394,15 +410,26 @@ class CellLabelCounts:
         return self._sorted
 
     def ground_truth(self, mixed: str = "exclude") -> GroundTruthCells:
-        """Ground-truth cells by the same rules as :func:`ground_truth_cells`."""
-        if mixed not in _MIXED_RULES:
-            raise ValueError(f"mixed must be one of {_MIXED_RULES}, got {mixed!r}")
-        return _classify_cells(*self.counts(), self.voxel_size, mixed)
+        """Ground-truth cells by the same rules as :func:`ground_truth_cells`, classified in
+        the table (no sorted copy of it is made: 32 bytes per cell at the peak)."""
+        rule = _rule_code(mixed)
+        n = _cc.class_totals_kernel(self._keys, self._counts, rule)
+        classes = _cc.class_keys_kernel(self._keys, self._counts, rule, n[0], n[1], n[2])
+        cells = []
+        for packed in classes:
+            packed.sort()  # packed keys sort like the cells
+            cells.append(_cc.unpack_cells(packed))
+        return GroundTruthCells(*cells, self.voxel_size, mixed)
 
     def evaluate(self, static_keys, mixed: str = "exclude",
                  gt: GroundTruthCells | None = None) -> MapScores:
-        """Cell and point figures of a map's static cells (see :func:`evaluate_map`)."""
-        gt = self.ground_truth(mixed) if gt is None else gt
+        """Cell and point figures of a map's static cells (see :func:`evaluate_map`).
+
+        Without ``gt`` the map's cells are looked up in the table (O(map + table), no sorted
+        copies); with ``gt`` (cells already classified) they are matched against its lists.
+        """
+        if gt is None:
+            return self._evaluate_in_table(static_keys, _rule_code(mixed))
         removed, kept_cells = cell_scores(static_keys, gt)
         cells, n_sta, n_dyn = self.counts()
         kept = _member(cells, _keys(static_keys, "static_keys"))
@@ -411,3 +438,13 @@ class CellLabelCounts:
                                         tot_d)
         return MapScores(removed, kept_cells, len(gt.dynamic), len(gt.static), len(gt.mixed),
                          sa, da, aa, ha, tot_s, tot_d)
+
+    def _evaluate_in_table(self, static_keys, rule: int) -> MapScores:
+        cells = _int_cells(static_keys, "static_keys")
+        n_dyn, n_sta, n_mix, tot_s, tot_d = (int(x) for x in _cc.class_totals_kernel(
+            self._keys, self._counts, rule))
+        kept_dyn, kept_sta, kept_s, kept_d = (int(x) for x in _cc.kept_totals_kernel(
+            cells, self._keys, self._counts, self._bits, rule))
+        sa, da, aa, ha = point_figures(kept_s, tot_s, tot_d - kept_d, tot_d)
+        return MapScores(_pct(n_dyn - kept_dyn, n_dyn), _pct(kept_sta, n_sta), n_dyn, n_sta,
+                         n_mix, sa, da, aa, ha, tot_s, tot_d)

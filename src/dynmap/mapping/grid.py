@@ -201,23 +201,26 @@ class CountingGrid:
                 self._nblk, self._table_keys, self._table_vals, self._masks, self._mask_scan)
 
     def _grow(self, min_cap: int) -> None:
-        """Enlarge the block capacity to at least ``min_cap`` (by half, not doubling, so at
-        most a third of the allocation is unused), keeping contents.
+        """Enlarge the block capacity to at least ``min_cap`` (by a quarter, so at most a
+        fifth of the allocation is unused), keeping contents.
 
         The arrays are resized in place where nothing else holds them (``realloc``: large
-        blocks move by remapping pages, so growing needs no second copy of the map)."""
+        blocks move by remapping pages, so growing needs no second copy of the map, and a
+        small step costs little); the block table is rebuilt only when its size changes."""
         if min_cap <= self._cap:
             return
-        cap = max(int(min_cap), self._cap + self._cap // 2)
+        cap = max(int(min_cap), self._cap + self._cap // 4)
         for name, per_block in (("_alpha", self._ncell), ("_beta", self._ncell),
                                 ("_sum_p", self._ncell), ("_end_count", self._ncell),
                                 ("_masks", self._words), ("_mask_scan", 1), ("_blocks", 1)):
             if getattr(self, name).size:
                 self._resize(name, cap * per_block)
         self._cap = cap
-        self._bits = max(4, int(math.ceil(math.log2(2 * cap))))
-        self._table_keys, self._table_vals = _rebuild_table(self._blocks, self.num_blocks,
-                                                            self._bits)
+        bits = max(4, int(math.ceil(math.log2(2 * cap))))
+        if bits != self._bits:  # slots do not move: a table of the same size stays valid
+            self._bits = bits
+            self._table_keys, self._table_vals = _rebuild_table(self._blocks, self.num_blocks,
+                                                                bits)
 
     def _resize(self, name: str, n: int) -> None:
         """Grow array attribute ``name`` to ``n`` rows, zero-filled: in place when this grid

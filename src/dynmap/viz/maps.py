@@ -41,10 +41,11 @@ class _Raster:
 
     def __init__(self, keys_list: list[np.ndarray], voxel_size: float, max_pixels: int,
                  margin_cells: int = 4) -> None:
-        ks = [k for k in keys_list if len(k)]
-        allk = np.concatenate(ks) if ks else np.zeros((1, 3), dtype=np.int64)
-        lo = allk[:, :2].min(axis=0) - margin_cells
-        hi = allk[:, :2].max(axis=0) + margin_cells + 1
+        ks = [k for k in keys_list if len(k)] or [np.zeros((1, 3), dtype=np.int64)]
+        # per array, not concatenated: a long run's maps are large
+        lo = np.min([k[:, :2].min(axis=0) for k in ks], axis=0).astype(np.int64) - margin_cells
+        hi = np.max([k[:, :2].max(axis=0) for k in ks], axis=0).astype(np.int64) \
+            + margin_cells + 1
         span = int((hi - lo).max())
         self.step = max(1, int(np.ceil(span / max_pixels)))  # cells per pixel
         self.lo = lo
@@ -61,6 +62,12 @@ class _Raster:
         return row * self.shape[1] + col
 
 
+def _int_keys(keys) -> np.ndarray:
+    """Cell keys as an integer array, not copied when they are one already (int32 included)."""
+    k = np.asarray(keys)
+    return k if np.issubdtype(k.dtype, np.integer) else k.astype(np.int64)
+
+
 def data_bounds(keys_list: list[np.ndarray], voxel_size: float, quantile: float = 0.002,
                 margin: float = 3.0) -> tuple[float, float, float, float] | None:
     """(x_min, x_max, y_min, y_max) [m] holding all but the outermost ``quantile`` of the
@@ -68,10 +75,12 @@ def data_bounds(keys_list: list[np.ndarray], voxel_size: float, quantile: float 
     ks = [np.asarray(k) for k in keys_list if len(k)]
     if not ks:
         return None
-    xy = (np.concatenate(ks)[:, :2].astype(np.float64) + 0.5) * voxel_size
-    lo = np.quantile(xy, quantile, axis=0) - margin
-    hi = np.quantile(xy, 1.0 - quantile, axis=0) + margin
-    return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
+    out = []
+    for axis in (0, 1):  # one coordinate at a time: a long run's maps are large
+        c = (np.concatenate([k[:, axis] for k in ks]).astype(np.float64) + 0.5) * voxel_size
+        lo, hi = np.quantile(c, [quantile, 1.0 - quantile])
+        out += [float(lo - margin), float(hi + margin)]
+    return out[0], out[1], out[2], out[3]
 
 
 def top_view_raster(keys, values, voxel_size: float, reduce: str = "max",
@@ -92,7 +101,7 @@ def top_view_raster(keys, values, voxel_size: float, reduce: str = "max",
             ``origin="lower"``).
         extent: (x_min, x_max, y_min, y_max) [m] for ``imshow``.
     """
-    k = np.asarray(keys).astype(np.int64)
+    k = _int_keys(keys)
     val = np.asarray(values, dtype=np.float64)
     if k.ndim != 2 or k.shape[1] != 3 or val.shape != (len(k),):
         raise ValueError(f"keys (M, 3) and values (M,) expected, got {k.shape}, {val.shape}")
@@ -140,13 +149,13 @@ def _figsize(extent, panels: int = 1, width: float = 9.0) -> tuple[float, float]
 
 
 def _select(keys: np.ndarray, voxel_size: float, z_range, bounds=None) -> np.ndarray:
-    c = (keys + 0.5) * voxel_size
     keep = np.ones(len(keys), dtype=bool)
+    limits = [] if bounds is None else [(0, bounds[0], bounds[1]), (1, bounds[2], bounds[3])]
     if z_range is not None:
-        keep &= (c[:, 2] >= z_range[0]) & (c[:, 2] <= z_range[1])
-    if bounds is not None:
-        keep &= (c[:, 0] >= bounds[0]) & (c[:, 0] <= bounds[1])
-        keep &= (c[:, 1] >= bounds[2]) & (c[:, 1] <= bounds[3])
+        limits.append((2, z_range[0], z_range[1]))
+    for axis, lo, hi in limits:  # cell centres one coordinate at a time
+        c = (keys[:, axis] + 0.5) * voxel_size
+        keep &= (c >= lo) & (c <= hi)
     return keep
 
 
@@ -199,7 +208,7 @@ def plot_mean_probability_top_view(keys, mean_p, voxel_size: float, counts=None,
         bounds: (x_min, x_max, y_min, y_max) [m] to show; default :func:`data_bounds`.
     """
     plt = _plt()
-    k = np.asarray(keys).astype(np.int64)
+    k = _int_keys(keys)
     p = np.asarray(mean_p, dtype=np.float64)
     occupied = np.isfinite(p) if counts is None else np.asarray(counts) > 0
     k, p = k[occupied], p[occupied]
@@ -254,8 +263,7 @@ def plot_dynamic_removal(gt: GroundTruthCells, static_maps: Mapping[str, np.ndar
 
     plt = _plt()
     v = gt.voxel_size
-    maps = {name: np.asarray(k).astype(np.int64).reshape(-1, 3) for name, k in
-            static_maps.items()}
+    maps = {name: np.asarray(k).reshape(-1, 3) for name, k in static_maps.items()}
     bounds = bounds or data_bounds([gt.dynamic, gt.static], v)
     maps = {name: k[_select(k, v, z_range, bounds)] for name, k in maps.items()}
     dyn = gt.dynamic[_select(gt.dynamic, v, z_range, bounds)]

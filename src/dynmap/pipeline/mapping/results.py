@@ -317,9 +317,8 @@ def score_outcomes(state: RunState, outcomes: dict[str, MethodOutcome],
     for objective, counts in state.gt.items():
         if not state.labelled(objective):
             continue
-        gt = counts.ground_truth(mixed)
-        for k, o in outcomes.items():
-            scores[k][objective] = counts.evaluate(o.static.keys, gt=gt)
+        for k, o in outcomes.items():  # looked up in the table: no sorted copies
+            scores[k][objective] = counts.evaluate(o.static.keys, mixed)
     return scores
 
 
