@@ -123,3 +123,53 @@ def test_changed_cells_cover_every_change():
     replay = CountingGrid(cfg)
     replay.set_cells(grid.to_cells())
     _assert_identical(grid, replay)
+
+
+def test_marked_cells_are_saved_and_restored_bit_by_bit():
+    """keep_stamped visits exactly the set bits of the marked blocks' masks, in block, word
+    and bit order (checked against np.unpackbits), and restores what it saved."""
+    from dynmap.mapping.insertion import _popcount, keep_stamped
+
+    rng = np.random.default_rng(5)
+    words = rng.integers(0, 2 ** 63, 40, dtype=np.int64).astype(np.uint64)
+    words[:3] = [0, 1, np.uint64(2 ** 63)]
+    words[3] = np.uint64(2 ** 64 - 1)
+    bits = np.unpackbits(words.view(np.uint8), bitorder="little").reshape(-1, 64)
+    assert [_popcount(w) for w in words] == bits.sum(axis=1).tolist()
+    shift = 3  # 512 cells, 8 words per block
+    nblocks = 5
+    masks = words[: nblocks * 8].copy()
+    beta = rng.uniform(0, 9, nblocks * 512).astype(np.float32)
+    G = (None, beta, None, None, None, None, None, None, masks, None)
+    stamped = np.array([3, 0, 4], np.int64)  # any order of blocks
+    expected = np.concatenate([np.flatnonzero(bits[b * 8:(b + 1) * 8].ravel()) + b * 512
+                               for b in stamped])
+    assert keep_stamped(G, shift, stamped, 3, np.zeros(2, np.float32), False) == \
+        -len(expected)  # too short: nothing written, the count returned
+    saved = np.zeros(len(expected) + 7, np.float32)
+    before = beta.copy()
+    assert keep_stamped(G, shift, stamped, 3, saved, False) == len(expected)
+    np.testing.assert_array_equal(saved[:len(expected)], before[expected])
+    beta += 1.0
+    assert keep_stamped(G, shift, stamped, 3, saved, True) == len(expected)
+    untouched = np.setdiff1d(np.arange(len(beta)), expected)
+    np.testing.assert_array_equal(beta[expected], before[expected])
+    np.testing.assert_array_equal(beta[untouched], before[untouched] + 1.0)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_small_mark_buffers_grow_without_changing_the_map(threads):
+    cfg = map_config("dynmap", max_range=12.0, track_probability=True)
+    grids = []
+    for small in (False, True):
+        grid = CountingGrid(cfg, capacity_blocks=16, threads=threads)
+        grid.parallel_min_beams = 1
+        if small:  # every scan outgrows them
+            grid._stamped = np.zeros(1, np.int64)
+            grid._saved = np.zeros(1, np.float32)
+        for seed in range(3):
+            origin, pts, p, normals = _edge_scan(seed)
+            grid.insert_world(pts, origin, p, normals=normals)
+        grids.append(grid)
+    _assert_identical(*grids)
+    assert len(grids[1]._saved) > 1 and len(grids[1]._stamped) > 1

@@ -68,7 +68,9 @@ from dynmap.mapping.insertion import (
     ALL,
     LOWER,
     UPPER,
+    apply_listed_ends,
     insert_beams,
+    keep_stamped,
     merge_private_blocks,
     split_balance,
     stamp_hits,
@@ -107,6 +109,7 @@ _EMPTY_P = np.zeros(0, dtype=np.float32)
 _NO_NORMALS = np.zeros((0, 3), dtype=np.float32)
 #: the private-allocation argument of a one-thread insertion (none)
 _NO_PRIVATE = (np.zeros(1, np.int64), np.zeros(1, np.int32), np.zeros(1, np.int64), 0, 0)
+_NO_ENDS = (np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(1, np.int64))
 _POOL: list = []
 
 
@@ -192,6 +195,10 @@ class CountingGrid:
         self._table_keys = np.full(1 << self._bits, EMPTY, dtype=np.int64)
         self._table_vals = np.zeros(1 << self._bits, dtype=np.int32)
         self._private = None  # per-thread allocation tables of a two-thread insertion
+        # hit precedence: the blocks a scan marked, and the β of their marked cells
+        self._stamped = np.zeros(1024 if prec else 0, np.int64)
+        self._saved = np.zeros(1 << 16 if prec else 0, np.float32)
+        self._ends: list[tuple] | None = None  # the end cells the walks list (per thread)
 
     # -- storage ---------------------------------------------------------------------------
 
@@ -316,30 +323,65 @@ class CountingGrid:
                  cfg.far_points_as_max_range, self._no_return_range)
         self._scan_id += 1
         self._origins.append(np.array(trans, dtype=np.float64))
+        two = self.threads > 1 and len(pts) + len(dirs) >= self.parallel_min_beams
+        ends = [_NO_ENDS, _NO_ENDS]
         if cfg.hit_precedence:
-            start = 0
-            while start < len(pts):
-                start = stamp_hits(self._arrays(), self._bits, self._shift, self._cap,
-                                   self._scan_id, int(cfg.hit_inflation), *beams[:7],
-                                   *beams[9:], start)
-                if start < len(pts):
-                    self._grow(self._cap + 27 * 64)
-        if self.threads > 1 and len(pts) + len(dirs) >= self.parallel_min_beams:
+            nstamped = self._stamp(beams)
+            ends = self._end_lists(len(pts), 2 if two else 1)
+        if two:
             balance = split_balance(beams[0], rot, transform, trans, pts, dirs,
                                     self._no_return_range)
             axis = int(abs(balance[2] - balance[3]) < abs(balance[0] - balance[1]))
-            self._insert_two_threads(beams, axis)
+            self._insert_two_threads(beams, axis, ends)
         else:
-            self._insert(beams)
+            self._insert(beams, ends[0])
+        if cfg.hit_precedence:  # the marked cells get no β from the walks, then the ends
+            keep_stamped(self._arrays(), self._shift, self._stamped, nstamped, self._saved,
+                         True)
+            for cells, p, n in ends[:2 if two else 1]:
+                apply_listed_ends(self._beta, cells, p, int(n[0]))
 
-    def _insert(self, beams) -> None:
+    def _end_lists(self, n: int, threads: int) -> list[tuple]:
+        """Per thread, room to list ``n`` end cells (:func:`insert_beams`' ``E``)."""
+        if self._ends is None or len(self._ends[0][0]) < n or len(self._ends) < threads:
+            size = max(n, 1024)
+            self._ends = [(np.empty(size, np.int64), np.empty(size, np.float32),
+                           np.zeros(1, np.int64)) for _ in range(threads)]
+        for _, _, count in self._ends:
+            count[0] = 0
+        return self._ends
+
+    def _stamp(self, beams) -> int:
+        """Mark this scan's hits (:func:`stamp_hits`) and save the β of the marked cells;
+        returns the number of blocks marked."""
+        pts = beams[4]
+        reach = (2 * int(self.config.hit_inflation) + 1) ** 3
+        nstamped = np.zeros(1, np.int64)
+        start = 0
+        while start < len(pts):
+            start = stamp_hits(self._arrays(), self._bits, self._shift, self._cap,
+                               self._scan_id, int(self.config.hit_inflation), *beams[:7],
+                               *beams[9:], start, self._stamped, nstamped)
+            if start < len(pts):
+                if nstamped[0] + reach > len(self._stamped):
+                    self._stamped = np.resize(self._stamped, 2 * len(self._stamped) + reach)
+                else:
+                    self._grow(self._cap + 27 * 64)
+        n = int(nstamped[0])
+        count = keep_stamped(self._arrays(), self._shift, self._stamped, n, self._saved, False)
+        if count < 0:  # more marked cells than ever before: a larger buffer, then save
+            self._saved = np.empty(max(-count, 2 * len(self._saved)), np.float32)
+            keep_stamped(self._arrays(), self._shift, self._stamped, n, self._saved, False)
+        return n
+
+    def _insert(self, beams, ends) -> None:
         """All beams on this thread."""
         total = len(beams[4]) + len(beams[6])
         start = 0
         while True:
             start = insert_beams(self._arrays(), self._bits, self._shift, self._cap,
                                  self._scan_id, self.config.track_probability,
-                                 self.config.hit_precedence, _NO_PRIVATE, 0, *beams, 0, ALL,
+                                 ends, _NO_PRIVATE, 0, *beams, 0, ALL,
                                  start)
             if start >= total:
                 return
@@ -352,7 +394,7 @@ class CountingGrid:
                               np.zeros(1, np.int64), bits) for _ in range(2)]
         return self._private
 
-    def _insert_two_threads(self, beams, axis: int) -> None:
+    def _insert_two_threads(self, beams, axis: int, ends) -> None:
         """The lower part (:mod:`dynmap.mapping.insertion`) on this thread, the upper part on
         the helper thread, each allocating blocks privately, in rounds of at most
         ``private_blocks`` new blocks each, merged after every round."""
@@ -371,11 +413,12 @@ class CountingGrid:
                 privates.append((keys, vals, count, bits, self.num_blocks + t * budget))
 
             args = (self._arrays(), self._bits, self._shift, self._cap, self._scan_id,
-                    self.config.track_probability, self.config.hit_precedence)
-            helper = _helper_pool().submit(insert_beams, *args, privates[1], budget, *beams,
-                                           axis, UPPER, pos[1]) if pos[1] < total else None
-            end0 = insert_beams(*args, privates[0], budget, *beams, axis, LOWER, pos[0]) \
-                if pos[0] < total else total
+                    self.config.track_probability)
+            helper = _helper_pool().submit(insert_beams, *args, ends[1], privates[1], budget,
+                                           *beams, axis, UPPER, pos[1]) \
+                if pos[1] < total else None
+            end0 = insert_beams(*args, ends[0], privates[0], budget, *beams, axis, LOWER,
+                                pos[0]) if pos[0] < total else total
             end1 = helper.result() if helper is not None else total
             merge_private_blocks(self._arrays(), self._bits, self._shift,
                                  self.config.track_probability, privates[1][4],

@@ -26,6 +26,14 @@ allocated holds cells of only one side in each copy, so adding the copies adds z
 Hit precedence: a scan's hit cells (and with inflation the cube around them) are marked
 first (:func:`stamp_hits`) in a 1-bit-per-cell mask per block, valid for the scan whose id
 the block carries (``mask_scan``), so no per-cell stamp is kept and nothing needs clearing.
+The walks then do not look at the marks (a per-cell test cost a fifth of the walk): the β
+of the marked cells is saved before them and put back after them (:func:`keep_stamped`),
+and the end cells' β += p, listed by the walks in beam order, follow
+(:func:`apply_listed_ends`; their α, Σp and end count, which no walk touches, are updated
+at once). That is the same map bit for bit: a marked cell gets only its end updates, in
+beam order, as before, and every other cell only the walks' β += 1, whose order does not
+matter. With two threads each lists the ends of the cells it owns, so the lists, applied
+one after the other, keep every cell's order.
 The grid's arrays travel as one tuple ``G = (alpha, beta, sum_p, end_count, blocks, nblk,
 table_keys, table_vals, masks, mask_scan)``; a thread's private allocation as
 ``P = (keys, vals, count, bits, first slot)``.
@@ -41,8 +49,8 @@ from numba import njit
 from dynmap.mapping.kernels import _EMPTY, _find, _find_or_insert, _pack, _slot
 from dynmap.mapping.traversal import _dda_setup
 
-__all__ = ["ALL", "LOWER", "UPPER", "insert_beams", "merge_private_blocks", "split_balance",
-           "stamp_hits"]
+__all__ = ["ALL", "LOWER", "UPPER", "apply_listed_ends", "insert_beams", "keep_stamped",
+           "merge_private_blocks", "split_balance", "stamp_hits"]
 
 #: ``side`` of :func:`insert_beams`: every cell (one thread), or the lower / upper part of a
 #: two-thread insertion (module docstring)
@@ -51,7 +59,7 @@ _ALL, _LOWER, _UPPER = ALL, LOWER, UPPER
 _FAR = np.int64(1) << 40
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _beam_end(i, points, p, dirs, rot, ox, oy, oz, transform, max_range, min_range,
               far_as_max_range, no_return_range):
     """End of beam ``i`` (points first, then no-return directions) after the range rules.
@@ -100,7 +108,7 @@ def _beam_end(i, points, p, dirs, rot, ox, oy, oz, transform, max_range, min_ran
         oy + uy * no_return_range, oz + uz * no_return_range
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _free_fraction(i, points, normals, ox, oy, oz, transform, margin):
     """:func:`dynmap.mapping.cells.surface_free_fraction` of point ``i`` (float32): the
     fraction of the beam, from the sensor, that may clear cells."""
@@ -126,7 +134,7 @@ def _free_fraction(i, points, normals, ox, oy, oz, transform, margin):
     return np.float32(min(max(free, 0.0), 1.0))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals, pcount,
                   pbits, slot0):
     """Slot of block (bx, by, bz) in a two-thread insertion: the shared table's, else this
@@ -154,16 +162,19 @@ def _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals
 
 
 @njit(cache=True, nogil=True)
-def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budget, v, rot,
+def insert_beams(G, bits, shift, capacity, scan_id, track_p, E, P, budget, v, rot,
                  trans, transform, points, p, dirs, normals, margin, max_range, min_range,
                  far_as_max_range, no_return_range, axis, side, start):
     """Apply eqs. 2-4 for beams ``start …`` (points first, then no-return directions).
 
     ``side``: :data:`ALL` (every cell of every beam), or :data:`LOWER` / :data:`UPPER`: the
     cells one thread of a two-thread insertion owns (module docstring; blocks allocated
-    through ``P``). With ``precedence``, cells marked by
-    :func:`stamp_hits` for this scan get no β from its pass-throughs. With ``margin`` > 0 a
-    hit beam clears only the fraction :func:`_free_fraction` of its length.
+    through ``P``). Each hit's end-cell update (α, β, Σp, end count) follows its walk;
+    with hit precedence (``E = (cells, p, count)`` with room for every hit) its β += p is
+    only listed, ``cells[count[0]] = cell``, ``p[count[0]] = p``, to be applied by
+    :func:`apply_listed_ends` once :func:`keep_stamped` has undone the walks in the marked
+    cells (``E`` with empty arrays: applied at once). With ``margin`` > 0 a hit beam clears
+    only the fraction :func:`_free_fraction` of its length.
 
     Returns the index of the first beam not applied: ``len(points) + len(dirs)`` when all
     were, otherwise the beam that might need more blocks than ``capacity`` (or, in a two-thread
@@ -176,13 +187,14 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
     total = npts + dirs.shape[0]
     o_axis = ox if axis == 0 else oy
     c0 = np.int64(np.floor(o_axis / v))
-    alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals, masks, mask_scan = G
+    alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals = G[:8]
     pkeys, pvals, pcount, pbits, slot0 = P
+    end_cells, end_p, nends = E
+    listed = end_cells.shape[0] > 0
     private = pbits > 0
     lmask = (np.int64(1) << shift) - 1
     s2 = 2 * shift
     s3 = 3 * shift
-    wshift = s3 - 6 if s3 > 6 else 0  # log2 of the 64-bit mask words per block
     # Consecutive beams of a scan start in the same block: remember it.
     cbx = _FAR
     cby = cbx
@@ -231,10 +243,8 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
             continue  # a maximum-range beam shorter than one cell touches nothing
         tcur = 0.0
         jumped = False
-        have = False  # base, mon and mbase belong to block (bx, by, bz)
+        have = False  # base belongs to block (bx, by, bz)
         base = np.int64(0)
-        mbase = np.int64(0)
-        mon = False
         if windowed:
             # A positive beam's prefix inside the origin's slab: the lower thread writes it,
             # the upper one skips it (a beam never returns to the slab once it left).
@@ -260,13 +270,8 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                             cbz = bz
                             cblock = b
                         base = b << s3
-                        mon = precedence and mask_scan[b] == scan_id
-                        mbase = b << wshift
                         have = True
-                    li = (lz << s2) + (ly << shift) + lx
-                    if not mon or ((masks[mbase + (li >> 6)] >> np.uint64(li & 63))
-                                   & np.uint64(1)) == 0:
-                        beta[base + li] += 1.0
+                    beta[base + (lz << s2) + (ly << shift) + lx] += 1.0
                 t = min(tx, min(ty, tz))
                 tcur = t
                 if tx == t:
@@ -321,18 +326,13 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                 cbz = bz
                 cblock = b
             base = b << s3
-            mon = precedence and mask_scan[b] == scan_id
-            mbase = b << wshift
             have = True
         while remaining > 0 and not jumped:
             if tcur >= tstop:
                 # The rest of the beam runs close to the surface it hit: no more β.
                 jumped = True
                 break
-            li = (lz << s2) + (ly << shift) + lx
-            if not mon or ((masks[mbase + (li >> 6)] >> np.uint64(li & 63))
-                           & np.uint64(1)) == 0:
-                beta[base + li] += 1.0
+            beta[base + (lz << s2) + (ly << shift) + lx] += 1.0
             # Nested comparisons pick the single earliest crossing (the common case) with two
             # branches; exact ties fall through to the general step of all tied axes. A
             # block is looked up as soon as the walk enters it, unless nothing will be
@@ -354,8 +354,6 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                                 if private else _find_or_insert(bx, by, bz, blocks, nblk,
                                                                 table_keys, table_vals, bits)
                             base = b << s3
-                            mon = precedence and mask_scan[b] == scan_id
-                            mbase = b << wshift
                             have = True
                     continue
             elif ty < tx:
@@ -375,8 +373,6 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                                 if private else _find_or_insert(bx, by, bz, blocks, nblk,
                                                                 table_keys, table_vals, bits)
                             base = b << s3
-                            mon = precedence and mask_scan[b] == scan_id
-                            mbase = b << wshift
                             have = True
                     continue
             t = min(tx, min(ty, tz))
@@ -416,8 +412,6 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
                                       pvals, pcount, pbits, slot0) if private else \
                         _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
                     base = b << s3
-                    mon = precedence and mask_scan[b] == scan_id
-                    mbase = b << wshift
                     have = True
         if not hit:
             continue
@@ -437,7 +431,12 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
             base = b << s3
         idx = base + (lz << s2) + (ly << shift) + lx
         alpha[idx] += np.float32(1.0) - w
-        beta[idx] += w
+        if listed:
+            end_cells[nends[0]] = idx
+            end_p[nends[0]] = w
+            nends[0] += 1
+        else:
+            beta[idx] += w
         if track_p:
             sum_p[idx] += w
             end_count[idx] += 1.0
@@ -446,11 +445,14 @@ def insert_beams(G, bits, shift, capacity, scan_id, track_p, precedence, P, budg
 
 @njit(cache=True, nogil=True)
 def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transform, points,
-               p, dirs, max_range, min_range, far_as_max_range, no_return_range, start):
+               p, dirs, max_range, min_range, far_as_max_range, no_return_range, start,
+               stamped, nstamped):
     """Mark the end cells of this scan's hits, and with ``inflate`` > 0 every cell within
-    ``inflate`` cells of them (a cube), in their blocks' masks for scan ``scan_id``.
+    ``inflate`` cells of them (a cube), in their blocks' masks for scan ``scan_id``; the
+    slots of the blocks marked first in this scan are listed in ``stamped[nstamped[0]:]``.
 
-    Returns the first hit not processed (capacity), ``len(points)`` when done.
+    Returns the first hit not processed (the capacity or ``stamped`` is too small),
+    ``len(points)`` when done.
     """
     blocks, nblk, table_keys, table_vals, masks, mask_scan = G[4], G[5], G[6], G[7], G[8], \
         G[9]
@@ -478,7 +480,7 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
         kz0 = np.int64(np.floor(ez / v))
         if kx0 == lx0 and ky0 == ly0 and kz0 == lz0:
             continue  # consecutive returns often share a cell: marked already
-        if nblk[0] + reach > capacity:
+        if nblk[0] + reach > capacity or nstamped[0] + reach > stamped.shape[0]:
             return i
         lx0 = kx0
         ly0 = ky0
@@ -501,6 +503,8 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
                             mask_scan[b] = scan_id
                             for k in range(words):
                                 masks[mbase + k] = np.uint64(0)
+                            stamped[nstamped[0]] = b
+                            nstamped[0] += 1
                         cbx = bx
                         cby = by
                         cbz = bz
@@ -510,6 +514,70 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
                     kx = last + 1
     return points.shape[0]
 
+
+#: de Bruijn sequence and table: the index of a word's lowest set bit in three operations
+_DEBRUIJN = np.uint64(0x03F79D71B4CB0A89)
+_DEBRUIJN_INDEX = np.array([0, 1, 48, 2, 57, 49, 28, 3, 61, 58, 50, 42, 38, 29, 17, 4, 62, 55,
+                            59, 36, 53, 51, 43, 22, 45, 39, 33, 30, 24, 18, 12, 5, 63, 47, 56,
+                            27, 60, 41, 37, 16, 54, 35, 52, 21, 44, 32, 23, 11, 46, 26, 40, 15,
+                            34, 20, 31, 10, 25, 14, 19, 9, 13, 8, 7, 6], dtype=np.int64)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _popcount(w):
+    w = w - ((w >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    w = (w & np.uint64(0x3333333333333333)) + ((w >> np.uint64(2))
+                                               & np.uint64(0x3333333333333333))
+    w = (w + (w >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return np.int64((w * np.uint64(0x0101010101010101)) >> np.uint64(56))
+
+
+@njit(cache=True, nogil=True)
+def keep_stamped(G, shift, stamped, nstamped, saved, restore):
+    """Save (``restore`` False) the β of every cell marked in blocks ``stamped[:nstamped]``
+    into ``saved``, or put it back from there (``restore`` True), cell by cell in block,
+    word and bit order.
+
+    Returns the number of marked cells, or ``-count`` when ``saved`` is too short to save
+    them (nothing is written then).
+    """
+    beta, masks = G[1], G[8]
+    s3 = 3 * shift
+    wshift = s3 - 6 if s3 > 6 else 0
+    words = np.int64(1) << wshift
+    if not restore:
+        count = np.int64(0)
+        for j in range(nstamped):
+            mbase = np.int64(stamped[j]) << wshift
+            for k in range(words):
+                count += _popcount(masks[mbase + k])
+        if count > saved.shape[0]:
+            return -count
+    n = np.int64(0)
+    for j in range(nstamped):
+        b = np.int64(stamped[j])
+        mbase = b << wshift
+        base = b << s3
+        for k in range(words):
+            w = masks[mbase + k]
+            cell = base + (k << 6)
+            while w != np.uint64(0):
+                low = w & (~w + np.uint64(1))
+                i = cell + _DEBRUIJN_INDEX[np.int64((low * _DEBRUIJN) >> np.uint64(58))]
+                if restore:
+                    beta[i] = saved[n]
+                else:
+                    saved[n] = beta[i]
+                n += 1
+                w ^= low
+    return n
+
+
+@njit(cache=True, nogil=True)
+def apply_listed_ends(beta, end_cells, end_p, n):
+    """β += p of the end cells :func:`insert_beams` listed, in the order listed."""
+    for i in range(n):
+        beta[end_cells[i]] += end_p[i]
 
 @njit(cache=True, nogil=True)
 def split_balance(v, rot, transform, origin, points, dirs, no_return_range):

@@ -40,7 +40,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _axis_setup(o: float, e: float, v: float):
     """Start index, end index, step sign and distance to the first crossed face of one axis."""
     d = e - o
@@ -64,7 +64,7 @@ def _axis_setup(o: float, e: float, v: float):
     return i0, j, s, n, abs(d)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _dda_setup(ox, oy, oz, ex, ey, ez, v):
     """Everything the stepping loop needs: start cell, signs, cells left per axis and the
     scaled crossing times ``T`` and their increments ``dT`` (``inf`` for axes that never step)."""
