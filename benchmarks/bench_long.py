@@ -3,7 +3,11 @@
 Usage (from the repository root)::
 
     dynmap simulate --scene street --scans 2000 --seed 12 --no-kitti-object --out SIM
-    .venv/bin/python benchmarks/bench_long.py --data SIM [--lengths 200,800,2000]
+    .venv/bin/python benchmarks/bench_long.py --data SIM [--lengths 200,800,2000,4500]
+
+Lengths beyond the sequence drive the street again (``extended``): scan ``i`` is scan
+``i mod n`` of the sequence (linked, not copied), its pose moved along the drive by
+1.1 × the drive's length per lap, so every lap maps new ground, as a longer drive would.
 
 Each length N runs ``dynmap run --max-scans N`` (default options: the light network, the
 ``dynmap`` preset, labels scored, probabilities written, a checkpoint every 50 scans) in its
@@ -43,6 +47,31 @@ def run(data: Path, n: int, out: Path) -> dict:
     return {**json.loads((out / "metrics.json").read_text()), "wall_s": wall}
 
 
+def extended(seq: Path, n: int, out: Path) -> Path:
+    """A SemanticKITTI-style sequence of ``n`` scans that drives ``seq`` again (module
+    docstring): links to its scan, label and ray files, poses moved lap by lap."""
+    poses = np.loadtxt(seq / "poses.txt").reshape(-1, 12)
+    m = len(poses)
+    lap = 1.1 * (poses[-1, [3, 7, 11]] - poses[0, [3, 7, 11]])  # along the drive
+    out.mkdir(parents=True)
+    (out / "calib.txt").symlink_to((seq / "calib.txt").resolve())
+    folders = [(d, ext) for d, ext in (("velodyne", "bin"), ("labels", "label"),
+                                       ("rays", "npz")) if (seq / d).is_dir()]
+    for d, _ in folders:
+        (out / d).mkdir()
+    moved = np.empty((n, 12))
+    for i in range(n):
+        for d, ext in folders:
+            src = seq / d / f"{i % m:06d}.{ext}"
+            if src.exists():
+                (out / d / f"{i:06d}.{ext}").symlink_to(src.resolve())
+        moved[i] = poses[i % m]
+        moved[i, [3, 7, 11]] += (i // m) * lap
+    np.savetxt(out / "poses.txt", moved, fmt="%.9e")
+    np.savetxt(out / "times.txt", np.arange(n) * 0.1, fmt="%.6e")
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True,
@@ -54,6 +83,8 @@ def main() -> int:
     load0 = os.getloadavg()[0]
     rows = []
     with tempfile.TemporaryDirectory(prefix="dynmap-bench-long-") as tmp:
+        if lengths[-1] > len(list((data / "velodyne").glob("*.bin"))):
+            data = extended(data, lengths[-1], Path(tmp) / "extended")
         run(data, min(lengths[0], 20), Path(tmp) / "warm")  # numba cache, file cache
         for n in lengths:
             m = run(data, n, Path(tmp) / str(n))

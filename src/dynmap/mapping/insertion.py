@@ -134,7 +134,7 @@ def _free_fraction(i, points, normals, ox, oy, oz, transform, margin):
     return np.float32(min(max(free, 0.0), 1.0))
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals, pcount,
                   pbits, slot0):
     """Slot of block (bx, by, bz) in a two-thread insertion: the shared table's, else this

@@ -20,18 +20,18 @@ EMPTY = -1
 _BITS, _MASK, _EMPTY = BITS, MASK, EMPTY  # the kernels' own (numba reads module globals)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _pack(bx, by, bz):
     return ((bx & _MASK) << (2 * _BITS)) | ((by & _MASK) << _BITS) | (bz & _MASK)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _slot(key, bits):
     h = np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)
     return np.int64(h >> np.uint64(64 - bits))
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _find(bx, by, bz, table_keys, table_vals, bits):
     """Block slot of block (bx, by, bz), or -1 when it was never allocated."""
     key = _pack(bx, by, bz)
@@ -46,7 +46,7 @@ def _find(bx, by, bz, table_keys, table_vals, bits):
         h = (h + 1) & mask
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits):
     """Block slot of block (bx, by, bz), allocating it (capacity checked by the caller)."""
     key = _pack(bx, by, bz)
