@@ -51,7 +51,8 @@ class MapConfig(BaseModel):
         False, description="Not in the paper (eq. 2 counts every pass): within one scan, a "
                            "cell that holds an end point of that scan gets no beta from the "
                            "scan's pass-throughs (OctoMap's rule). Keeps ground cells that "
-                           "grazing beams cross; costs 4 bytes per cell and a second pass.")
+                           "grazing beams cross; costs one bit per cell (a mask per block) and a "
+                           "marking pass per scan.")
     hit_inflation: int = Field(
         0, ge=0, le=2, description="With hit_precedence: also protect the cells within this "
         "many cells of a hit (a cube) from the same scan's pass-throughs, as DUFOMap inflates "
