@@ -29,8 +29,8 @@ sensor that stands still for hours reach that, and they stay free either way).
 Memory: 8 bytes per cell of every allocated block (4 KB per 8³ block), 8 more per cell for the
 optional probability sums, and with ``hit_precedence`` one bit per cell (a 64-byte mask per
 block, valid for the scan it was set in) plus buffers the size of one scan (the marked cells'
-β, 4 bytes each, and the listed end cells, 12 bytes a point). Long no-return beams fan out over a large,
-sparsely observed volume (the sky), which is why ``no_return_range`` exists.
+β, 4 bytes each, and the listed end cells, 12 bytes a point). Long no-return beams fan out
+over a large, sparsely observed volume (the sky), which is why ``no_return_range`` exists.
 
 Options beyond the paper (off by default): ``hit_precedence`` (OctoMap's rule that a scan's hit
 cells get no β from the same scan's pass-throughs, which keeps ground cells that grazing beams
