@@ -53,6 +53,17 @@ def _slot(key, bits):
     return np.int64(h >> np.uint64(64 - bits))
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _key_of(kx, ky, kz):
+    """Packed key of cell (kx, ky, kz), or -1 (:data:`EMPTY`) outside the packable range."""
+    kx += _LIMIT
+    ky += _LIMIT
+    kz += _LIMIT
+    if kx < 0 or ky < 0 or kz < 0 or kx > _MASK or ky > _MASK or kz > _MASK:
+        return np.int64(_EMPTY)
+    return (kx << (2 * _BITS)) | (ky << _BITS) | kz
+
+
 @njit(cache=True, nogil=True)
 def _find_slot(key, keys, bits):
     """Slot of ``key``, or -1 when it is not in the table."""
@@ -106,12 +117,11 @@ def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch,
             continue
         if used[0] >= limit:
             return i
-        kx = np.int64(np.floor(points[i, 0] / voxel_size)) + _LIMIT
-        ky = np.int64(np.floor(points[i, 1] / voxel_size)) + _LIMIT
-        kz = np.int64(np.floor(points[i, 2] / voxel_size)) + _LIMIT
-        if kx < 0 or ky < 0 or kz < 0 or kx > _MASK or ky > _MASK or kz > _MASK:
+        key = _key_of(np.int64(np.floor(points[i, 0] / voxel_size)),
+                      np.int64(np.floor(points[i, 1] / voxel_size)),
+                      np.int64(np.floor(points[i, 2] / voxel_size)))
+        if key == _EMPTY:
             return -1 - i
-        key = (kx << (2 * _BITS)) | (ky << _BITS) | kz
         if key != last_key:
             c = _slot(key, _CACHE_BITS)
             if cache_keys[c] == key:
@@ -170,8 +180,7 @@ MIXED_RULE_CODES = {"exclude": 0, "majority": 1, "any_dynamic": 2}
 
 @njit(cache=True, nogil=True)
 def _cell_class(n_sta, n_dyn, rule):
-    """1 dynamic, 0 static, -1 neither (mixed, or a cell without points) by ``rule``: the
-    classes of ``map_metrics._classify_cells``."""
+    """1 dynamic, 0 static, -1 neither (mixed, or a cell without points) by ``rule``."""
     if rule == 0:
         if n_dyn > 0 and n_sta > 0:
             return -1
@@ -185,6 +194,15 @@ def _cell_class(n_sta, n_dyn, rule):
     if n_dyn > 0:
         return 1
     return 0 if n_sta > 0 else -1
+
+
+@njit(cache=True, nogil=True)
+def cell_classes_kernel(n_static, n_dynamic, rule):
+    """(K,) int8 :func:`_cell_class` of K cells' point counts."""
+    out = np.empty(n_static.shape[0], np.int8)
+    for i in range(n_static.shape[0]):
+        out[i] = _cell_class(n_static[i], n_dynamic[i], rule)
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -215,12 +233,8 @@ def kept_totals_kernel(cells, keys, counts, bits, rule):
     out = np.zeros(4, np.int64)
     seen = np.zeros(keys.shape[0], np.bool_)
     for i in range(cells.shape[0]):
-        kx = np.int64(cells[i, 0]) + _LIMIT
-        ky = np.int64(cells[i, 1]) + _LIMIT
-        kz = np.int64(cells[i, 2]) + _LIMIT
-        if kx < 0 or ky < 0 or kz < 0 or kx > _MASK or ky > _MASK or kz > _MASK:
-            continue
-        h = _find_slot((kx << (2 * _BITS)) | (ky << _BITS) | kz, keys, bits)
+        key = _key_of(np.int64(cells[i, 0]), np.int64(cells[i, 1]), np.int64(cells[i, 2]))
+        h = _find_slot(key, keys, bits) if key != _EMPTY else np.int64(-1)
         if h < 0 or seen[h]:
             continue
         seen[h] = True

@@ -115,20 +115,15 @@ def _labelled(points_world, labels) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _keys(keys, name: str) -> np.ndarray:
-    k = np.asarray(keys)
-    if k.ndim != 2 or k.shape[1] != 3 or not (np.issubdtype(k.dtype, np.integer) or k.size == 0):
-        raise ValueError(f"{name} must be an (M, 3) integer array, got {k.dtype} {k.shape}")
-    return k.astype(np.int64)
+    return _int_cells(keys, name).astype(np.int64)
 
 
 def _int_cells(keys, name: str) -> np.ndarray:
-    """``keys`` checked like :func:`_keys` but kept in their integer type (no copy)."""
+    """(M, 3) integer ``keys`` checked, in their own integer type (no copy; empty: int64)."""
     k = np.asarray(keys)
-    if k.size == 0:
-        return np.zeros((0, 3), np.int64)
-    if k.ndim != 2 or k.shape[1] != 3 or not np.issubdtype(k.dtype, np.integer):
+    if k.ndim != 2 or k.shape[1] != 3 or not (np.issubdtype(k.dtype, np.integer) or k.size == 0):
         raise ValueError(f"{name} must be an (M, 3) integer array, got {k.dtype} {k.shape}")
-    return np.ascontiguousarray(k)
+    return np.ascontiguousarray(k) if k.size else np.zeros((0, 3), np.int64)
 
 
 def _rule_code(mixed: str) -> int:
@@ -171,19 +166,11 @@ def ground_truth_cells(points_world, labels, voxel_size: float,
 
 
 def _classify_cells(cells, n_sta, n_dyn, voxel_size: float, mixed: str) -> GroundTruthCells:
-    """Ground-truth cells from per-cell counts of static and dynamic points by ``mixed``."""
-    both = (n_dyn > 0) & (n_sta > 0)
-    if mixed == "exclude":
-        dyn = (n_dyn > 0) & ~both
-        sta = (n_sta > 0) & ~both
-    elif mixed == "majority":
-        dyn = n_dyn > n_sta
-        sta = n_sta > n_dyn
-    else:
-        dyn = n_dyn > 0
-        sta = (n_sta > 0) & (n_dyn == 0)
-    mix = ~(dyn | sta)
-    return GroundTruthCells(cells[dyn], cells[sta], cells[mix], voxel_size, mixed)
+    """Ground-truth cells from per-cell counts of static and dynamic points by ``mixed``
+    (the rules of ``cell_counts._cell_class``, shared with the table's kernels)."""
+    c = _cc.cell_classes_kernel(np.ascontiguousarray(n_sta, np.int64),
+                                np.ascontiguousarray(n_dyn, np.int64), _rule_code(mixed))
+    return GroundTruthCells(cells[c == 1], cells[c == 0], cells[c == -1], voxel_size, mixed)
 
 
 def _member(query: np.ndarray, static_keys: np.ndarray) -> np.ndarray:

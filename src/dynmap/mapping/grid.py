@@ -381,9 +381,8 @@ class CountingGrid:
         start = 0
         while True:
             start = insert_beams(self._arrays(), self._bits, self._shift, self._cap,
-                                 self._scan_id, self.config.track_probability,
-                                 ends, _NO_PRIVATE, 0, *beams, 0, ALL,
-                                 start)
+                                 self.config.track_probability, ends, _NO_PRIVATE, 0, *beams,
+                                 0, ALL, start)
             if start >= total:
                 return
             self._grow(self._cap + 64)
@@ -413,7 +412,7 @@ class CountingGrid:
                 count[0] = 0
                 privates.append((keys, vals, count, bits, self.num_blocks + t * budget))
 
-            args = (self._arrays(), self._bits, self._shift, self._cap, self._scan_id,
+            args = (self._arrays(), self._bits, self._shift, self._cap,
                     self.config.track_probability)
             helper = _helper_pool().submit(insert_beams, *args, ends[1], privates[1], budget,
                                            *beams, axis, UPPER, pos[1]) \

@@ -162,7 +162,7 @@ def _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals
 
 
 @njit(cache=True, nogil=True)
-def insert_beams(G, bits, shift, capacity, scan_id, track_p, E, P, budget, v, rot,
+def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
                  trans, transform, points, p, dirs, normals, margin, max_range, min_range,
                  far_as_max_range, no_return_range, axis, side, start):
     """Apply eqs. 2-4 for beams ``start …`` (points first, then no-return directions).
@@ -449,7 +449,8 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
                stamped, nstamped):
     """Mark the end cells of this scan's hits, and with ``inflate`` > 0 every cell within
     ``inflate`` cells of them (a cube), in their blocks' masks for scan ``scan_id``; the
-    slots of the blocks marked first in this scan are listed in ``stamped[nstamped[0]:]``.
+    slot of each block first marked in this scan is appended to ``stamped`` (``nstamped[0]``
+    listed so far).
 
     Returns the first hit not processed (the capacity or ``stamped`` is too small),
     ``len(points)`` when done.
@@ -578,6 +579,7 @@ def apply_listed_ends(beta, end_cells, end_p, n):
     """β += p of the end cells :func:`insert_beams` listed, in the order listed."""
     for i in range(n):
         beta[end_cells[i]] += end_p[i]
+
 
 @njit(cache=True, nogil=True)
 def split_balance(v, rot, transform, origin, points, dirs, no_return_range):
