@@ -173,3 +173,66 @@ def test_small_mark_buffers_grow_without_changing_the_map(threads):
         grids.append(grid)
     _assert_identical(*grids)
     assert len(grids[1]._saved) > 1 and len(grids[1]._stamped) > 1
+
+
+@pytest.mark.parametrize("transform", [True, False])
+@pytest.mark.parametrize("far_as_max_range", [True, False])
+def test_beam_ends_follow_the_range_rules(transform, far_as_max_range):
+    """beam_ends against plain numpy: world ends, dropped / maximum-range / hit beams (also
+    exactly at min_range and max_range), weights, and the surface margin's free share."""
+    from dynmap.mapping.cells import surface_free_fraction
+    from dynmap.mapping.insertion import DROPPED, HIT, NO_HIT, beam_ends
+
+    rng = np.random.default_rng(3 if transform else 4)
+    n, k = 400, 25
+    pts = rng.normal(0, 1, (n, 3))
+    pts *= rng.uniform(0.0, 30.0, (n, 1)) / np.linalg.norm(pts, axis=1, keepdims=True)
+    pts[:4] = [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 0.0, -1.5]]
+    pts = pts.astype(np.float32)
+    p = rng.uniform(0, 1, n).astype(np.float32)
+    normals = rng.normal(0, 1, (n, 3)).astype(np.float32)
+    normals[5:10] = 0.0
+    dirs = rng.normal(0, 1, (k, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    angle = 0.7
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                    [0, 0, 1.0]]) if transform else np.eye(3)
+    trans = np.array([3.0, -2.0, 1.5])  # exact in float32: the limits below stay exact
+    if not transform:  # points and directions given in the world frame
+        pts = (pts.astype(np.float64) + trans).astype(np.float32)
+    min_range, max_range, no_return_range, margin = 0.5, 20.0, 15.0, 0.3
+    ends = np.full((n + k, 3), np.nan)
+    kind = np.full(n + k, 9, np.uint8)
+    weight = np.full(n + k, -1.0, np.float32)
+    free = np.full(n, -1.0, np.float32)
+    beam_ends(rot, trans, transform, pts, p, dirs, normals, margin, max_range, min_range,
+              far_as_max_range, no_return_range, ends, kind, weight, free)
+
+    q = pts.astype(np.float64)
+    world = q @ rot.T + trans if transform else q
+    rel = world - trans
+    d = np.sqrt((rel * rel).sum(1))
+    near, far = d < min_range, d > max_range
+    want = np.where(near | (far & ~far_as_max_range), DROPPED, np.where(far, NO_HIT, HIT))
+    # a rotated point's range may round either way at a limit: compare away from them
+    clear = (np.abs(d - min_range) > 1e-9) & (np.abs(d - max_range) > 1e-9)
+    np.testing.assert_array_equal(kind[:n][clear], want[clear])
+    want = np.where(clear, want, kind[:n])
+    if not transform:  # ranges exactly at the limits are kept (the limits are inclusive)
+        assert kind[0] == DROPPED and kind[1] == HIT and kind[2] == HIT
+    np.testing.assert_array_equal(kind[n:], NO_HIT)
+    hit = want == HIT
+    np.testing.assert_allclose(ends[:n][hit], world[hit], rtol=0, atol=1e-12)
+    cut = want[:n] == NO_HIT
+    np.testing.assert_allclose(ends[:n][cut], trans + rel[cut] * (max_range / d[cut, None]),
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ends[n:], trans + (dirs @ rot.T if transform else dirs)
+                               * no_return_range, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(weight[:n][hit], p[hit])
+    np.testing.assert_array_equal(weight[:n][~hit & (want != DROPPED)], 0.0)
+    np.testing.assert_array_equal(weight[n:], 0.0)
+    # the free share, in the sensor frame (where the normals are), for the hits only
+    local = q if transform else q - trans
+    np.testing.assert_allclose(free[hit], surface_free_fraction(local, normals, margin)[hit],
+                               rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(free[~hit], -1.0)

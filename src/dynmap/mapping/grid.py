@@ -70,6 +70,7 @@ from dynmap.mapping.insertion import (
     LOWER,
     UPPER,
     apply_listed_ends,
+    beam_ends,
     insert_beams,
     keep_stamped,
     merge_private_blocks,
@@ -200,6 +201,11 @@ class CountingGrid:
         self._stamped = np.zeros(1024 if prec else 0, np.int64)
         self._saved = np.zeros(1 << 16 if prec else 0, np.float32)
         self._ends: list[tuple] | None = None  # the end cells the walks list (per thread)
+        # each beam's world end, kind and weight (beam_ends), reused from scan to scan
+        self._beam_ends = np.zeros((0, 3), np.float64)
+        self._beam_kind = np.zeros(0, np.uint8)
+        self._beam_weight = np.zeros(0, np.float32)
+        self._beam_free = np.zeros(0, np.float32)
 
     # -- storage ---------------------------------------------------------------------------
 
@@ -319,15 +325,27 @@ class CountingGrid:
             dirs = _EMPTY_DIRS
         if normals is None or cfg.surface_margin <= 0:
             normals = _NO_NORMALS
-        beams = (float(cfg.voxel_size), rot, trans, transform, pts, pp, dirs, normals,
-                 float(cfg.surface_margin), float(cfg.max_range), float(cfg.min_range),
-                 cfg.far_points_as_max_range, self._no_return_range)
+        total = len(pts) + len(dirs)
+        if len(self._beam_kind) < total:
+            size = max(total, 2 * len(self._beam_kind))
+            self._beam_ends = np.empty((size, 3), np.float64)
+            self._beam_kind = np.empty(size, np.uint8)
+            self._beam_weight = np.empty(size, np.float32)
+            self._beam_free = np.empty(size, np.float32)
+        ends3, kind, weight, free = (self._beam_ends[:total], self._beam_kind[:total],
+                                     self._beam_weight[:total], self._beam_free[:total])
+        margin = float(cfg.surface_margin)
+        beam_ends(rot, trans, transform, pts, pp, dirs, normals, margin, float(cfg.max_range),
+                  float(cfg.min_range), cfg.far_points_as_max_range, self._no_return_range,
+                  ends3, kind, weight, free)
+        # what insert_beams reads of each beam
+        beams = (float(cfg.voxel_size), trans, margin, ends3, kind, weight, free)
         self._scan_id += 1
         self._origins.append(np.array(trans, dtype=np.float64))
         two = self.threads > 1 and len(pts) + len(dirs) >= self.parallel_min_beams
         ends = [_NO_ENDS, _NO_ENDS]
         if cfg.hit_precedence:
-            nstamped = self._stamp(beams)
+            nstamped = self._stamp(ends3, kind, len(pts))
             ends = self._end_lists(len(pts), 2 if two else 1)
         if two:
             balance = split_balance(beams[0], rot, transform, trans, pts, dirs,
@@ -352,18 +370,19 @@ class CountingGrid:
             count[0] = 0
         return self._ends
 
-    def _stamp(self, beams) -> int:
-        """Mark this scan's hits (:func:`stamp_hits`) and save the β of the marked cells;
-        returns the number of blocks marked."""
-        pts = beams[4]
+    def _stamp(self, ends, kind, npts: int) -> int:
+        """Mark this scan's hits (:func:`stamp_hits`; ``ends``, ``kind`` of
+        :func:`beam_ends`, the first ``npts`` beams are the points) and save the β of the
+        marked cells; returns the number of blocks marked."""
         reach = (2 * int(self.config.hit_inflation) + 1) ** 3
         nstamped = np.zeros(1, np.int64)
         start = 0
-        while start < len(pts):
+        while start < npts:
             start = stamp_hits(self._arrays(), self._bits, self._shift, self._cap,
-                               self._scan_id, int(self.config.hit_inflation), *beams[:7],
-                               *beams[9:], start, self._stamped, nstamped)
-            if start < len(pts):
+                               self._scan_id, int(self.config.hit_inflation),
+                               float(self.config.voxel_size), ends, kind, npts, start,
+                               self._stamped, nstamped)
+            if start < npts:
                 if nstamped[0] + reach > len(self._stamped):
                     self._stamped = np.resize(self._stamped, 2 * len(self._stamped) + reach)
                 else:
@@ -377,7 +396,7 @@ class CountingGrid:
 
     def _insert(self, beams, ends) -> None:
         """All beams on this thread."""
-        total = len(beams[4]) + len(beams[6])
+        total = len(beams[4])
         start = 0
         while True:
             start = insert_beams(self._arrays(), self._bits, self._shift, self._cap,
@@ -398,7 +417,7 @@ class CountingGrid:
         """The lower part (:mod:`dynmap.mapping.insertion`) on this thread, the upper part on
         the helper thread, each allocating blocks privately, in rounds of at most
         ``private_blocks`` new blocks each, merged after every round."""
-        total = len(beams[4]) + len(beams[6])
+        total = len(beams[4])
         pos = [0, 0]
         tables = self._private_tables()
         while pos[0] < total or pos[1] < total:

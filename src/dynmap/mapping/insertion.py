@@ -34,6 +34,9 @@ at once). That is the same map bit for bit: a marked cell gets only its end upda
 beam order, as before, and every other cell only the walks' β += 1, whose order does not
 matter. With two threads each lists the ends of the cells it owns, so the lists, applied
 one after the other, keep every cell's order.
+Each beam's end (world frame, after the range rules), kind, weight and free share are
+computed once per scan (:func:`beam_ends`), in a loop the CPU can overlap, and read by the
+marking and the walks.
 The grid's arrays travel as one tuple ``G = (alpha, beta, sum_p, end_count, blocks, nblk,
 table_keys, table_vals, masks, mask_scan)``; a thread's private allocation as
 ``P = (keys, vals, count, bits, first slot)``.
@@ -49,63 +52,15 @@ from numba import njit
 from dynmap.mapping.kernels import _EMPTY, _find, _find_or_insert, _pack, _slot
 from dynmap.mapping.traversal import _dda_setup
 
-__all__ = ["ALL", "LOWER", "UPPER", "apply_listed_ends", "insert_beams", "keep_stamped",
-           "merge_private_blocks", "split_balance", "stamp_hits"]
+__all__ = ["ALL", "DROPPED", "HIT", "LOWER", "NO_HIT", "UPPER", "apply_listed_ends", "beam_ends",
+           "insert_beams", "keep_stamped", "merge_private_blocks", "split_balance",
+           "stamp_hits"]
 
 #: ``side`` of :func:`insert_beams`: every cell (one thread), or the lower / upper part of a
 #: two-thread insertion (module docstring)
 ALL, LOWER, UPPER = 0, -1, 1
 _ALL, _LOWER, _UPPER = ALL, LOWER, UPPER
 _FAR = np.int64(1) << 40
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _beam_end(i, points, p, dirs, rot, ox, oy, oz, transform, max_range, min_range,
-              far_as_max_range, no_return_range):
-    """End of beam ``i`` (points first, then no-return directions) after the range rules.
-
-    Returns (valid, hit, w, ex, ey, ez): ``valid`` False for a dropped beam, ``hit`` False for
-    a maximum-range beam (cut at max_range), ``w`` its p.
-    """
-    npts = points.shape[0]
-    if i < npts:
-        qx = np.float64(points[i, 0])
-        qy = np.float64(points[i, 1])
-        qz = np.float64(points[i, 2])
-        if transform:
-            ex = rot[0, 0] * qx + rot[0, 1] * qy + rot[0, 2] * qz + ox
-            ey = rot[1, 0] * qx + rot[1, 1] * qy + rot[1, 2] * qz + oy
-            ez = rot[2, 0] * qx + rot[2, 1] * qy + rot[2, 2] * qz + oz
-        else:
-            ex = qx
-            ey = qy
-            ez = qz
-        dx = ex - ox
-        dy = ey - oy
-        dz = ez - oz
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 < min_range * min_range:
-            return False, False, np.float32(0.0), ex, ey, ez
-        if d2 > max_range * max_range:
-            if not far_as_max_range:
-                return False, False, np.float32(0.0), ex, ey, ez
-            s = max_range / math.sqrt(d2)
-            return True, False, np.float32(0.0), ox + dx * s, oy + dy * s, oz + dz * s
-        return True, True, np.float32(p[i]), ex, ey, ez
-    j = i - npts
-    qx = dirs[j, 0]
-    qy = dirs[j, 1]
-    qz = dirs[j, 2]
-    if transform:
-        ux = rot[0, 0] * qx + rot[0, 1] * qy + rot[0, 2] * qz
-        uy = rot[1, 0] * qx + rot[1, 1] * qy + rot[1, 2] * qz
-        uz = rot[2, 0] * qx + rot[2, 1] * qy + rot[2, 2] * qz
-    else:
-        ux = qx
-        uy = qy
-        uz = qz
-    return True, False, np.float32(0.0), ox + ux * no_return_range, \
-        oy + uy * no_return_range, oz + uz * no_return_range
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -132,6 +87,101 @@ def _free_fraction(i, points, normals, ox, oy, oz, transform, margin):
         return np.float32(0.0)
     free = 1.0 - margin / dist
     return np.float32(min(max(free, 0.0), 1.0))
+
+
+#: ``kind`` of a beam after the range rules (:func:`beam_ends`): dropped (nearer than
+#: min_range, or beyond max_range when far points are dropped), a maximum-range beam (no hit),
+#: or a hit
+DROPPED, NO_HIT, HIT = 0, 1, 2
+
+
+@njit(cache=True, nogil=True)
+def beam_ends(rot, trans, transform, points, p, dirs, normals, margin, max_range, min_range,
+              far_as_max_range, no_return_range, ends, kind, weight, free):
+    """Every beam's end after the range rules, once per scan, for the marking and the walks
+    to read (in a loop of its own the CPU overlaps the beams; inside the marking loop the
+    same arithmetic cost 30 ns a point).
+
+    The rules: a point nearer than ``min_range`` to the origin is dropped; one farther than
+    ``max_range`` is cut to a maximum-range beam of that length (``far_as_max_range``) or
+    dropped; a no-return direction becomes a maximum-range beam of ``no_return_range``.
+
+    Args:
+        rot, trans: (3, 3), (3,) float64 sensor-to-world rotation and origin.
+        transform: whether ``points`` and ``dirs`` are in the sensor frame (else the world's).
+        points: (N, 3) end points; p: (N,) float32 their dynamic probabilities.
+        dirs: (K, 3) float64 unit no-return directions.
+        normals: (N, 3) float32 surface normals of the points (frame of ``points``; empty:
+            unknown); margin: the surface margin [m] (0: none).
+        ends: (N + K, 3) float64 out: end points, world frame [m] (maximum-range beams cut).
+        kind: (N + K,) uint8 out: :data:`DROPPED`, :data:`NO_HIT` or :data:`HIT`.
+        weight: (N + K,) float32 out: p of a hit, else 0.
+        free: (N,) float32 out: with ``margin`` > 0, the share of each hit beam that may
+            clear cells (:func:`_free_fraction`); untouched elsewhere.
+    """
+    ox = trans[0]
+    oy = trans[1]
+    oz = trans[2]
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    npts = points.shape[0]
+    near2 = min_range * min_range
+    far2 = max_range * max_range
+    for i in range(npts):
+        qx = np.float64(points[i, 0])
+        qy = np.float64(points[i, 1])
+        qz = np.float64(points[i, 2])
+        if transform:
+            ex = r00 * qx + r01 * qy + r02 * qz + ox
+            ey = r10 * qx + r11 * qy + r12 * qz + oy
+            ez = r20 * qx + r21 * qy + r22 * qz + oz
+        else:
+            ex = qx
+            ey = qy
+            ez = qz
+        dx = ex - ox
+        dy = ey - oy
+        dz = ez - oz
+        d2 = dx * dx + dy * dy + dz * dz
+        ends[i, 0] = ex
+        ends[i, 1] = ey
+        ends[i, 2] = ez
+        weight[i] = np.float32(0.0)
+        if d2 < near2:
+            kind[i] = DROPPED
+        elif d2 > far2:
+            if far_as_max_range:
+                s = max_range / math.sqrt(d2)
+                ends[i, 0] = ox + dx * s
+                ends[i, 1] = oy + dy * s
+                ends[i, 2] = oz + dz * s
+                kind[i] = NO_HIT
+            else:
+                kind[i] = DROPPED
+        else:
+            kind[i] = HIT
+            weight[i] = p[i]
+            if margin > 0.0:
+                free[i] = _free_fraction(i, points, normals, ox, oy, oz, transform, margin)
+    for j in range(dirs.shape[0]):
+        qx = dirs[j, 0]
+        qy = dirs[j, 1]
+        qz = dirs[j, 2]
+        if transform:
+            ux = r00 * qx + r01 * qy + r02 * qz
+            uy = r10 * qx + r11 * qy + r12 * qz
+            uz = r20 * qx + r21 * qy + r22 * qz
+        else:
+            ux = qx
+            uy = qy
+            uz = qz
+        i = npts + j
+        ends[i, 0] = ox + ux * no_return_range
+        ends[i, 1] = oy + uy * no_return_range
+        ends[i, 2] = oz + uz * no_return_range
+        kind[i] = NO_HIT
+        weight[i] = np.float32(0.0)
 
 
 @njit(cache=True, nogil=True)
@@ -162,10 +212,10 @@ def _private_slot(bx, by, bz, blocks, table_keys, table_vals, bits, pkeys, pvals
 
 
 @njit(cache=True, nogil=True)
-def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
-                 trans, transform, points, p, dirs, normals, margin, max_range, min_range,
-                 far_as_max_range, no_return_range, axis, side, start):
-    """Apply eqs. 2-4 for beams ``start …`` (points first, then no-return directions).
+def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, trans, margin, ends, kind,
+                 weight, free, axis, side, start):
+    """Apply eqs. 2-4 for beams ``start …`` (points first, then no-return directions), whose
+    ends, kinds, weights and free shares :func:`beam_ends` computed.
 
     ``side``: :data:`ALL` (every cell of every beam), or :data:`LOWER` / :data:`UPPER`: the
     cells one thread of a two-thread insertion owns (module docstring; blocks allocated
@@ -174,17 +224,16 @@ def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
     only listed, ``cells[count[0]] = cell``, ``p[count[0]] = p``, to be applied by
     :func:`apply_listed_ends` once :func:`keep_stamped` has undone the walks in the marked
     cells (``E`` with empty arrays: applied at once). With ``margin`` > 0 a hit beam clears
-    only the fraction :func:`_free_fraction` of its length.
+    only the fraction ``free`` (:func:`_free_fraction`) of its length.
 
-    Returns the index of the first beam not applied: ``len(points) + len(dirs)`` when all
+    Returns the index of the first beam not applied: ``len(kind)`` when all
     were, otherwise the beam that might need more blocks than ``capacity`` (or, in a two-thread
     insertion, ``budget`` private blocks) allows.
     """
     ox = trans[0]
     oy = trans[1]
     oz = trans[2]
-    npts = points.shape[0]
-    total = npts + dirs.shape[0]
+    total = kind.shape[0]
     o_axis = ox if axis == 0 else oy
     c0 = np.int64(np.floor(o_axis / v))
     alpha, beta, sum_p, end_count, blocks, nblk, table_keys, table_vals = G[:8]
@@ -201,11 +250,14 @@ def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
     cbz = cbx
     cblock = np.int64(0)
     for i in range(start, total):
-        valid, hit, w, ex, ey, ez = _beam_end(i, points, p, dirs, rot, ox, oy, oz, transform,
-                                              max_range, min_range, far_as_max_range,
-                                              no_return_range)
-        if not valid:
+        k = kind[i]
+        if k == DROPPED:
             continue
+        hit = k == HIT
+        w = weight[i]
+        ex = ends[i, 0]
+        ey = ends[i, 1]
+        ez = ends[i, 2]
         # windowed: the beam's prefix inside the origin's slab on the split axis is special;
         # slab: only that prefix is this thread's.
         windowed = False
@@ -223,9 +275,8 @@ def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
             fy = abs(ey - oy)
             fz = abs(ez - oz)
             # Crossing times are scaled by the product of the non-zero |d| (_dda_setup).
-            tstop = _free_fraction(i, points, normals, ox, oy, oz, transform, margin) \
-                * ((fx if fx > 0.0 else 1.0) * (fy if fy > 0.0 else 1.0)
-                   * (fz if fz > 0.0 else 1.0))
+            tstop = free[i] * ((fx if fx > 0.0 else 1.0) * (fy if fy > 0.0 else 1.0)
+                               * (fz if fz > 0.0 else 1.0))
         (ix, iy, iz, sx, sy, sz, rx, ry, rz, tx, ty, tz, dtx, dty, dtz,
          jx, jy, jz) = _dda_setup(ox, oy, oz, ex, ey, ez, v)
         # A segment visits at most 1 + (block steps per axis) blocks.
@@ -327,12 +378,14 @@ def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
                 cblock = b
             base = b << s3
             have = True
+        # The cell's index follows the walk (one add per step); a block change recomputes it.
+        idx = base + (lz << s2) + (ly << shift) + lx
         while remaining > 0 and not jumped:
             if tcur >= tstop:
                 # The rest of the beam runs close to the surface it hit: no more β.
                 jumped = True
                 break
-            beta[base + (lz << s2) + (ly << shift) + lx] += 1.0
+            beta[idx] += 1.0
             # Nested comparisons pick the single earliest crossing (the common case) with two
             # branches; exact ties fall through to the general step of all tied axes. A
             # block is looked up as soon as the walk enters it, unless nothing will be
@@ -355,6 +408,9 @@ def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
                                                                 table_keys, table_vals, bits)
                             base = b << s3
                             have = True
+                            idx = base + (lz << s2) + (ly << shift) + lx
+                    else:
+                        idx += sx
                     continue
             elif ty < tx:
                 if ty < tz:
@@ -374,6 +430,9 @@ def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
                                                                 table_keys, table_vals, bits)
                             base = b << s3
                             have = True
+                            idx = base + (lz << s2) + (ly << shift) + lx
+                    else:
+                        idx += (sy << shift)
                     continue
             t = min(tx, min(ty, tz))
             tcur = t
@@ -413,6 +472,7 @@ def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
                         _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals, bits)
                     base = b << s3
                     have = True
+            idx = base + (lz << s2) + (ly << shift) + lx
         if not hit:
             continue
         if jumped:  # the end cell (its block may be another)
@@ -444,16 +504,16 @@ def insert_beams(G, bits, shift, capacity, track_p, E, P, budget, v, rot,
 
 
 @njit(cache=True, nogil=True)
-def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transform, points,
-               p, dirs, max_range, min_range, far_as_max_range, no_return_range, start,
+def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, ends, kind, npts, start,
                stamped, nstamped):
-    """Mark the end cells of this scan's hits, and with ``inflate`` > 0 every cell within
+    """Mark the end cells of this scan's hits (beams ``start … npts - 1`` of
+    :func:`beam_ends`' ``ends`` and ``kind``), and with ``inflate`` > 0 every cell within
     ``inflate`` cells of them (a cube), in their blocks' masks for scan ``scan_id``; the
     slot of each block first marked in this scan is appended to ``stamped`` (``nstamped[0]``
     listed so far).
 
     Returns the first hit not processed (the capacity or ``stamped`` is too small),
-    ``len(points)`` when done.
+    ``npts`` when done.
     """
     blocks, nblk, table_keys, table_vals, masks, mask_scan = G[4], G[5], G[6], G[7], G[8], \
         G[9]
@@ -463,22 +523,26 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
     wshift = s3 - 6 if s3 > 6 else 0
     words = np.int64(1) << wshift
     reach = (2 * inflate + 1) ** 3  # blocks a hit can touch, at most one per cell
+    # The blocks a hit's cube covers, looked up once per hit in the order the rows reach
+    # them (z, then y, then x: the allocation order of a row-by-row walk), and kept while
+    # the next hits cover the same blocks (consecutive returns mostly do).
+    span = (2 * inflate) // (np.int64(1) << shift) + 2  # blocks per axis, at most
+    slots = np.empty(span * span * span, dtype=np.int64)
+    pbx = _FAR  # the blocks of the last cube: first block and count per axis
+    pby = pbx
+    pbz = pbx
+    pnx = np.int64(0)
+    pny = pnx
+    pnz = pnx
     lx0 = _FAR  # the last stamped end cell
     ly0 = lx0
     lz0 = lx0
-    cbx = _FAR
-    cby = cbx
-    cbz = cbx
-    mbase = np.int64(0)
-    for i in range(start, points.shape[0]):
-        valid, hit, w, ex, ey, ez = _beam_end(i, points, p, dirs, rot, trans[0], trans[1],
-                                              trans[2], transform, max_range, min_range,
-                                              far_as_max_range, no_return_range)
-        if not hit:
+    for i in range(start, npts):
+        if kind[i] != HIT:
             continue
-        kx0 = np.int64(np.floor(ex / v))
-        ky0 = np.int64(np.floor(ey / v))
-        kz0 = np.int64(np.floor(ez / v))
+        kx0 = np.int64(np.floor(ends[i, 0] / v))
+        ky0 = np.int64(np.floor(ends[i, 1] / v))
+        kz0 = np.int64(np.floor(ends[i, 2] / v))
         if kx0 == lx0 and ky0 == ly0 and kz0 == lz0:
             continue  # consecutive returns often share a cell: marked already
         if nblk[0] + reach > capacity or nstamped[0] + reach > stamped.shape[0]:
@@ -486,34 +550,54 @@ def stamp_hits(G, bits, shift, capacity, scan_id, inflate, v, rot, trans, transf
         lx0 = kx0
         ly0 = ky0
         lz0 = kz0
-        # The cube row by row: a row's cells inside one block are contiguous bits of one
-        # mask word (cells are stored x fastest), so each is set with one OR.
-        for kz in range(kz0 - inflate, kz0 + inflate + 1):
-            for ky in range(ky0 - inflate, ky0 + inflate + 1):
-                kx = kx0 - inflate
-                while kx <= kx0 + inflate:
-                    bx = kx >> shift
-                    by = ky >> shift
-                    bz = kz >> shift
-                    last = min(kx0 + inflate, ((bx + 1) << shift) - 1)  # within this block
-                    if bx != cbx or by != cby or bz != cbz:
+        x_lo = kx0 - inflate
+        x_hi = kx0 + inflate
+        bx0 = x_lo >> shift
+        by0 = (ky0 - inflate) >> shift
+        bz0 = (kz0 - inflate) >> shift
+        nbx = (x_hi >> shift) - bx0 + 1
+        nby = ((ky0 + inflate) >> shift) - by0 + 1
+        nbz = ((kz0 + inflate) >> shift) - bz0 + 1
+        if bx0 != pbx or by0 != pby or bz0 != pbz or nbx != pnx or nby != pny \
+                or nbz != pnz:
+            k = 0
+            for bz in range(bz0, bz0 + nbz):
+                for by in range(by0, by0 + nby):
+                    for bx in range(bx0, bx0 + nbx):
                         b = _find_or_insert(bx, by, bz, blocks, nblk, table_keys, table_vals,
                                             bits)
                         mbase = b << wshift
                         if mask_scan[b] != scan_id:  # the mask of an earlier scan: clear it
                             mask_scan[b] = scan_id
-                            for k in range(words):
-                                masks[mbase + k] = np.uint64(0)
+                            for j in range(words):
+                                masks[mbase + j] = np.uint64(0)
                             stamped[nstamped[0]] = b
                             nstamped[0] += 1
-                        cbx = bx
-                        cby = by
-                        cbz = bz
-                    li = ((kz & lmask) << s2) + ((ky & lmask) << shift) + (kx & lmask)
+                        slots[k] = mbase
+                        k += 1
+            pbx = bx0
+            pby = by0
+            pbz = bz0
+            pnx = nbx
+            pny = nby
+            pnz = nbz
+        # The cube row by row: a row's cells inside one block are contiguous bits of one
+        # mask word (cells are stored x fastest), so each is set with one OR.
+        for kz in range(kz0 - inflate, kz0 + inflate + 1):
+            zrow = ((kz >> shift) - bz0) * nby
+            zoff = (kz & lmask) << s2
+            for ky in range(ky0 - inflate, ky0 + inflate + 1):
+                yrow = (zrow + (ky >> shift) - by0) * nbx - bx0
+                row = zoff + ((ky & lmask) << shift)
+                kx = x_lo
+                while kx <= x_hi:
+                    bx = kx >> shift
+                    last = min(x_hi, ((bx + 1) << shift) - 1)  # within this block
+                    li = row + (kx & lmask)
                     run = np.uint64((np.int64(1) << (last - kx + 1)) - 1)
-                    masks[mbase + (li >> 6)] |= run << np.uint64(li & 63)
+                    masks[slots[yrow + bx] + (li >> 6)] |= run << np.uint64(li & 63)
                     kx = last + 1
-    return points.shape[0]
+    return npts
 
 
 #: de Bruijn sequence and table: the index of a word's lowest set bit in three operations
