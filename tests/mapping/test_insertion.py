@@ -231,8 +231,16 @@ def test_beam_ends_follow_the_range_rules(transform, far_as_max_range):
     np.testing.assert_array_equal(weight[:n][hit], p[hit])
     np.testing.assert_array_equal(weight[:n][~hit & (want != DROPPED)], 0.0)
     np.testing.assert_array_equal(weight[n:], 0.0)
-    # the free share, in the sensor frame (where the normals are), for the hits only
+    # the free share, in the sensor frame (where the normals are), zero-length normals too
     local = q if transform else q - trans
-    np.testing.assert_allclose(free[hit], surface_free_fraction(local, normals, margin)[hit],
-                               rtol=0, atol=1e-6)
-    np.testing.assert_array_equal(free[~hit], -1.0)
+    np.testing.assert_allclose(free, surface_free_fraction(local, normals, margin), rtol=0,
+                               atol=1e-6)
+    normals[:3] = [np.nan, np.inf, 1e-12]  # unknown: a horizontal surface
+    pts[3] = 0.0 if transform else trans  # a point at the sensor: nothing to clear
+    free[:] = -1.0
+    beam_ends(rot, trans, transform, pts, p, dirs, normals, margin, max_range, min_range,
+              far_as_max_range, no_return_range, ends, kind, weight, free)
+    local = pts.astype(np.float64) - (0 if transform else trans)
+    np.testing.assert_allclose(free, surface_free_fraction(local, normals, margin), rtol=0,
+                               atol=1e-6)
+    assert free[3] == 0.0
