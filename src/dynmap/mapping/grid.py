@@ -201,7 +201,7 @@ class CountingGrid:
         self._stamped = np.zeros(1024 if prec else 0, np.int64)
         self._saved = np.zeros(1 << 16 if prec else 0, np.float32)
         self._ends: list[tuple] | None = None  # the end cells the walks list (per thread)
-        # each beam's world end, kind and weight (beam_ends), reused from scan to scan
+        # each beam's world end, kind, weight and free share (beam_ends), reused scan to scan
         self._beam_ends = np.zeros((0, 3), np.float64)
         self._beam_kind = np.zeros(0, np.uint8)
         self._beam_weight = np.zeros(0, np.float32)
