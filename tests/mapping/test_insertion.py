@@ -41,6 +41,19 @@ def test_dynmap_preset_matches_reference(block_size, seed):
     assert sum(v[1] for v in plain.values()) > sum(v[1] for v in ref.values())
 
 
+@pytest.mark.parametrize(("block_size", "inflation"), [(2, 0), (2, 2), (4, 2), (8, 2)])
+def test_hit_cubes_of_any_size_match_reference(block_size, inflation):
+    """Hit precedence with cubes from one cell to wider than a block (the marking looks up
+    every block a cube covers, up to 3 per axis here, and reuses them for the next hits)."""
+    cfg = map_config("dynmap", block_size=block_size, max_range=8.0, no_return_range=3.0,
+                     track_probability=True, hit_inflation=inflation)
+    origin, pts, p, normals, dirs = _scene(7, n=500, spread=3.0)
+    grid = CountingGrid(cfg, capacity_blocks=16)
+    grid.insert_world(pts, origin, p, no_return_dirs=dirs, normals=normals)
+    assert_same_map(cells_dict(grid.to_cells()), reference_map(origin, pts, p, cfg, dirs,
+                                                               normals))
+
+
 def _edge_scan(seed: int, n: int = 3000):
     """Beams in every direction from an origin on cell faces, some exactly along the axes
     (zero direction components), some ending in the origin's own cell."""
