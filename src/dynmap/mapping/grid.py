@@ -342,14 +342,13 @@ class CountingGrid:
         beams = (float(cfg.voxel_size), trans, margin, ends3, kind, weight, free)
         self._scan_id += 1
         self._origins.append(np.array(trans, dtype=np.float64))
-        two = self.threads > 1 and len(pts) + len(dirs) >= self.parallel_min_beams
+        two = self.threads > 1 and total >= self.parallel_min_beams
         ends = [_NO_ENDS, _NO_ENDS]
         if cfg.hit_precedence:
             nstamped = self._stamp(ends3, kind, len(pts))
             ends = self._end_lists(len(pts), 2 if two else 1)
         if two:
-            balance = split_balance(beams[0], rot, transform, trans, pts, dirs,
-                                    self._no_return_range)
+            balance = split_balance(beams[0], trans, ends3, kind)
             axis = int(abs(balance[2] - balance[3]) < abs(balance[0] - balance[1]))
             self._insert_two_threads(beams, axis, ends)
         else:

@@ -674,34 +674,17 @@ def apply_listed_ends(beta, end_cells, end_p, n):
 
 
 @njit(cache=True, nogil=True)
-def split_balance(v, rot, transform, origin, points, dirs, no_return_range):
-    """(4,) float64 cells crossed by the beams going −x, +x, −y, +y (world frame, before the
-    range rules): how evenly a split on x or on y shares a scan's work between threads."""
+def split_balance(v, origin, ends, kind):
+    """(4,) float64 cells crossed by the beams going −x, +x, −y, +y (world frame; the ends
+    and kinds of :func:`beam_ends`, dropped beams left out): how evenly a split on x or on y
+    shares a scan's work between threads."""
     out = np.zeros(4, dtype=np.float64)
-    npts = points.shape[0]
-    for i in range(npts + dirs.shape[0]):
-        if i < npts:
-            qx = np.float64(points[i, 0])
-            qy = np.float64(points[i, 1])
-            qz = np.float64(points[i, 2])
-            s = 1.0
-            if not transform:
-                qx -= origin[0]
-                qy -= origin[1]
-                qz -= origin[2]
-        else:
-            qx = dirs[i - npts, 0]
-            qy = dirs[i - npts, 1]
-            qz = dirs[i - npts, 2]
-            s = no_return_range
-        if transform:
-            dx = s * (rot[0, 0] * qx + rot[0, 1] * qy + rot[0, 2] * qz)
-            dy = s * (rot[1, 0] * qx + rot[1, 1] * qy + rot[1, 2] * qz)
-            dz = s * (rot[2, 0] * qx + rot[2, 1] * qy + rot[2, 2] * qz)
-        else:
-            dx = s * qx
-            dy = s * qy
-            dz = s * qz
+    for i in range(kind.shape[0]):
+        if kind[i] == DROPPED:
+            continue
+        dx = ends[i, 0] - origin[0]
+        dy = ends[i, 1] - origin[1]
+        dz = ends[i, 2] - origin[2]
         work = (abs(dx) + abs(dy) + abs(dz)) / v
         if dx < 0.0:
             out[0] += work
