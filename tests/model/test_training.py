@@ -22,6 +22,7 @@ from dynmap.model.training import (
     Trainer,
     TrainingScans,
     masked_cross_entropy,
+    object_pixel_weights,
     parse_class_weights,
 )
 from dynmap.projection import project_scan, scan_rings
@@ -147,6 +148,79 @@ def test_scan_images_split_between_processes_and_workers(seq):
     assert sum(len(x) for x, _ in batches) == len(a)
     x, y = batches[0]
     assert x.dtype == torch.float32 and y.dtype == torch.int64 and x.shape[1:] == (2, 16, 256)
+
+
+def test_masked_cross_entropy_with_pixel_weights_matches_a_plain_sum():
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(2, 2, 4, 8, generator=g, dtype=torch.float64)
+    target = torch.randint(0, 3, (2, 4, 8), generator=g)
+    pw = torch.rand(2, 4, 8, generator=g, dtype=torch.float64) * 5
+    for cw in (None, torch.tensor([0.3, 2.0], dtype=torch.float64)):
+        logp = torch.log_softmax(logits, 1)
+        num = den = 0.0
+        for n, i, j in np.ndindex(2, 4, 8):
+            t = int(target[n, i, j])
+            if t == 2:
+                continue
+            w = float(pw[n, i, j]) * (1.0 if cw is None else float(cw[t]))
+            num += -w * float(logp[n, t, i, j])
+            den += w
+        got = masked_cross_entropy(logits, target, cw, pixel_weight=pw)
+        assert math.isclose(float(got), num / den, rel_tol=1e-12)
+        ones = masked_cross_entropy(logits, target, cw, pixel_weight=torch.ones_like(pw))
+        assert torch.allclose(ones, masked_cross_entropy(logits, target, cw))
+    zero = masked_cross_entropy(logits, torch.full((2, 4, 8), 2), pixel_weight=pw)
+    assert zero.item() == 0
+
+
+def _components_reference(mask: np.ndarray) -> np.ndarray:
+    """8-connected components by a plain flood fill (labels 1..K, 0 off the mask)."""
+    out = np.zeros(mask.shape, int)
+    k = 0
+    for start in zip(*np.nonzero(mask), strict=True):
+        if out[start]:
+            continue
+        k += 1
+        stack = [start]
+        out[start] = k
+        while stack:
+            i, j = stack.pop()
+            for di in (-1, 0, 1):
+                for dj in (-1, 0, 1):
+                    a, b = i + di, j + dj
+                    if (0 <= a < mask.shape[0] and 0 <= b < mask.shape[1] and mask[a, b]
+                            and not out[a, b]):
+                        out[a, b] = k
+                        stack.append((a, b))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("exponent,cap", [(1.0, 1e9), (0.5, 1e9), (1.0, 3.0), (0.25, 2.0)])
+def test_object_pixel_weights_match_a_flood_fill_reference(seed, exponent, cap):
+    rng = np.random.default_rng(seed)
+    target = rng.choice([0, 1, 2], size=(3, 12, 20), p=[0.55, 0.3, 0.15])
+    target[2] = 0
+    target[2, 3:6, 4:9] = 1  # one object only: weights stay 1
+    got = object_pixel_weights(target, exponent, cap)
+    assert got.dtype == np.float32 and got.shape == target.shape
+    for n in range(3):
+        comp = _components_reference(target[n] == 1)
+        expect = np.ones(target[n].shape)
+        sizes = np.array([(comp == k).sum() for k in range(1, comp.max() + 1)], float)
+        if len(sizes) > 1:
+            share = sizes ** -exponent * sizes.sum() / (sizes ** (1 - exponent)).sum()
+            for k, w in enumerate(share, 1):
+                expect[comp == k] = min(w, cap)
+        np.testing.assert_allclose(got[n], expect, rtol=1e-6)
+        dyn = target[n] == 1
+        if cap > 1e6:  # no cap: the dynamic pixels keep their total weight
+            assert math.isclose(got[n][dyn].sum(), dyn.sum(), rel_tol=1e-5)
+        if exponent == 1.0 and cap > 1e6:  # every object the same total weight
+            totals = [got[n][comp == k].sum() for k in range(1, comp.max() + 1)]
+            np.testing.assert_allclose(totals, totals[0], rtol=1e-5)
+    assert (object_pixel_weights(target, 0.0, cap) == 1).all()
+    assert (object_pixel_weights(np.zeros((1, 4, 4), int), exponent, cap) == 1).all()
 
 
 def test_masked_cross_entropy_matches_torch_and_survives_all_ignored():
@@ -335,3 +409,13 @@ def test_training_with_the_lovasz_loss_runs(seq):
     hist = t.fit()
     assert np.isfinite(hist[0]["loss"]) and t.meta()["train_config"]["loss"] == \
         "cross-entropy+lovasz"
+
+
+def test_object_balance_changes_the_loss_and_is_kept_in_the_meta(seq):
+    train, val = _sets(seq)
+    losses = []
+    for balance in (0.0, 1.0):
+        t = Trainer(_cfg(epochs=1, object_balance=balance), train, val)
+        losses.append(t.fit()[0]["loss"])
+        assert t.meta()["train_config"]["object_balance"] == balance
+    assert np.isfinite(losses).all() and losses[0] != losses[1]

@@ -18,7 +18,7 @@ TRAINING_OPTIONS = {
     "augment_per_image": "augment_per_image", "crop_width": "crop_width",
     "model_kwargs": "model_kwargs",
     "insert_objects": "insert",  # --insert-objects sets insert.enabled
-    "init_from": "init_from", "loss": "loss",
+    "init_from": "init_from", "loss": "loss", "object_balance": "object_balance",
 }
 #: CLI option name -> field of TrainRunConfig
 RUN_OPTIONS = {name: name for name in (
@@ -119,6 +119,10 @@ def train(
     loss: str = typer.Option(None, help="cross-entropy (the paper) or cross-entropy+lovasz "
                              "(plus the Lovász-softmax surrogate of 1 − IoU). "
                              "(default: cross-entropy)"),
+    object_balance: float = typer.Option(None, help="Share the dynamic pixels' loss weight "
+                                         "out among each image's objects as size^-x: 0 per "
+                                         "pixel (the paper), 1 every object alike. "
+                                         "(default: 0)"),
     class_weights: str = typer.Option(None, help="Loss weights of static/dynamic: none, auto "
                                       "(inverse pixel frequency) or two numbers 'w0,w1'. "
                                       "(default: none)"),
@@ -185,6 +189,7 @@ def train(
 
     given = dict(model=model, epochs=epochs, batch_size=batch_size, lr=lr,
                  weight_decay=weight_decay, class_weights=class_weights, seed=seed, loss=loss,
+                 object_balance=object_balance,
                  device=device, workers=workers, threads=threads, normalize=normalize,
                  augment=augment,
                  origin_shifts=origin_shifts, augment_per_image=augment_per_image,

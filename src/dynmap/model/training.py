@@ -11,8 +11,9 @@ No file I/O: the pipeline (:mod:`dynmap.pipeline.train`) reads scans through a
   ``lr · (1 − it / total)^0.9``.
 * **Loss:** cross entropy over pixels, label 2 ignored, optional class weights (``none``,
   ``auto`` = inverse frequency ``n / (2 n_c)`` over the training set's labelled pixels, or two
-  given numbers); the mean is over labelled pixels (weighted), so a batch without any
-  labelled pixel contributes 0 instead of NaN.
+  given numbers), optionally the dynamic pixels' weight shared out among each image's
+  objects (``object_balance``, :func:`object_pixel_weights`); the mean is over labelled
+  pixels (weighted), so a batch without any labelled pixel contributes 0 instead of NaN.
 * **Normalisation:** per-channel means over the valid pixels of the training scans (the
   un-shifted, un-augmented images in the evaluation view: the camera window for box labels,
   the full 360° image otherwise), subtracted from every pixel, empty ones included (METHOD.md
@@ -95,6 +96,13 @@ class TrainConfig(Strict):
     lr_power: float = Field(0.9, ge=0, description="Power of the polynomial decay.")
     weight_decay: float = Field(5e-4, ge=0, description="L2 weight decay.")
     class_weights: str = Field("none", description="none, auto (inverse frequency) or w0,w1.")
+    object_balance: float = Field(
+        0.0, ge=0, le=1, description="Share the dynamic pixels' loss weight out among the "
+        "objects of each image as size^-object_balance (0: per pixel, the paper; 1: every "
+        "object alike), so small and far objects are not drowned by near cars (see "
+        "object_pixel_weights).")
+    object_weight_cap: float = Field(20.0, ge=1, description="Largest loss weight one pixel "
+                                     "gets from object_balance.")
     seed: int = Field(0, description="Seed of the weights, data order and augmentations.")
     device: str = Field("cpu", pattern=r"^(cpu|auto|cuda(:\d+)?)$",
                         description="cpu, cuda, cuda:N or auto.")
@@ -522,16 +530,64 @@ def _all_sum(values: np.ndarray, ctx: DistContext, device: torch.device) -> np.n
 
 
 def masked_cross_entropy(logits: torch.Tensor, target: torch.Tensor,
-                         weight: torch.Tensor | None = None, ignore: int = 2) -> torch.Tensor:
-    """Mean cross entropy over pixels whose label is not ``ignore`` (weighted mean with
-    ``weight``); 0 (with a gradient path) when no pixel is labelled."""
-    total = F.cross_entropy(logits, target, weight=weight, ignore_index=ignore, reduction="sum")
+                         weight: torch.Tensor | None = None, ignore: int = 2,
+                         pixel_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean cross entropy over pixels whose label is not ``ignore`` (weighted mean with the
+    class weights ``weight`` (C,) times the per-pixel weights ``pixel_weight`` (N, H, W));
+    0 (with a gradient path) when no pixel is labelled."""
     keep = target != ignore
-    if weight is None:
-        denom = keep.sum().to(total.dtype)
-    else:
-        denom = weight[target[keep]].sum()
+    if pixel_weight is None:
+        total = F.cross_entropy(logits, target, weight=weight, ignore_index=ignore,
+                                reduction="sum")
+        if weight is None:
+            denom = keep.sum().to(total.dtype)
+        else:
+            denom = weight[target[keep]].sum()
+        return total / denom.clamp_min(1e-12)
+    per_pixel = F.cross_entropy(logits, target, weight=weight, ignore_index=ignore,
+                                reduction="none")  # class weight included, 0 where ignored
+    w = pixel_weight.to(per_pixel.dtype)
+    total = (per_pixel * w).sum()
+    class_w = 1.0 if weight is None else weight[target.clamp(0, len(weight) - 1)]
+    denom = (w * class_w * keep).sum()
     return total / denom.clamp_min(1e-12)
+
+
+def object_pixel_weights(target: np.ndarray, exponent: float, cap: float,
+                         dynamic: int = 1) -> np.ndarray:
+    """Per-pixel loss weights that balance the movable objects of each image.
+
+    Pooled over pixels, one car beside the sensor outweighs every pedestrian and distant car
+    of the training set together (thousands of pixels against tens), so a network can leave
+    the small ones static at almost no cost. Here, per image, the dynamic pixels are split
+    into 8-connected components (each ≈ one object, or a few that touch in the image); a
+    component of n pixels gets the weight ∝ n^-exponent, scaled so the image's dynamic pixels
+    keep their total weight (the static/dynamic balance is unchanged, only shared out among
+    the objects differently), then capped at ``cap``. Other pixels weigh 1.
+
+    Args:
+        target: (N, H, W) integer labels (``dynamic`` marks movable pixels; others any value).
+        exponent: 0 = every pixel alike (all weights 1), 1 = every object alike.
+        cap: largest weight a pixel may get (≥ 1).
+    Returns:
+        (N, H, W) float32 weights.
+    """
+    from scipy import ndimage
+
+    weights = np.ones(target.shape, np.float32)
+    if exponent == 0:
+        return weights
+    eight = np.ones((3, 3), bool)
+    for i in range(target.shape[0]):
+        components, count = ndimage.label(target[i] == dynamic, structure=eight)
+        if count < 2:
+            continue  # one object (or none): nothing to share out
+        sizes = np.bincount(components.ravel())[1:].astype(np.float64)
+        raw = sizes ** -exponent
+        per_pixel = raw * sizes.sum() / (raw * sizes).sum()
+        lookup = np.concatenate([[1.0], np.minimum(per_pixel, cap)]).astype(np.float32)
+        weights[i] = lookup[components]
+    return weights
 
 
 def _lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
@@ -723,8 +779,13 @@ class Trainer:
         for b, (x, y) in enumerate(loader):
             x = x.to(self.device, non_blocking=True)
             y = y.to(self.device, non_blocking=True)
+            pixel_weight = None
+            if cfg.object_balance > 0:
+                pixel_weight = torch.from_numpy(object_pixel_weights(
+                    y.cpu().numpy(), cfg.object_balance, cfg.object_weight_cap)).to(self.device)
             logits = self.model(x)
-            loss = masked_cross_entropy(logits, y, self.class_weights)
+            loss = masked_cross_entropy(logits, y, self.class_weights,
+                                        pixel_weight=pixel_weight)
             if self.config.loss == "cross-entropy+lovasz":
                 loss = loss + lovasz_softmax(logits, y)
             self.optimizer.zero_grad(set_to_none=True)
