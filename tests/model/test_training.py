@@ -150,6 +150,32 @@ def test_scan_images_split_between_processes_and_workers(seq):
     assert x.dtype == torch.float32 and y.dtype == torch.int64 and x.shape[1:] == (2, 16, 256)
 
 
+def test_channel_dropout_blanks_only_that_channel_of_some_images(seq):
+    train, _ = _sets(seq, train=(0, 1, 2, 3), val=())
+    cfg = _cfg().sample_config(use_rings=True)
+    means, stds = np.array([2.0, 0.3]), np.array([1.5, 0.2])
+    plain = ScanImages(train, cfg, 0, means, stds, shuffle_buffer=0)
+    none = ScanImages(train, cfg, 0, means, stds, shuffle_buffer=0,
+                      channel_dropout={"intensity": 0.0})
+    half = ScanImages(train, cfg, 0, means, stds, shuffle_buffer=0,
+                      channel_dropout={"intensity": 0.5})
+    a, b, c = list(plain), list(none), list(half)
+    assert all(torch.equal(x[0], y[0]) for x, y in zip(a, b, strict=True))
+    blanked = 0
+    empty = -means[1] / stds[1]  # an empty pixel's normalised value
+    for (xa, ya), (xc, yc) in zip(a, c, strict=True):
+        assert torch.equal(ya, yc) and torch.equal(xa[0], xc[0])  # rangeDiff, labels kept
+        if not torch.equal(xa[1], xc[1]):
+            blanked += 1
+            values = set(np.round(xc[1].numpy().ravel(), 5).tolist())
+            assert values <= {0.0, round(float(empty), 5)}  # valid pixels at the mean
+    assert 0.2 * len(a) < blanked < 0.8 * len(a)
+    with pytest.raises(ValueError, match="channel_dropout"):
+        _cfg(channel_dropout={"range": 0.5})
+    with pytest.raises(ValueError, match="channel_dropout"):
+        _cfg(channel_dropout={"intensity": 1.5})
+
+
 def test_masked_cross_entropy_with_pixel_weights_matches_a_plain_sum():
     g = torch.Generator().manual_seed(3)
     logits = torch.randn(2, 2, 4, 8, generator=g, dtype=torch.float64)

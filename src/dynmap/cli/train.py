@@ -19,6 +19,7 @@ TRAINING_OPTIONS = {
     "model_kwargs": "model_kwargs",
     "insert_objects": "insert",  # --insert-objects sets insert.enabled
     "init_from": "init_from", "loss": "loss", "object_balance": "object_balance",
+    "channel_dropout": "channel_dropout",
 }
 #: CLI option name -> field of TrainRunConfig
 RUN_OPTIONS = {name: name for name in (
@@ -48,6 +49,22 @@ def _mix_sources(values: list[str] | None, bank: bool = True) -> list[dict]:
             fail(f"--mix {item}: training needs labelled data (kitti-object or semantickitti), "
                  f"the folder looks like {fmt!r}")
         out.append({"data": path, "format": fmt, "ratio": ratio, "bank": bank})
+    return out
+
+
+def _channel_dropout(values: list[str] | None) -> dict | None:
+    """``NAME:P`` items (e.g. ``intensity:0.3``) → {name: probability}."""
+    if not values:
+        return None
+    out = {}
+    for item in values:
+        name, sep, raw = item.rpartition(":")
+        try:
+            out[name.strip()] = float(raw)
+        except ValueError:
+            name = ""
+        if not sep or not name.strip():
+            fail(f"--channel-dropout must look like CHANNEL:PROBABILITY, got {item!r}")
     return out
 
 
@@ -119,6 +136,10 @@ def train(
     loss: str = typer.Option(None, help="cross-entropy (the paper) or cross-entropy+lovasz "
                              "(plus the Lovász-softmax surrogate of 1 − IoU). "
                              "(default: cross-entropy)"),
+    channel_dropout: list[str] = typer.Option(None, help="CHANNEL:P, repeatable: each "
+                                              "training image shows CHANNEL as its mean with "
+                                              "probability P (modality dropout), e.g. "
+                                              "intensity:0.3. (default: none)"),
     object_balance: float = typer.Option(None, help="Share the dynamic pixels' loss weight "
                                          "out among each image's objects as size^-x: 0 per "
                                          "pixel (the paper), 1 every object alike. "
@@ -190,6 +211,7 @@ def train(
     given = dict(model=model, epochs=epochs, batch_size=batch_size, lr=lr,
                  weight_decay=weight_decay, class_weights=class_weights, seed=seed, loss=loss,
                  object_balance=object_balance,
+                 channel_dropout=_channel_dropout(channel_dropout),
                  device=device, workers=workers, threads=threads, normalize=normalize,
                  augment=augment,
                  origin_shifts=origin_shifts, augment_per_image=augment_per_image,

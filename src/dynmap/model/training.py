@@ -55,7 +55,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, IterableDataset, get_worker_info
 
@@ -103,6 +103,10 @@ class TrainConfig(Strict):
         "object_pixel_weights).")
     object_weight_cap: float = Field(20.0, ge=1, description="Largest loss weight one pixel "
                                      "gets from object_balance.")
+    channel_dropout: dict[str, float] = Field(
+        default_factory=dict, description="Modality dropout: channel name -> probability "
+        "that a training image shows that channel as its mean on every valid pixel, so the "
+        "network cannot lean on one channel alone (e.g. {intensity: 0.3}).")
     seed: int = Field(0, description="Seed of the weights, data order and augmentations.")
     device: str = Field("cpu", pattern=r"^(cpu|auto|cuda(:\d+)?)$",
                         description="cpu, cuda, cuda:N or auto.")
@@ -136,6 +140,16 @@ class TrainConfig(Strict):
     @classmethod
     def _channels(cls, v: list[str]) -> list[str]:
         return list(check_channels(v))
+
+    @model_validator(mode="after")
+    def _dropout(self) -> TrainConfig:
+        for name, q in self.channel_dropout.items():
+            if name not in self.channels:
+                raise ValueError(f"channel_dropout names {name!r}, not one of the channels "
+                                 f"{self.channels}")
+            if not 0.0 <= q <= 1.0:
+                raise ValueError(f"channel_dropout[{name!r}] must lie in [0, 1], got {q}")
+        return self
 
     @field_validator("class_weights")
     @classmethod
@@ -336,8 +350,16 @@ class ScanImages(IterableDataset):
     def __init__(self, scans: ScanSet | TrainingScans, config: SampleConfig, seed: int,
                  means: np.ndarray | None, stds: np.ndarray | None, rank: int = 0,
                  world: int = 1, shuffle_buffer: int = 40,
-                 insertion: Insertion | None = None) -> None:
+                 insertion: Insertion | None = None,
+                 channel_dropout: dict[str, float] | None = None) -> None:
+        """``channel_dropout``: channel name → probability that an image shows that channel
+        as its training mean on every valid pixel (modality dropout; drawn from the scan's
+        generator after its images, so no draw is made without it)."""
         super().__init__()
+        self.dropout = [(config.channels.index(c), float(q))
+                        for c, q in (channel_dropout or {}).items() if q > 0]
+        if self.dropout and means is None:
+            raise ValueError("channel dropout needs the channel means")
         if isinstance(scans, ScanSet):
             scans = TrainingScans.single(scans)
         self.scans, self.config, self.seed = scans, config, int(seed)
@@ -393,7 +415,12 @@ class ScanImages(IterableDataset):
             for s in scan_samples(points, intensity, labels, source.sensor, self.views[j],
                                   self.config, rng, ring, self.insertion,
                                   scan_key(j, source.indices[k])):
-                x = normalize_channels(s.channels, self.means, self.stds)
+                channels = s.channels
+                for c, q in self.dropout:
+                    if rng.random() < q:  # the image without this channel's information
+                        channels = channels.copy() if channels is s.channels else channels
+                        channels[c][s.valid] = self.means[c]
+                x = normalize_channels(channels, self.means, self.stds)
                 buf.append((torch.from_numpy(np.ascontiguousarray(x)),
                             torch.from_numpy(s.labels.astype(np.int64))))
             while len(buf) > self.shuffle_buffer:
@@ -718,7 +745,7 @@ class Trainer:
             self.insertion = Insertion(config.insert, bank)
         self.data = ScanImages(train, self.sample_config, config.seed, self.means, self.stds,
                                self.ctx.rank, self.ctx.world, config.shuffle_buffer,
-                               self.insertion)
+                               self.insertion, config.channel_dropout)
         self.batches_per_epoch = self.data.batches(config.batch_size, config.workers)
         self.total_iters = max(1, config.epochs * self.batches_per_epoch)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=config.lr,
