@@ -8,10 +8,11 @@ SemanticKITTI ``sequences/00``, where present), simulates scans of the ``parking
 counts, the ground's intensity (and its share of zeros) by range band, the ground's
 intensity ratio across the seam of the two laser blocks, the laser-to-laser spread of the
 mean intensity and its correlation with the training scans' pattern, and points per laser
-next to the seam. The last columns are the factor
-between each simulated figure and the real reference, the mean over the sources of their
-means (1.00 = equal; the realism test asks for <= 1.5 on points, fill ratio, range
-histogram, intensity mean and spread).
+next to the seam; then the intensity of the movable objects (cars, pedestrians, cyclists:
+points inside the training frames' boxes against the simulated objects' points). The last
+columns are the factor between each simulated figure and the real reference, the mean over
+the sources of their means (1.00 = equal; the realism test asks for <= 1.5 on points, fill
+ratio, range histogram, intensity mean and spread).
 
 Pictures (``--out``, default ``results/sim_vs_real``): ``ring_intensity.png`` (mean
 intensity, share of zeros and points per laser, real vs simulated, and the laser-to-laser
@@ -40,12 +41,16 @@ from dynmap.sensors import HDL64E
 from dynmap.sim.lidar import simulate_scan
 from dynmap.sim.realism import (
     COMPARED,
+    OBJECT_TYPES,
     agreement,
     derived_statistics,
     fit_block_gain,
     fit_ego_mask,
     fit_laser_response,
+    frames_object_intensities,
     ground_profile,
+    intensity_summary,
+    labelled_object_intensities,
     laser_deviation,
     mean_statistics,
     reference_statistics,
@@ -61,6 +66,8 @@ SOURCES = {"KITTI object train": "kitti_object_train/training/velodyne",
            "KITTI object": "kitti_object/training/velodyne",
            "SemanticKITTI 00": "semantickitti/sequences/00/velodyne"}
 FIT_SOURCE = "KITTI object train"
+#: Box-labelled training frames whose objects' intensities the simulated objects are held to.
+OBJECT_SOURCES = ("kitti_object_train/training", "kitti_object_fovcrop/training")
 SCENES = ("parking-lot", "street")
 
 
@@ -74,13 +81,42 @@ def real_statistics(root: Path = SHARED) -> dict[str, list[dict]]:
     return out
 
 
-def sim_statistics(scene: str, scans: int, seed: int = 0, duration: float = 20.0) -> list[dict]:
-    """Statistics of ``scans`` scans spread over a ``duration`` s recording of ``scene``."""
+def real_object_intensities(root: Path = SHARED) -> dict[str, np.ndarray]:
+    """Intensities inside the training frames' KITTI boxes, per :data:`OBJECT_TYPES` name."""
+    from dynmap.io.readers import open_dataset
+
+    readers = [open_dataset(root / sub, "kitti-object") for sub in OBJECT_SOURCES
+               if (root / sub / "label_2").is_dir()]
+    return frames_object_intensities(r[k] for r in readers for k in range(len(r)))
+
+
+def sim_statistics(scene: str, scans: int, seed: int = 0, duration: float = 20.0
+                   ) -> tuple[list[dict], dict[str, np.ndarray]]:
+    """Statistics of ``scans`` scans spread over a ``duration`` s recording of ``scene``,
+    and the intensities of their movable objects per :data:`OBJECT_TYPES` name."""
     world = build_scene(scene, seed, duration=duration)
     times = np.linspace(0.0, duration - 0.1, scans)
-    return [scan_statistics(s.points, s.intensity) for s in
-            (simulate_scan(world, float(t), index=int(round(t * 10)), seed=seed)
-             for t in times)]
+    stats, objects = [], {name: [] for name in OBJECT_TYPES}
+    for t in times:
+        s = simulate_scan(world, float(t), index=int(round(t * 10)), seed=seed)
+        stats.append(scan_statistics(s.points, s.intensity))
+        for name, v in labelled_object_intensities(s.labels, s.intensity).items():
+            objects[name].append(v)
+    return stats, {k: np.concatenate(v) for k, v in objects.items()}
+
+
+def object_table(columns: dict[str, dict[str, np.ndarray]]) -> str:
+    """Markdown table: the movable objects' intensity (median, 10th / 90th percentile, share
+    of zeros, points) per source and type."""
+    lines = ["| source | type | points | median | p10 | p90 | = 0 |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for source, per_type in columns.items():
+        for name, values in per_type.items():
+            s = intensity_summary(values)
+            if s["count"]:
+                lines.append(f"| {source} | {name} | {s['count']:,} | {s['median']:.2f} | "
+                             f"{s['p10']:.2f} | {s['p90']:.2f} | {s['zero']:.2f} |")
+    return "\n".join(lines)
 
 
 ROWS = [("points", "points per scan", "{:,.0f}"), ("fill_ratio", "fill ratio 64x2048", "{:.3f}"),
@@ -260,8 +296,11 @@ def main() -> int:
     ref = "real (mean of sources)"
     columns[ref] = _with_derived(reference_statistics(real))
     worst = 0.0
+    objects = {"KITTI object train + fovcrop (boxes)": real_object_intensities()}
     for scene in SCENES:
-        stats = mean_statistics(sim_statistics(scene, args.scans, args.seed))
+        per_scan, objects[f"sim {scene} ({args.scans})"] = sim_statistics(
+            scene, args.scans, args.seed)
+        stats = mean_statistics(per_scan)
         columns[f"sim {scene} ({args.scans})"] = _with_derived(stats)
         worst = max(worst, max(agreement(stats, columns[ref]).values()))
     fit_col = next((n for n in columns if n.startswith(FIT_SOURCE)), ref)
@@ -270,6 +309,8 @@ def main() -> int:
         st["laser_corr"] = float(np.corrcoef(laser_deviation(st), pattern)[0, 1])
     print(markdown_table(columns, ref))
     print(f"\nlargest factor on the compared statistics: {worst:.2f} (limit 1.5)")
+    print("\nMovable objects' intensity (real: points inside the training frames' boxes):\n")
+    print(object_table(objects))
     args.out.mkdir(parents=True, exist_ok=True)
     pictured = {k: v for k, v in columns.items() if k != ref}
     for p in (plot_rings(pictured, args.out / "ring_intensity.png"),

@@ -9,10 +9,14 @@ from dynmap.io.kitti import read_bin
 from dynmap.sim.lidar import simulate_scan
 from dynmap.sim.realism import (
     COMPARED,
+    OBJECT_TYPES,
     agreement,
     derived_statistics,
+    frames_object_intensities,
     ground_profile,
     hist_quantile,
+    intensity_summary,
+    labelled_object_intensities,
     laser_deviation,
     mean_statistics,
     reference_statistics,
@@ -120,3 +124,49 @@ def test_simulated_lasers_match_the_real_training_scans(shared_data):
     assert b["seam_ratio"] == pytest.approx(a["seam_ratio"], rel=0.1)
     for key in ("ground_zero_30_40", "ground_zero_40_60", "ground_4_11", "ground_12_20"):
         assert agreement(b, a, [key])[key] < 1.5, key
+
+
+def test_object_intensity_statistics():
+    v = np.array([0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8])
+    s = intensity_summary(v)
+    assert s["count"] == 10 and s["zero"] == 0.2
+    assert s["median"] == pytest.approx(np.median(v)) and s["p90"] == pytest.approx(
+        np.percentile(v, 90))
+    assert np.isnan(intensity_summary(np.zeros(0))["median"])
+    labels = np.array([10, 252, 30, 254, 31, 253, 40, 11], np.uint16)
+    got = labelled_object_intensities(labels, np.arange(8, dtype=np.float32))
+    assert {k: v.tolist() for k, v in got.items()} == {
+        "car": [0, 1], "pedestrian": [2, 3], "cyclist": [4, 5]}
+
+
+def _real_training_object_intensities(shared_data):
+    from dynmap.io.readers import open_dataset
+
+    readers = [open_dataset(shared_data / sub, "kitti-object")
+               for sub in ("kitti_object_train/training", "kitti_object_fovcrop/training")
+               if (shared_data / sub / "label_2").is_dir()]
+    return frames_object_intensities(r[k] for r in readers for k in range(len(r)))
+
+
+@pytest.mark.realdata
+def test_simulated_people_and_cars_return_like_the_real_training_objects(shared_data):
+    """The network leans on intensity (README, modality study): simulated people darker
+    than real ones teach it that real people are static. The simulated pedestrians' and
+    cars' intensities must match those inside the training frames' boxes."""
+    real = _real_training_object_intensities(shared_data)
+    if len(real["pedestrian"]) < 200:
+        pytest.skip("no real training frames with pedestrians found")
+    sim = {name: [] for name in OBJECT_TYPES}
+    for scene, seed in (("street", 2), ("parking-lot", 0)):
+        world = build_scene(scene, seed=seed, duration=20.0)
+        for t in (2.0, 8.0, 14.0):
+            s = simulate_scan(world, t, index=int(t * 10), seed=seed)
+            for name, v in labelled_object_intensities(s.labels, s.intensity).items():
+                sim[name].append(v)
+    r = {k: intensity_summary(v) for k, v in real.items()}
+    s = {k: intensity_summary(np.concatenate(v)) for k, v in sim.items()}
+    assert s["pedestrian"]["count"] > 300
+    for key, tol in (("median", 0.06), ("p90", 0.08), ("zero", 0.05)):
+        assert abs(s["pedestrian"][key] - r["pedestrian"][key]) < tol, (key, s, r)
+    for key, tol in (("median", 0.05), ("p90", 0.08), ("zero", 0.12)):
+        assert abs(s["car"][key] - r["car"][key]) < tol, (key, s, r)

@@ -20,7 +20,11 @@ large ambient share k of rough surfaces. The constants were set against per-clas
 per-range statistics of real SemanticKITTI scans (road ~0.21, sidewalk ~0.30, building ~0.43,
 vegetation ~0.33, car ~0.15 with ~45 % zeros; flat to ~30 m, then falling, ground mostly 0
 beyond ~35 m); lane markings read 0.45-0.65 on the KITTI object training scans (the top
-percent of the ground's intensities 5-15 m away).
+percent of the ground's intensities 5-15 m away). People's fabric and skin are set so that
+simulated pedestrians read like the points inside the training frames' pedestrian boxes
+(median 0.36, 10th-90th percentile 0.15-0.59, 7 % zeros; with the earlier 0.28 they read
+0.23, darker than real vegetation, which taught the network that real people are static);
+``benchmarks/sim_vs_real.py`` prints both.
 """
 
 from __future__ import annotations
@@ -84,8 +88,8 @@ MATERIALS: tuple[Material, ...] = (
     Material("tyre", 0.06, 0.02, ambient=0.5, rel_noise=0.5, p_zero=0.45, p_drop=0.05),
     Material("retroreflector", 0.85, 0.08, ambient=0.8, exponent=0.5, rel_noise=0.12,
              p_zero=0.0),
-    Material("fabric", 0.28, 0.08, ambient=0.5, rel_noise=0.3, p_zero=0.05),
-    Material("skin", 0.30, 0.05, ambient=0.5, rel_noise=0.25, p_zero=0.03),
+    Material("fabric", 0.42, 0.12, ambient=0.5, rel_noise=0.3, p_zero=0.05),
+    Material("skin", 0.44, 0.05, ambient=0.5, rel_noise=0.25, p_zero=0.03),
     Material("bike_metal", 0.20, 0.05, ambient=0.3, exponent=2.0, rel_noise=0.4, p_zero=0.30),
     Material("fence", 0.30, 0.05, ambient=0.6, rel_noise=0.35, p_zero=0.05),
     Material("truck_body", 0.38, 0.10, ambient=0.45, exponent=1.5, rel_noise=0.3, p_zero=0.10),

@@ -382,3 +382,69 @@ def fit_ego_mask(coverage: np.ndarray, elevations_deg, first_ring: int = 36,
     return [(round(180.0 - (c1 + 1) * step, 2), round(180.0 - c0 * step, 2),
              round(float(edge[top]), 2), round(float(edge[bottom + 1]), 2))
             for c0, c1, top, bottom in sorted(done, key=lambda b: (b[2], b[0]))]
+
+
+# ----------------------------------------------------------------------------- movable objects
+
+#: Movable types whose returns are compared: (KITTI object box types, SemanticKITTI classes of
+#: the same things, parked and moving).
+OBJECT_TYPES: dict[str, tuple[tuple[str, ...], tuple[int, ...]]] = {
+    "car": (("Car",), (10, 252)),
+    "pedestrian": (("Pedestrian", "Person_sitting"), (30, 254)),
+    "cyclist": (("Cyclist",), (31, 253)),
+}
+
+
+def intensity_summary(values: np.ndarray) -> dict[str, float]:
+    """Median, 10th and 90th percentile and share of zeros of (N,) intensities in [0, 1]
+    (NaN for an empty array; ``count`` = N)."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        return {"count": 0, "median": np.nan, "p10": np.nan, "p90": np.nan, "zero": np.nan}
+    p10, med, p90 = np.percentile(v, [10, 50, 90])
+    return {"count": len(v), "median": float(med), "p10": float(p10), "p90": float(p90),
+            "zero": float(np.mean(v == 0))}
+
+
+def labelled_object_intensities(labels: np.ndarray, intensity: np.ndarray
+                                ) -> dict[str, np.ndarray]:
+    """Per :data:`OBJECT_TYPES` name, the intensities of the points whose (N,) SemanticKITTI
+    class is one of that type's classes (simulated or SemanticKITTI scans)."""
+    return {name: intensity[np.isin(labels, classes)]
+            for name, (_, classes) in OBJECT_TYPES.items()}
+
+
+def boxed_object_intensities(points: np.ndarray, intensity: np.ndarray, objects, calib,
+                             min_points: int = 5) -> dict[str, np.ndarray]:
+    """Per :data:`OBJECT_TYPES` name, the intensities of the points inside the KITTI object
+    boxes of that type (boxes as labelled, not grown; boxes with fewer than ``min_points``
+    points left out).
+
+    Args:
+        points: (N, 3) float32, sensor frame [m]; intensity: (N,) in [0, 1].
+        objects: the frame's :class:`~dynmap.io.kitti.ObjectLabel` list; calib: its
+            :class:`~dynmap.io.kitti.KittiCalib`.
+    """
+    from dynmap.model.labels import in_box, velo_to_rect
+
+    rect = velo_to_rect(points, calib)
+    out: dict[str, list[np.ndarray]] = {name: [] for name in OBJECT_TYPES}
+    for obj in objects:
+        name = next((n for n, (types, _) in OBJECT_TYPES.items() if obj.type in types), None)
+        if name is None:
+            continue
+        inside = in_box(rect, obj, grow=0.0)
+        if inside.sum() >= min_points:
+            out[name].append(intensity[inside])
+    return {n: np.concatenate(v) if v else np.zeros(0, np.float32) for n, v in out.items()}
+
+
+def frames_object_intensities(frames) -> dict[str, np.ndarray]:
+    """:func:`boxed_object_intensities` pooled over box-labelled frames (any iterable of
+    :class:`~dynmap.io.frame.Frame` with ``objects`` and ``calib``), per type name."""
+    out: dict[str, list[np.ndarray]] = {name: [] for name in OBJECT_TYPES}
+    for f in frames:
+        for name, v in boxed_object_intensities(f.points, f.intensity, f.objects,
+                                                 f.calib).items():
+            out[name].append(v)
+    return {n: np.concatenate(v) if v else np.zeros(0, np.float32) for n, v in out.items()}
