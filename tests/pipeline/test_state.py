@@ -28,7 +28,7 @@ def _gt_cells(state: RunState) -> int:
     return sum(len(gt) for gt in state.gt.values())
 
 
-def _same(a: RunState, b: RunState) -> None:
+def _same(a: RunState, b: RunState, timer: bool = True) -> None:
     for name in a.grids:
         ca, cb = a.grids[name].to_cells(), b.grids[name].to_cells()
         for field in ("keys", "alpha", "beta", "sum_p", "end_count"):
@@ -37,6 +37,8 @@ def _same(a: RunState, b: RunState) -> None:
     for objective in a.gt:
         for x, y in zip(a.gt[objective].counts(), b.gt[objective].counts(), strict=True):
             np.testing.assert_array_equal(x, y)
+    if timer:
+        assert dict(a.timer.samples) == dict(b.timer.samples)
 
 
 def test_checkpoint_parts_replay_bit_for_bit_and_stay_bounded(tmp_path):
@@ -55,13 +57,28 @@ def test_checkpoint_parts_replay_bit_for_bit_and_stay_bounded(tmp_path):
             grid.insert_world(pts, origin, p)
         _add_truth(state, pts, truth)
         state.scans += 1
+        state.timer.add("insertion", 0.01 * k + 1e-7)
+        if k % 3 == 0:  # a stage without a sample every scan
+            state.timer.add("scoring", 0.5 + k)
+        # the network one scan ahead (it runs beside the insertion): not saved yet
+        state.timer.samples["network"] = [0.02 * j for j in range(k + 2)]
+        state.timer.add("checkpoint write", 1.0)  # never saved
         state.save(folder, k + 1, cfg)
-        parts = json.loads((folder / "state.json").read_text())["parts"]
+        saved_state = json.loads((folder / "state.json").read_text())
+        assert "timer" not in saved_state  # the samples live in the parts
+        parts = saved_state["parts"]
+        with np.load(folder / parts[-1]) as part:  # only the samples since the last part
+            if len(parts) > 1:
+                assert part["timer/insertion"].tolist() == [0.01 * k + 1e-7]
+            assert "timer/checkpoint write" not in part.files
         assert sorted(f.name for f in folder.glob("part-*.npz")) == sorted(parts)
         sizes.append(sum((folder / f).stat().st_size for f in parts))
         loaded, nxt = RunState.load(folder, cfg, methods)
         assert nxt == k + 1 and loaded.scans == k + 1
-        _same(state, loaded)
+        want = {st: v[:k + 1] for st, v in state.timer.samples.items()
+                if not st.startswith("checkpoint")}
+        assert dict(loaded.timer.samples) == want
+        _same(state, loaded, timer=False)
         if k == 6:  # a part holds only what changed: far less than the whole state
             last = json.loads((folder / "state.json").read_text())["parts"][-1]
             total = sum(g.num_cells for g in state.grids.values()) + _gt_cells(state)

@@ -13,8 +13,9 @@ Checkpoint folder: ``part-NNNN.npz`` files, each the cells that changed since th
 before (of every grid, :meth:`CountingGrid.changed_cells`, and of the ground truth under
 each objective, :meth:`CellLabelCounts.changes_since`), uncompressed, so a checkpoint
 costs what the last ``checkpoint_every`` scans changed, not the whole map; and
-``state.json`` (counters, timings, figures, the run's config and the parts that make the
-checkpoint, in order), written last, so that it names a complete checkpoint. Every file is
+``state.json`` (counters, figures, the run's config and the parts that make the checkpoint,
+in order; the per-scan timings go into the parts, each the samples since the last), written
+last, so that it names a complete checkpoint. Every file is
 written atomically. Loading replays the parts in order (each sets its cells' values: the
 latest wins), so the resumed maps are the saved ones bit for bit. Once the parts hold more
 than twice the cells of the whole state, the next checkpoint writes everything into one part
@@ -122,6 +123,8 @@ class RunState:
     parts: list[str] = field(default_factory=list)
     part_cells: int = 0
     gt_epoch: dict[str, int] = field(default_factory=dict)
+    #: per timer stage, how many of its samples the parts hold
+    timer_saved: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.gt is None:
@@ -189,6 +192,16 @@ class RunState:
             arrays.update({f"gt/{objective}/cells": gt_cells.astype(np.int32),
                            f"gt/{objective}/n_static": n_sta,
                            f"gt/{objective}/n_dynamic": n_dyn})
+        if whole:
+            self.timer_saved = {}
+        # the network may be ahead of this state (run_maps saves in the insertion thread):
+        # keep the samples of its scans only; each part holds the samples since the last
+        for stage, values in list(self.timer.samples.items()):
+            if stage.startswith("checkpoint"):
+                continue
+            lo, hi = self.timer_saved.get(stage, 0), min(len(values), next_position)
+            arrays[f"timer/{stage}"] = np.asarray(values[lo:hi], dtype=np.float64)
+            self.timer_saved[stage] = max(lo, hi)
         part = f"part-{next_position:07d}.npz"
         old = self.parts
         self.parts = [part] if whole else [*self.parts, part]
@@ -197,11 +210,7 @@ class RunState:
                  "labelled_scans": self.labelled_scans, "dropped_points": self.dropped_points,
                  "confusion": self.iou.confusion.tolist(),
                  "method_seconds": dict(self.method_seconds),
-                 # the network may be ahead of this state (run_maps saves in the insertion
-                 # thread): keep the samples and pictures of its scans only
-                 "timer": {k: list(v[:next_position])
-                           for k, v in list(self.timer.samples.items())
-                           if not k.startswith("checkpoint")},
+                 # pictures of this state's scans only (the network may be ahead of it)
                  "figures": [f for f in list(self.figures) if f[0] < next_position],
                  "parts": list(self.parts), "part_cells": self.part_cells,
                  "config": cfg.model_dump(mode="json")}
@@ -251,6 +260,9 @@ class RunState:
                     gt.set_counts(data[f"gt/{objective}/cells"],
                                   data[f"gt/{objective}/n_static"],
                                   data[f"gt/{objective}/n_dynamic"])
+                for key in data.files:
+                    if key.startswith("timer/"):
+                        out.timer.samples[key[len("timer/"):]].extend(data[key].tolist())
         for grid in out.grids.values():
             grid.mark_changes()
         out.gt_epoch = {objective: gt.next_epoch() for objective, gt in out.gt.items()}
@@ -261,8 +273,9 @@ class RunState:
         out.dropped_points = state["dropped_points"]
         out.iou.confusion[...] = np.asarray(state["confusion"])
         out.method_seconds.update(state["method_seconds"])
-        for k, v in state["timer"].items():
+        for k, v in state.get("timer", {}).items():  # checkpoints of earlier versions
             out.timer.samples[k] = list(v)
+        out.timer_saved = {k: len(v) for k, v in out.timer.samples.items()}
         out.figures = [(int(k), dict(f)) for k, f in state.get("figures", [])]
         return out, int(state["next_position"])
 
