@@ -2,7 +2,7 @@
 
     python scripts/train_shipped_model.py --out runs/shipped --kitti KITTI/training \
         [--fovcrop FOVCROP/training] [--name light] [--channels rangediff,intensity,height] \
-        [--epochs 24] [--threads 2] [--install]
+        [--epochs 72] [--threads 2] [--install]
 
 The recipe (README, "How the shipped model was made"), every step seeded and resumable (a
 killed run continues where it stopped when started again with the same arguments):
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="input channels (light-noint: rangediff,height)")
     p.add_argument("--model", default="light", choices=["light", "adapnet"],
                    help="network (adapnet: the paper's, a documented result, not shipped)")
-    p.add_argument("--epochs", type=int, default=24)
+    p.add_argument("--epochs", type=int, default=72)
     p.add_argument("--loss", default="cross-entropy",
                    choices=["cross-entropy", "cross-entropy+lovasz"])
     p.add_argument("--seed", type=int, default=0)
