@@ -72,7 +72,7 @@ def test_octomap_keeps_and_dufomap_removes_a_vanished_object():
 
     wall, car, scans, poses = _wall_scene()
     om = OctoMapPeer(0.25)
-    du = DufoMapPeer(0.25)
+    du = DufoMapPeer(0.25, num_threads=1)  # one thread: the same cells on every run
     for pts, T in zip(scans, poses, strict=True):
         om.insert(pts, T[:3, 3])
         du.insert(pts, T)
