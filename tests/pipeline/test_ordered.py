@@ -132,7 +132,7 @@ def test_evaluate_real_fovcrop_falls_back_to_the_unordered_projection(shared_dat
     assert auto.ordered_fallback_scans == auto.scans == 1
     assert auto.confusion_matrix == unordered.confusion_matrix
     assert auto.iou_dynamic == unordered.iou_dynamic
-    assert forced.confusion_matrix != auto.confusion_matrix  # the one-row image
+    assert forced.calibration.brier != auto.calibration.brier  # the one-row image
 
 
 def test_evaluate_a_real_scan_cropped_here(kitti_object_dir, tmp_path):
@@ -154,4 +154,7 @@ def test_evaluate_a_real_scan_cropped_here(kitti_object_dir, tmp_path):
     unordered = _evaluate(data, tmp_path / "no", "no")
     assert auto.ordered_fallback_scans == 1
     assert auto.confusion_matrix == unordered.confusion_matrix
-    assert _evaluate(data, tmp_path / "yes", "yes").confusion_matrix != auto.confusion_matrix
+    # forcing the point order makes another (one-row) image, hence other probabilities; the
+    # thresholded counts alone may agree (frame 0's only dynamic object is missed by both)
+    forced = _evaluate(data, tmp_path / "yes", "yes")
+    assert forced.calibration.brier != auto.calibration.brier
