@@ -120,3 +120,36 @@ def test_insertion_threads_leave_the_network_a_core(monkeypatch):
                                               insert_threads=2)) == 2
     with pytest.raises(ValueError):
         make_run_config(data=".", insert_threads=3)
+
+
+def test_a_checkpoint_of_the_earlier_format_keeps_its_timings_through_the_next(tmp_path):
+    """Earlier versions kept every timer sample in state.json, none in the parts: loaded,
+    the next checkpoint must write them all into its part."""
+    cfg = make_run_config(data=str(tmp_path), methods=["all-static"],
+                          mapping={"max_range": 10.0, "no_return_range": 5.0})
+    methods = build_methods(cfg)
+    state = RunState.new(cfg, methods)
+    rng = np.random.default_rng(1)
+    folder = tmp_path / "checkpoint"
+    for k in range(2):
+        origin, pts, p, truth = _scan(rng, 5.0 * k)
+        for grid in state.grids.values():
+            grid.insert_world(pts, origin, p)
+        state.scans += 1
+        state.timer.add("insertion", 0.1 + k)
+        state.save(folder, k + 1, cfg)
+    # rewrite it as the earlier format: samples in state.json, none in the parts
+    saved = json.loads((folder / "state.json").read_text())
+    saved["timer"] = {"insertion": [0.1, 1.1]}
+    for name in saved["parts"]:
+        with np.load(folder / name) as part:
+            arrays = {k: part[k] for k in part.files if not k.startswith("timer/")}
+        np.savez(folder / name, **arrays)
+    (folder / "state.json").write_text(json.dumps(saved))
+    old, nxt = RunState.load(folder, cfg, methods)
+    assert old.timer.samples["insertion"] == [0.1, 1.1]
+    old.scans += 1
+    old.timer.add("insertion", 2.1)
+    old.save(folder, nxt + 1, cfg)
+    again, _ = RunState.load(folder, cfg, methods)
+    assert again.timer.samples["insertion"] == [0.1, 1.1, 2.1]

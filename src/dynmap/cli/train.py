@@ -58,13 +58,14 @@ def _channel_dropout(values: list[str] | None) -> dict | None:
         return None
     out = {}
     for item in values:
-        name, sep, raw = item.rpartition(":")
+        name, _, raw = item.rpartition(":")
         try:
-            out[name.strip()] = float(raw)
+            probability = float(raw)
         except ValueError:
-            name = ""
-        if not sep or not name.strip():
+            probability = None
+        if not name.strip() or probability is None:
             fail(f"--channel-dropout must look like CHANNEL:PROBABILITY, got {item!r}")
+        out[name.strip()] = probability
     return out
 
 

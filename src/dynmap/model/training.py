@@ -416,9 +416,10 @@ class ScanImages(IterableDataset):
                                   self.config, rng, ring, self.insertion,
                                   scan_key(j, source.indices[k])):
                 channels = s.channels
-                for c, q in self.dropout:
-                    if rng.random() < q:  # the image without this channel's information
-                        channels = channels.copy() if channels is s.channels else channels
+                dropped = [c for c, q in self.dropout if rng.random() < q]
+                if dropped:  # the image without these channels' information
+                    channels = channels.copy()
+                    for c in dropped:
                         channels[c][s.valid] = self.means[c]
                 x = normalize_channels(channels, self.means, self.stds)
                 buf.append((torch.from_numpy(np.ascontiguousarray(x)),
@@ -804,12 +805,12 @@ class Trainer:
         loss_sum = np.zeros(2)  # [sum of batch loss · images, images]
         lr = self.optimizer.param_groups[0]["lr"]
         for b, (x, y) in enumerate(loader):
+            pixel_weight = None
+            if cfg.object_balance > 0:  # from the loader's CPU labels
+                pixel_weight = torch.from_numpy(object_pixel_weights(
+                    y.numpy(), cfg.object_balance, cfg.object_weight_cap)).to(self.device)
             x = x.to(self.device, non_blocking=True)
             y = y.to(self.device, non_blocking=True)
-            pixel_weight = None
-            if cfg.object_balance > 0:
-                pixel_weight = torch.from_numpy(object_pixel_weights(
-                    y.cpu().numpy(), cfg.object_balance, cfg.object_weight_cap)).to(self.device)
             logits = self.model(x)
             loss = masked_cross_entropy(logits, y, self.class_weights,
                                         pixel_weight=pixel_weight)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dynmap.evaluation.objects import MOVABLE_TYPES, kitti_box_objects, semantickitti_type_index
+
 #: Range histogram bin edges [m].
 RANGE_BINS = (0.0, 5.0, 10.0, 20.0, 40.0, 200.0)
 #: Ground range bin edges [m] of the ground-intensity-by-range statistic.
@@ -386,13 +388,16 @@ def fit_ego_mask(coverage: np.ndarray, elevations_deg, first_ring: int = 36,
 
 # ----------------------------------------------------------------------------- movable objects
 
-#: Movable types whose returns are compared: (KITTI object box types, SemanticKITTI classes of
-#: the same things, parked and moving).
-OBJECT_TYPES: dict[str, tuple[tuple[str, ...], tuple[int, ...]]] = {
-    "car": (("Car",), (10, 252)),
-    "pedestrian": (("Pedestrian", "Person_sitting"), (30, 254)),
-    "cyclist": (("Cyclist",), (31, 253)),
+#: Movable types whose returns are compared: name → the
+#: :data:`~dynmap.evaluation.objects.MOVABLE_TYPES` it pools (KITTI object box types and the
+#: SemanticKITTI classes of the same things, parked and moving).
+OBJECT_TYPES: dict[str, tuple[str, ...]] = {
+    "car": ("Car", "car", "moving-car"),
+    "pedestrian": ("Pedestrian", "Person_sitting", "person", "moving-person"),
+    "cyclist": ("Cyclist", "bicyclist", "moving-bicyclist"),
 }
+_OBJECT_TYPE_INDICES = {name: [i for i, t in enumerate(MOVABLE_TYPES) if t.name in names]
+                        for name, names in OBJECT_TYPES.items()}
 
 
 def intensity_summary(values: np.ndarray) -> dict[str, float]:
@@ -406,45 +411,43 @@ def intensity_summary(values: np.ndarray) -> dict[str, float]:
             "zero": float(np.mean(v == 0))}
 
 
+def _by_object_type(type_of_point: np.ndarray, intensity: np.ndarray) -> dict[str, np.ndarray]:
+    """Per :data:`OBJECT_TYPES` name, the intensities of the points of its types."""
+    return {name: intensity[np.isin(type_of_point, idx)]
+            for name, idx in _OBJECT_TYPE_INDICES.items()}
+
+
 def labelled_object_intensities(labels: np.ndarray, intensity: np.ndarray
                                 ) -> dict[str, np.ndarray]:
     """Per :data:`OBJECT_TYPES` name, the intensities of the points whose (N,) SemanticKITTI
     class is one of that type's classes (simulated or SemanticKITTI scans)."""
-    return {name: intensity[np.isin(labels, classes)]
-            for name, (_, classes) in OBJECT_TYPES.items()}
+    return _by_object_type(semantickitti_type_index(labels), intensity)
 
 
 def boxed_object_intensities(points: np.ndarray, intensity: np.ndarray, objects, calib,
                              min_points: int = 5) -> dict[str, np.ndarray]:
     """Per :data:`OBJECT_TYPES` name, the intensities of the points inside the KITTI object
-    boxes of that type (boxes as labelled, not grown; boxes with fewer than ``min_points``
-    points left out).
+    boxes of that type (boxes as labelled, not grown, a point in two boxes counted in the
+    nearer one: :func:`~dynmap.evaluation.objects.kitti_box_objects`; boxes with fewer than
+    ``min_points`` points left out).
 
     Args:
         points: (N, 3) float32, sensor frame [m]; intensity: (N,) in [0, 1].
         objects: the frame's :class:`~dynmap.io.kitti.ObjectLabel` list; calib: its
             :class:`~dynmap.io.kitti.KittiCalib`.
     """
-    from dynmap.model.labels import in_box, velo_to_rect
-
-    rect = velo_to_rect(points, calib)
-    out: dict[str, list[np.ndarray]] = {name: [] for name in OBJECT_TYPES}
-    for obj in objects:
-        name = next((n for n, (types, _) in OBJECT_TYPES.items() if obj.type in types), None)
-        if name is None:
-            continue
-        inside = in_box(rect, obj, grow=0.0)
-        if inside.sum() >= min_points:
-            out[name].append(intensity[inside])
-    return {n: np.concatenate(v) if v else np.zeros(0, np.float32) for n, v in out.items()}
+    owner, box_type = kitti_box_objects(points, objects, calib, grow=0.0)
+    inside = owner >= 0
+    big = np.bincount(owner[inside], minlength=len(objects)) >= min_points
+    type_of_point = np.full(len(points), -1, dtype=np.int64)
+    type_of_point[inside] = np.where(big[owner[inside]], box_type[owner[inside]], -1)
+    return _by_object_type(type_of_point, intensity)
 
 
 def frames_object_intensities(frames) -> dict[str, np.ndarray]:
     """:func:`boxed_object_intensities` pooled over box-labelled frames (any iterable of
     :class:`~dynmap.io.frame.Frame` with ``objects`` and ``calib``), per type name."""
-    out: dict[str, list[np.ndarray]] = {name: [] for name in OBJECT_TYPES}
-    for f in frames:
-        for name, v in boxed_object_intensities(f.points, f.intensity, f.objects,
-                                                 f.calib).items():
-            out[name].append(v)
-    return {n: np.concatenate(v) if v else np.zeros(0, np.float32) for n, v in out.items()}
+    per_frame = [boxed_object_intensities(f.points, f.intensity, f.objects, f.calib)
+                 for f in frames]
+    return {name: np.concatenate([d[name] for d in per_frame] or [np.zeros(0, np.float32)])
+            for name in OBJECT_TYPES}

@@ -273,9 +273,11 @@ class RunState:
         out.dropped_points = state["dropped_points"]
         out.iou.confusion[...] = np.asarray(state["confusion"])
         out.method_seconds.update(state["method_seconds"])
-        for k, v in state.get("timer", {}).items():  # checkpoints of earlier versions
-            out.timer.samples[k] = list(v)
+        # what the parts hold; a checkpoint of an earlier version keeps its samples in
+        # state.json instead, so the next part must write them all again
         out.timer_saved = {k: len(v) for k, v in out.timer.samples.items()}
+        for k, v in state.get("timer", {}).items():
+            out.timer.samples[k] = list(v)
         out.figures = [(int(k), dict(f)) for k, f in state.get("figures", [])]
         return out, int(state["next_position"])
 
