@@ -3,7 +3,8 @@
 Usage (from the repository root)::
 
     dynmap simulate --scene street --scans 2000 --seed 12 --no-kitti-object --out SIM
-    .venv/bin/python benchmarks/bench_long.py --data SIM [--lengths 200,800,2000,4500]
+    .venv/bin/python benchmarks/bench_long.py --data SIM [--lengths 200,800,2000,4500] \
+        [--insertion]
 
 Lengths beyond the sequence drive the street again (``extended``): scan ``i`` is scan
 ``i mod n`` of the sequence (linked, not copied), its pose moved along the drive by
@@ -19,7 +20,16 @@ scans beyond the previous length ((T_N - T_prev) / (N - prev), from the stream t
 stays flat if nothing per scan grows with the map; the median insertion time, a checkpoint's
 copy (in the insertion thread) and write (in its own thread); the whole command's wall time
 (start, model, scans, scoring, files); peak RSS of the process and the map's memory; and a
-linear fit of peak RSS against N, extrapolated to 4,500 scans (KITTI 00 has 4,541).
+linear fit of peak RSS against N, extrapolated to 4,500 scans (KITTI 00 has 4,541); and
+the per-scan median of each ``dynmap run`` stage that can grow with the map (insertion,
+ground-truth scoring, checkpoint copy).
+
+``--insertion`` then asks how much of the growth any hash-map insertion has: over the longest
+length, in this process, every scan is read and predicted as ``run`` does (light network, p,
+normals, no-return beams) and inserted both into the ``dynmap`` preset's grid (1 thread) and
+into DUFOMap (1 thread), alternating which goes first; each timed around its insert call
+only. Reported: the median ms per scan of both over each span between two lengths, and
+each span's median over the first span's.
 """
 
 from __future__ import annotations
@@ -72,42 +82,53 @@ def extended(seq: Path, n: int, out: Path) -> Path:
     return out
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, required=True,
-                    help="a simulated street (dynmap simulate output or its sequence folder)")
-    ap.add_argument("--lengths", default="200,800,2000")
-    args = ap.parse_args()
-    data = args.data / "sequences" / "00" if (args.data / "sequences").is_dir() else args.data
-    lengths = sorted(int(x) for x in args.lengths.split(","))
-    load0 = os.getloadavg()[0]
-    rows = []
-    with tempfile.TemporaryDirectory(prefix="dynmap-bench-long-") as tmp:
-        if lengths[-1] > len(list((data / "velodyne").glob("*.bin"))):
-            data = extended(data, lengths[-1], Path(tmp) / "extended")
-        run(data, min(lengths[0], 20), Path(tmp) / "warm")  # numba cache, file cache
-        for n in lengths:
-            m = run(data, n, Path(tmp) / str(n))
-            stream_s = m["scans"] / m["stream_scans_per_second"]
-            t = m["timing_ms"]
-            rows.append({"n": m["scans"], "stream_s": stream_s, "rss": m["peak_rss_MB"],
-                         "map": m["methods"]["dynmap"]["map_MB"],
-                         "insert": t["insert dynmap"]["median_ms"],
-                         "inference": t["inference"]["median_ms"],
-                         "checkpoint": t.get("checkpoint", {}).get("median_ms", float("nan")),
-                         "write": t.get("checkpoint write", {}).get("median_ms", float("nan")),
-                         "wall": m["wall_s"]})
-    print(f"load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after (2 cores)\n")
+def insertion_growth(data: Path, n: int, edges: list[int]) -> list[dict]:
+    """Median insert ms per scan of the dynmap preset and DUFOMap (1 thread each) over the
+    spans ``[0, edges[0])``, ``[edges[0], edges[1])``, … of the first ``n`` scans."""
+    from dynmap.mapping.grid import CountingGrid
+    from dynmap.mapping.peers import DufoMapPeer
+    from dynmap.pipeline.mapping.config import make_run_config
+    from dynmap.pipeline.mapping.inputs import open_inputs
+
+    cfg = make_run_config(data=str(data))
+    m = cfg.mapping
+    grid = CountingGrid(m.model_copy(update={"track_probability": True}), threads=1)
+    dufomap = DufoMapPeer(m.voxel_size, num_threads=1)
+    times = np.zeros((n, 2))
+    with tempfile.TemporaryDirectory() as out:
+        inputs = open_inputs(cfg, Path(out), network=True, threads=2)
+        for i in range(n):
+            frame = inputs.reader[i]
+            r = inputs.predictor.predict(frame.points, frame.intensity,
+                                         inputs.beams.rings(frame))
+            r.add_geometry(cfg.no_return_beams)
+            world = frame.world_points()
+            for j in ((0, 1) if i % 2 == 0 else (1, 0)):
+                if j == 0:
+                    t0 = time.perf_counter()
+                    grid.insert_scan(frame.points, frame.pose, r.p, r.no_return, r.normals)
+                    times[i, 0] = time.perf_counter() - t0
+                else:
+                    times[i, 1] = dufomap.insert(world, frame.pose)
+    rows, lo = [], 0
+    for hi in edges:
+        med = np.median(times[lo:min(hi, n)], axis=0) * 1e3
+        rows.append({"span": (lo, min(hi, n)), "dynmap": med[0], "dufomap": med[1]})
+        lo = hi
+    return rows
+
+
+def print_runs(rows: list[dict]) -> None:
     print("| scans | stream Hz | ms/scan | marginal ms/scan | insert median ms | "
-          "inference median ms | checkpoint copy / write median ms | whole command s | "
-          "peak RSS MB | map MB |")
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "ground truth median ms | inference median ms | checkpoint copy / write median ms |"
+          " whole command s | peak RSS MB | map MB |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     prev = None
     for r in rows:
         marginal = "" if prev is None else \
             f"{1e3 * (r['stream_s'] - prev['stream_s']) / (r['n'] - prev['n']):.0f}"
         print(f"| {r['n']} | {r['n'] / r['stream_s']:.1f} | {1e3 * r['stream_s'] / r['n']:.0f} |"
-              f" {marginal} | {r['insert']:.1f} | {r['inference']:.1f} |"
+              f" {marginal} | {r['insert']:.1f} | {r['truth']:.1f} | {r['inference']:.1f} |"
               f" {r['checkpoint']:.0f} / {r['write']:.0f} | {r['wall']:.0f} |"
               f" {r['rss']:.0f} | {r['map']:.0f} |")
         prev = r
@@ -117,6 +138,54 @@ def main() -> int:
         slope, icpt = np.polyfit(n, rss, 1)
         print(f"\npeak RSS ≈ {icpt:.0f} MB + {slope:.3f} MB/scan × N: {icpt + slope * 4500:.0f} "
               "MB at 4,500 scans (linear fit over the lengths above)")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True,
+                    help="a simulated street (dynmap simulate output or its sequence folder)")
+    ap.add_argument("--lengths", default="200,800,2000")
+    ap.add_argument("--insertion", action="store_true",
+                    help="also time dynmap's and DUFOMap's insertion over the longest length")
+    ap.add_argument("--only-insertion", action="store_true",
+                    help="only that (no dynmap run)")
+    args = ap.parse_args()
+    data = args.data / "sequences" / "00" if (args.data / "sequences").is_dir() else args.data
+    lengths = sorted(int(x) for x in args.lengths.split(","))
+    load0 = os.getloadavg()[0]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dynmap-bench-long-") as tmp:
+        if lengths[-1] > len(list((data / "velodyne").glob("*.bin"))):
+            data = extended(data, lengths[-1], Path(tmp) / "extended")
+        run(data, min(lengths[0], 20), Path(tmp) / "warm")  # numba cache, file cache
+        for n in [] if args.only_insertion else lengths:
+            m = run(data, n, Path(tmp) / str(n))
+            stream_s = m["scans"] / m["stream_scans_per_second"]
+            t = m["timing_ms"]
+            rows.append({"n": m["scans"], "stream_s": stream_s, "rss": m["peak_rss_MB"],
+                         "map": m["methods"]["dynmap"]["map_MB"],
+                         "insert": t["insert dynmap"]["median_ms"],
+                         "inference": t["inference"]["median_ms"],
+                         "truth": t.get("ground truth", {}).get("median_ms", float("nan")),
+                         "checkpoint": t.get("checkpoint", {}).get("median_ms", float("nan")),
+                         "write": t.get("checkpoint write", {}).get("median_ms", float("nan")),
+                         "wall": m["wall_s"]})
+        growth = insertion_growth(data, lengths[-1], lengths) \
+            if args.insertion or args.only_insertion else []
+    print(f"load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after (2 cores)\n")
+    if rows:
+        print_runs(rows)
+    if growth:
+        print("\ninsertion alone, 1 thread each, median ms per scan over each span (× the "
+              "first span):\n")
+        print("| scans | dynmap | DUFOMap | DUFOMap / dynmap |")
+        print("| --- | ---: | ---: | ---: |")
+        first = growth[0]
+        for g in growth:
+            lo, hi = g["span"]
+            print(f"| {lo}–{hi} | {g['dynmap']:.1f} ({g['dynmap'] / first['dynmap']:.2f}×) |"
+                  f" {g['dufomap']:.1f} ({g['dufomap'] / first['dufomap']:.2f}×) |"
+                  f" {g['dufomap'] / g['dynmap']:.2f} |")
     return 0
 
 

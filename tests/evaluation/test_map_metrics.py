@@ -208,6 +208,48 @@ def test_hashed_counts_equal_the_plain_unique_counts():
         np.testing.assert_array_equal(a, b)
 
 
+def _changes_by_reading_the_table(counts, epoch):
+    """The plain reference of ``changes_since``: every slot stamped after ``epoch``."""
+    from dynmap.evaluation import cell_counts as cc
+
+    sel = np.flatnonzero((counts._epochs > epoch) & (counts._keys != cc.EMPTY))
+    return (cc.unpack_cells(counts._keys[sel]), counts._counts[sel, 0].astype(np.int64),
+            counts._counts[sel, 1].astype(np.int64))
+
+
+@pytest.mark.parametrize("cap", [None, 5])
+def test_changes_since_the_last_epoch_equals_reading_the_table(cap, monkeypatch):
+    """The list of the epoch's changed slots gives what the whole table says, through table
+    growth within an epoch, counts added by scans and by ``add_counts``/``set_counts``, and
+    (``cap``) a list too short for the epoch's changes."""
+    from dynmap.evaluation import cell_counts as cc
+
+    if cap is not None:
+        monkeypatch.setattr(cc, "CHANGED_CAP", cap)
+    rng = np.random.default_rng(11)
+    live = CellLabelCounts(0.5, capacity=16)
+    for k in range(6):
+        epoch = live.next_epoch()
+        for _ in range(1 + k % 3):  # several scans in an epoch, the table growing
+            pts = rng.normal(0, 2 + 3 * k, (int(rng.integers(1, 900)), 3))
+            live.add(pts, rng.integers(0, 3, len(pts)))
+        if k == 2:  # the same cells again, and counts added from elsewhere
+            live.add(pts, np.zeros(len(pts), np.int64))
+            live.add_counts(np.array([[100, 0, 0], [0, 0, 0]]), [1, 2], [0, 3])
+        if k == 4:
+            live.set_counts(np.array([[-7, 3, 1]]), [5], [0])
+        got = live.changes_since(epoch)
+        want = _changes_by_reading_the_table(live, epoch)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert len(got[0]) > 0
+        # an older epoch (two checkpoints back) reads the table
+        for a, b in zip(live.changes_since(epoch - 1),
+                        _changes_by_reading_the_table(live, epoch - 1), strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert len(live.changes_since(live.epoch)[0]) == 0
+
+
 def test_changes_since_replay_and_bad_input():
     rng = np.random.default_rng(3)
     live = CellLabelCounts(0.5, capacity=16)

@@ -83,6 +83,8 @@ def test_run_writes_probabilities_in_file_order(tiny_seq, tiny_model, tmp_path):
         assert ((p[kept] >= 0) & (p[kept] <= 1)).all()
     m = json.loads((out / "metrics.json").read_text())
     assert m["dropped_points"] == 5 and "inference" in m["timing_ms"]
+    # the ground-truth scoring is timed once per labelled scan
+    assert m["timing_ms"]["ground truth"]["count"] == m["labelled_scans"] > 0
     report = (out / "report.md").read_text()
     assert "Speed" in report and "paper: 20 Hz" in report and "Configuration" in report
 

@@ -7,7 +7,9 @@ Cell keys are packed with an offset, ``((kx + 2^20) << 42) | ((ky + 2^20) << 21)
 index must lie in [-2^20, 2^20) (262 km at 0.25 m). Each slot holds the key (int64), the
 static and dynamic point counts (int32: 2^31 points in one cell is beyond any sequence) and
 the epoch of its last change (int32; what a checkpoint writes): 20 bytes, at a load of at
-most 0.7 (linear probing stays short there), so 29-57 bytes per labelled cell.
+most 0.7 (linear probing stays short there), so 29-57 bytes per labelled cell. The slots
+changed in the current epoch are also listed (int32, at most :data:`CHANGED_CAP`), so a
+checkpoint finds them without reading the whole table.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ EMPTY = -1
 CACHE_BITS = 14
 _BITS, _LIMIT, _MASK, _EMPTY = BITS, LIMIT, MASK, EMPTY  # numba reads module globals
 _CACHE_BITS = CACHE_BITS
+#: most changed slots listed per epoch (16 MB); beyond it the table is read whole
+CHANGED_CAP = 1 << 22
 
 
 def pack_cells(cells: np.ndarray) -> np.ndarray:
@@ -94,11 +98,24 @@ def _find_or_insert(key, keys, used, bits):
         h = (h + 1) & mask
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _stamp(h, epochs, epoch, changed, n_changed):
+    """Mark slot ``h`` changed in ``epoch``; its first change in the epoch is listed in
+    ``changed`` (counted on past its end: ``n_changed[0] > len(changed)`` means overflow)."""
+    if epochs[h] != epoch:
+        epochs[h] = epoch
+        n = n_changed[0]
+        if n < changed.shape[0]:
+            changed[n] = h
+        n_changed[0] = n + 1
+
+
 @njit(cache=True, nogil=True)
-def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch, used, bits,
-                        start):
+def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch, changed,
+                        n_changed, used, bits, start):
     """Count points ``start …`` (labels 0 static, 1 dynamic; 2 skipped) in their cells
-    ``floor(x / voxel_size)``.
+    ``floor(x / voxel_size)``; the slots first changed in ``epoch`` are appended to
+    ``changed`` (:func:`_stamp`).
 
     Returns the first point not counted: ``len(points)`` when done, a smaller index when the
     table needs to grow first, ``-1 - i`` when point ``i`` lies outside the packable range.
@@ -132,15 +149,16 @@ def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch,
                 cache_slots[c] = h
             last_key = key
         counts[h, lab] += 1
-        epochs[h] = epoch
+        _stamp(h, epochs, epoch, changed, n_changed)
     return points.shape[0]
 
 
 @njit(cache=True, nogil=True)
 def add_counts_kernel(cell_keys, n_static, n_dynamic, overwrite, keys, counts, epochs, epoch,
-                      used, bits, start):
-    """Add (or, with ``overwrite``, set) the counts of packed cells ``start …``; returns the
-    first one not done (the table needs to grow first) or ``len(cell_keys)``."""
+                      changed, n_changed, used, bits, start):
+    """Add (or, with ``overwrite``, set) the counts of packed cells ``start …`` (changed slots
+    listed as in :func:`count_points_kernel`); returns the first one not done (the table
+    needs to grow first) or ``len(cell_keys)``."""
     limit = max_load(keys.shape[0])
     for i in range(start, cell_keys.shape[0]):
         if used[0] >= limit:
@@ -152,7 +170,7 @@ def add_counts_kernel(cell_keys, n_static, n_dynamic, overwrite, keys, counts, e
         else:
             counts[h, 0] += n_static[i]
             counts[h, 1] += n_dynamic[i]
-        epochs[h] = epoch
+        _stamp(h, epochs, epoch, changed, n_changed)
     return cell_keys.shape[0]
 
 

@@ -276,6 +276,9 @@ class CellLabelCounts:
         self._counts = np.zeros((size, 2), np.int32)
         self._epochs = np.zeros(size, np.int32)
         self._used = np.zeros(1, np.int64)
+        # the slots changed in the current epoch (n_changed past the list's end: overflow)
+        self._changed = np.empty(min(_cc.max_load(size), _cc.CHANGED_CAP), np.int32)
+        self._n_changed = np.zeros(1, np.int64)
 
     def _grow(self) -> None:
         keys, counts, epochs = self._keys, self._counts, self._epochs
@@ -284,6 +287,14 @@ class CellLabelCounts:
         _cc.rehash_kernel(keys, counts, epochs, self._keys, self._counts, self._epochs,
                           self._bits)
         self._used[0] = used
+        # the slots moved: list the current epoch's changes again (growth is rare)
+        self._list_changes(np.flatnonzero((self._epochs == self.epoch)
+                                          & (self._keys != _cc.EMPTY)))
+
+    def _list_changes(self, slots: np.ndarray) -> None:
+        n = min(len(slots), len(self._changed))
+        self._changed[:n] = slots[:n]
+        self._n_changed[0] = len(slots)
 
     def __len__(self) -> int:
         return int(self._used[0])
@@ -291,7 +302,8 @@ class CellLabelCounts:
     @property
     def memory_bytes(self) -> int:
         """Bytes held by the table."""
-        return int(self._keys.nbytes + self._counts.nbytes + self._epochs.nbytes)
+        return int(self._keys.nbytes + self._counts.nbytes + self._epochs.nbytes
+                   + self._changed.nbytes)
 
     def add(self, points_world, labels) -> None:
         """Add one scan's (N, 3) world points with (N,) labels 0/1/2 (2 is left out)."""
@@ -316,6 +328,7 @@ class CellLabelCounts:
         while True:
             start = _cc.count_points_kernel(pts, lab, self.voxel_size, self._keys,
                                             self._counts, self._epochs, self.epoch,
+                                            self._changed, self._n_changed,
                                             self._used, self._bits, start)
             if start < 0:
                 raise ValueError(f"point {pts[-1 - start].tolist()} lies outside the range "
@@ -332,6 +345,7 @@ class CellLabelCounts:
         while True:
             start = _cc.add_counts_kernel(keys, n_sta, n_dyn, overwrite, self._keys,
                                           self._counts, self._epochs, self.epoch,
+                                          self._changed, self._n_changed,
                                           self._used, self._bits, start)
             if start >= len(keys):
                 return
@@ -360,12 +374,23 @@ class CellLabelCounts:
     def next_epoch(self) -> int:
         """Start a new epoch (e.g. right after a checkpoint); returns the finished one."""
         self.epoch += 1
+        self._n_changed[0] = 0
         return self.epoch - 1
 
     def changes_since(self, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(cells (K, 3) int64, static counts (K,), dynamic counts (K,)) of the cells changed
-        after ``epoch`` (their current counts, in table order)."""
-        sel = np.flatnonzero((self._epochs > epoch) & (self._keys != _cc.EMPTY))
+        after ``epoch`` (their current counts, in table order).
+
+        After the epoch just finished (a checkpoint's case) this costs O(K), from the list of
+        the current epoch's changed slots; an earlier ``epoch`` (or more changes than the
+        list holds) reads the whole table."""
+        n = int(self._n_changed[0])
+        if epoch >= self.epoch:
+            sel = np.zeros(0, np.int64)
+        elif epoch == self.epoch - 1 and n <= len(self._changed):
+            sel = np.sort(self._changed[:n]).astype(np.int64)
+        else:
+            sel = np.flatnonzero((self._epochs > epoch) & (self._keys != _cc.EMPTY))
         return (_cc.unpack_cells(self._keys[sel]), self._counts[sel, 0].astype(np.int64),
                 self._counts[sel, 1].astype(np.int64))
 

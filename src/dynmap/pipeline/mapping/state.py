@@ -102,7 +102,7 @@ class RunState:
         iou: the network's (or the given probabilities') confusion matrix on the points
             labelled for the movable objective (what the network predicts).
         method_seconds: each method's own work [s].
-        timer: per-stage seconds, one sample per scan.
+        timer: per-stage seconds, one sample per scan (``ground truth``: per labelled scan).
         grids: grid name → counting grid (empty in merged Ray states: grids travel apart).
         figures: the Fig. 1 pictures written, as ``(scan index, {"path", "frame"})``.
     """
@@ -147,9 +147,10 @@ class RunState:
         if not scan.truth:
             return
         self.labelled_scans += 1
-        world = scan.world_points()
-        for objective, labels in scan.truth.items():
-            self.gt[objective].add(world, labels)
+        with self.timer("ground truth"):  # one sample per labelled scan
+            world = scan.world_points()
+            for objective, labels in scan.truth.items():
+                self.gt[objective].add(world, labels)
         labels = scan.truth.get("movable")
         if score_p and labels is not None:
             keep = labels != 2
