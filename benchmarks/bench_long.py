@@ -85,31 +85,23 @@ def extended(seq: Path, n: int, out: Path) -> Path:
 def insertion_growth(data: Path, n: int, edges: list[int]) -> list[dict]:
     """Median insert ms per scan of the dynmap preset and DUFOMap (1 thread each) over the
     spans ``[0, edges[0])``, ``[edges[0], edges[1])``, … of the first ``n`` scans."""
+    from bench_run import insertion_scans  # beside this script
     from dynmap.mapping.grid import CountingGrid
     from dynmap.mapping.peers import DufoMapPeer
-    from dynmap.pipeline.mapping.config import make_run_config
-    from dynmap.pipeline.mapping.inputs import open_inputs
 
-    cfg = make_run_config(data=str(data))
+    cfg, scans = insertion_scans(data, n)
     m = cfg.mapping
     grid = CountingGrid(m.model_copy(update={"track_probability": True}), threads=1)
     dufomap = DufoMapPeer(m.voxel_size, num_threads=1)
     times = np.zeros((n, 2))
-    with tempfile.TemporaryDirectory() as out:
-        inputs = open_inputs(cfg, Path(out), network=True, threads=2)
-        for i in range(n):
-            frame = inputs.reader[i]
-            r = inputs.predictor.predict(frame.points, frame.intensity,
-                                         inputs.beams.rings(frame))
-            r.add_geometry(cfg.no_return_beams)
-            world = frame.world_points()
-            for j in ((0, 1) if i % 2 == 0 else (1, 0)):
-                if j == 0:
-                    t0 = time.perf_counter()
-                    grid.insert_scan(frame.points, frame.pose, r.p, r.no_return, r.normals)
-                    times[i, 0] = time.perf_counter() - t0
-                else:
-                    times[i, 1] = dufomap.insert(world, frame.pose)
+    for i, (frame, world, r) in enumerate(scans):
+        for method in ("dynmap", "dufomap") if i % 2 == 0 else ("dufomap", "dynmap"):
+            if method == "dynmap":
+                t0 = time.perf_counter()
+                grid.insert_scan(frame.points, frame.pose, r.p, r.no_return, r.normals)
+                times[i, 0] = time.perf_counter() - t0
+            else:
+                times[i, 1] = dufomap.insert(world, frame.pose)
     rows, lo = [], 0
     for hi in edges:
         med = np.median(times[lo:min(hi, n)], axis=0) * 1e3

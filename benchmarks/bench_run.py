@@ -71,22 +71,32 @@ def dynmap_run(data: Path, out: Path, split: tuple[int, int] | None) -> dict:
     return {"wall": wall, **metrics}
 
 
-def insertion_inputs(data: Path):
-    """Every scan as `run` inserts it: frame, network p, normals, no-return beams."""
+def insertion_scans(data: Path, n: int | None = None):
+    """``(cfg, scans)``: `run`'s configuration for ``data`` and an iterator over its first
+    ``n`` scans (all by default) as `run` inserts them: ``(frame, world points, result)``
+    with the network's p, normals and no-return beams, made one scan at a time."""
     from dynmap.pipeline.mapping.config import make_run_config
     from dynmap.pipeline.mapping.inputs import open_inputs
 
     cfg = make_run_config(data=str(data))
     with tempfile.TemporaryDirectory() as out:
         inputs = open_inputs(cfg, Path(out), network=True, threads=2)
-    scans = []
-    for i in range(len(inputs.reader)):
-        frame = inputs.reader[i]
-        result = inputs.predictor.predict(frame.points, frame.intensity,
-                                          inputs.beams.rings(frame))
-        result.add_geometry(cfg.no_return_beams)
-        scans.append((frame, frame.world_points(), result))
-    return cfg, scans
+
+    def scans():
+        for i in range(len(inputs.reader) if n is None else n):
+            frame = inputs.reader[i]
+            result = inputs.predictor.predict(frame.points, frame.intensity,
+                                              inputs.beams.rings(frame))
+            result.add_geometry(cfg.no_return_beams)
+            yield frame, frame.world_points(), result
+
+    return cfg, scans()
+
+
+def insertion_inputs(data: Path):
+    """Every scan as `run` inserts it (:func:`insertion_scans`), read up front."""
+    cfg, scans = insertion_scans(data)
+    return cfg, list(scans)
 
 
 def time_insertion(method: str, cfg, scans) -> list[float]:

@@ -287,11 +287,9 @@ class CellLabelCounts:
         _cc.rehash_kernel(keys, counts, epochs, self._keys, self._counts, self._epochs,
                           self._bits)
         self._used[0] = used
-        # the slots moved: list the current epoch's changes again (growth is rare)
-        self._list_changes(np.flatnonzero((self._epochs == self.epoch)
-                                          & (self._keys != _cc.EMPTY)))
-
-    def _list_changes(self, slots: np.ndarray) -> None:
+        # the slots moved: list the current epoch's changes again (growth is rare; empty
+        # slots hold epoch 0, never the current one)
+        slots = np.flatnonzero(self._epochs == self.epoch)
         n = min(len(slots), len(self._changed))
         self._changed[:n] = slots[:n]
         self._n_changed[0] = len(slots)
