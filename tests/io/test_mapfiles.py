@@ -14,7 +14,7 @@ from dynmap.io.mapfiles import (
     save_map,
     static_map_fields,
 )
-from dynmap.io.pointcloud import read_pcd, read_ply, write_ply
+from dynmap.io.pointcloud import read_pcd, read_ply, write_pcd, write_ply
 from dynmap.mapping.grid import CountingGrid, MapConfig
 
 
@@ -152,3 +152,26 @@ def test_streamed_export_equals_the_merged_export(tmp_path):
     assert not list(tmp_path.glob(".*tmp"))
     with pytest.raises(ValueError, match="suffix"):
         export_static_map_shards(tmp_path / "x.txt", files)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_chunked_export_writes_the_bytes_of_the_whole_cloud(tmp_path, monkeypatch, suffix):
+    """The binary export streams the static cells in chunks: the file is the one the
+    library writes from all the points at once (chunks of 7 cells, uneven; an empty map;
+    the static cells passed in, as a finished run has them)."""
+    from dynmap.io import mapfiles
+
+    g = _map(track=True)
+    centres, fields = static_map_fields(g)
+    assert len(centres) > 7
+    whole = tmp_path / f"whole{suffix}"
+    (write_ply if suffix == ".ply" else write_pcd)(whole, centres, fields)
+    monkeypatch.setattr(mapfiles, "EXPORT_CHUNK", 7)
+    assert export_static_map(tmp_path / f"chunked{suffix}", g) == len(centres)
+    assert (tmp_path / f"chunked{suffix}").read_bytes() == whole.read_bytes()
+    export_static_map(tmp_path / f"given{suffix}", g, cells=g.static_cells())
+    assert (tmp_path / f"given{suffix}").read_bytes() == whole.read_bytes()
+    empty = CountingGrid(MapConfig(voxel_size=0.5))
+    assert export_static_map(tmp_path / f"empty{suffix}", empty) == 0
+    read = read_ply if suffix == ".ply" else (lambda p: read_pcd(p)[0])
+    assert len(read(tmp_path / f"empty{suffix}")["x"]) == 0

@@ -49,7 +49,8 @@ def test_mean_probability_picture_shows_the_highest_occupied_cell(tmp_path):
     real = maps.top_view_raster
 
     def spy(keys, values, voxel_size, reduce="max", **kw):
-        seen["reduce"], seen["n"] = reduce, len(keys)
+        where = kw.get("where")
+        seen["reduce"], seen["n"] = reduce, len(keys) if where is None else int(where.sum())
         return real(keys, values, voxel_size, reduce, **kw)
 
     keys = np.array([[0, 0, 0], [0, 0, 6], [0, 0, 9], [3, 0, 0]])
@@ -168,3 +169,124 @@ def test_bounds_and_selection_match_their_definitions():
         r = _Raster(keys, v, 2000)
         assert r.lo.tolist() == (np.concatenate(parts)[:, :2].min(axis=0) - 4).tolist()
     assert data_bounds([np.zeros((0, 3), int)], v) is None
+
+
+def _raster_reference(keys, values, voxel_size, reduce, weights=None, max_pixels=2000):
+    """The plain numpy projection top_view_raster's kernel replaces (on the selected cells)."""
+    k = np.asarray(keys, dtype=np.int64)
+    val = np.asarray(values, dtype=np.float64)
+    lo = k[:, :2].min(axis=0) - 4 if len(k) else np.array([-4, -4])
+    hi = k[:, :2].max(axis=0) + 5 if len(k) else np.array([5, 5])
+    step = max(1, int(np.ceil((hi - lo).max() / max_pixels)))
+    shape = (int(np.ceil((hi[1] - lo[1]) / step)), int(np.ceil((hi[0] - lo[0]) / step)))
+    idx = ((k[:, 1] - lo[1]) // step) * shape[1] + (k[:, 0] - lo[0]) // step
+    img = np.full(shape[0] * shape[1], np.nan)
+    ok = np.isfinite(val)
+    if reduce == "max":
+        tmp = np.full(img.shape, -np.inf)
+        np.maximum.at(tmp, idx[ok], val[ok])
+        img = np.where(np.isfinite(tmp), tmp, np.nan)
+    elif reduce == "top":
+        pix, z, v = idx[ok], k[ok, 2], val[ok]
+        order = np.lexsort((z, pix))
+        pix, v = pix[order], v[order]
+        last = np.r_[pix[1:] != pix[:-1], True] if len(pix) else np.zeros(0, bool)
+        img[pix[last]] = v[last]
+    else:
+        w = np.ones(len(k)) if weights is None else np.asarray(weights, dtype=np.float64)
+        ok &= w > 0
+        num = np.bincount(idx[ok], weights=val[ok] * w[ok], minlength=img.size)
+        den = np.bincount(idx[ok], weights=w[ok], minlength=img.size)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            img = np.where(den > 0, num / den, np.nan)
+    return img.reshape(shape)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_top_view_raster_kernel_equals_the_numpy_projection(seed):
+    """The one-pass kernel against the plain numpy projection on random cells: NaN and
+    infinite values, weights of 0 and below, ties in height, int32 keys, a mask, several
+    columns per pixel, one cell, none."""
+    rng = np.random.default_rng(seed)
+    n = [0, 1, 50, 3000, 20000, 5000][seed]
+    keys = rng.integers(-300, 300, (n, 3)).astype(np.int32 if seed % 2 else np.int64)
+    keys[:, 2] //= 50  # many cells share a height: ties
+    values = rng.uniform(-1, 1, n)
+    values[rng.random(n) < 0.1] = np.nan
+    values[rng.random(n) < 0.05] = np.inf
+    weights = rng.uniform(-0.5, 2, n)
+    where = rng.random(n) < 0.7
+    for reduce in ("max", "mean", "top"):
+        for max_pixels in (2000, 37):
+            w = weights if reduce == "mean" else None
+            got, _ = top_view_raster(keys, values, 0.25, reduce, weights=w,
+                                     max_pixels=max_pixels)
+            np.testing.assert_array_equal(
+                got, _raster_reference(keys, values, 0.25, reduce, w, max_pixels))
+            if n:
+                got, _ = top_view_raster(keys, values, 0.25, reduce, weights=w,
+                                         max_pixels=max_pixels, where=where)
+                np.testing.assert_array_equal(got, _raster_reference(
+                    keys[where], values[where], 0.25, reduce,
+                    None if w is None else w[where], max_pixels))
+
+
+@pytest.mark.parametrize("key_dtype", [np.int64, np.int32])
+def test_dynamic_removal_panels_equal_the_plain_painting(key_dtype):
+    """Fig. 5's panels (painted by a kernel through masks, the kept dynamic cells found in
+    the sorted map keys) against plain numpy painting of copied selections, in a z slice
+    and with ground truth of int32 keys (as long runs draw it); a mask of every cell too."""
+    from dynmap.evaluation.map_metrics import CellLabelCounts
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-30, 30, (6000, 3))
+    labels = (rng.random(6000) < 0.2).astype(np.uint8)
+    counts = CellLabelCounts(0.5)
+    counts.add(pts, labels)
+    gt = counts.ground_truth(key_dtype=key_dtype)
+    ref64 = counts.ground_truth()
+    for a, b in ((gt.dynamic, ref64.dynamic), (gt.static, ref64.static)):
+        assert a.dtype == key_dtype and np.array_equal(a, b)
+    in_map = gt.dynamic[rng.random(len(gt.dynamic)) < 0.3]
+    static = np.vstack([gt.static[rng.random(len(gt.static)) < 0.8], in_map,
+                        rng.integers(-60, 60, (500, 3))]).astype(np.int64)
+    for z_range in (None, (-10.0, 5.0)):
+        fig = plot_dynamic_removal(gt, {"map": static}, z_range=z_range, max_pixels=300)
+        got = [im.get_array() for ax in fig.axes for im in ax.images]
+        v = 0.5
+        bounds = data_bounds([ref64.dynamic, ref64.static], v)
+
+        def sel(k, v=v, bounds=bounds, z_range=z_range):
+            c = (k + 0.5) * v
+            ok = (c[:, 0] >= bounds[0]) & (c[:, 0] <= bounds[1]) & (c[:, 1] >= bounds[2]) \
+                & (c[:, 1] <= bounds[3])
+            if z_range is not None:
+                ok &= (c[:, 2] >= z_range[0]) & (c[:, 2] <= z_range[1])
+            return k[ok]
+
+        dyn, sta, m = sel(ref64.dynamic), sel(ref64.static), sel(static)
+        allk = np.vstack([dyn, sta, m])
+        lo = allk[:, :2].min(axis=0) - 4
+        hi = allk[:, :2].max(axis=0) + 5
+        step = max(1, int(np.ceil((hi - lo).max() / 300)))
+        shape = (int(np.ceil((hi[1] - lo[1]) / step)), int(np.ceil((hi[0] - lo[0]) / step)))
+
+        def paint(code, k, value, lo=lo, step=step, shape=shape):
+            idx = ((k[:, 1] - lo[1]) // step) * shape[1] + (k[:, 0] - lo[0]) // step
+            np.maximum.at(code, idx, value)
+
+        truth = np.zeros(shape[0] * shape[1], np.int64)
+        paint(truth, sta, 1)
+        paint(truth, dyn, 2)
+        panel = np.zeros_like(truth)
+        paint(panel, m, 1)
+        kept = (dyn[:, None, :] == m[None, :, :]).all(axis=2).any(axis=1)
+        assert 0 < kept.sum() < len(dyn)
+        paint(panel, dyn[~kept], 2)
+        paint(panel, dyn[kept], 3)
+        for g, want in zip(got, (truth, panel), strict=True):
+            np.testing.assert_array_equal(np.asarray(g), want.reshape(shape))
+        assert f"{100.0 * (~kept).sum() / len(dyn):.2f} %" in fig.axes[1].get_title("left")
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)

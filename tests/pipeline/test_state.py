@@ -41,12 +41,17 @@ def _same(a: RunState, b: RunState, timer: bool = True) -> None:
         assert dict(a.timer.samples) == dict(b.timer.samples)
 
 
-def test_checkpoint_parts_replay_bit_for_bit_and_stay_bounded(tmp_path):
+def _new_state(tmp_path, track: bool):
+    """(config, methods, empty state) of a small dynmap + all-static run."""
     cfg = make_run_config(data=str(tmp_path), methods=["dynmap", "all-static"],
                           mapping={"max_range": 10.0, "no_return_range": 5.0,
-                                   "track_probability": False})
+                                   "track_probability": track})
     methods = build_methods(cfg)
-    state = RunState.new(cfg, methods)
+    return cfg, methods, RunState.new(cfg, methods)
+
+
+def test_checkpoint_parts_replay_bit_for_bit_and_stay_bounded(tmp_path):
+    cfg, methods, state = _new_state(tmp_path, track=False)
     rng = np.random.default_rng(0)
     folder = tmp_path / "checkpoint"
     sizes = []  # bytes of the checkpoint folder's parts after each save
@@ -153,3 +158,57 @@ def test_a_checkpoint_of_the_earlier_format_keeps_its_timings_through_the_next(t
     old.save(folder, nxt + 1, cfg)
     again, _ = RunState.load(folder, cfg, methods)
     assert again.timer.samples["insertion"] == [0.1, 1.1, 2.1]
+
+
+def test_compacted_parts_replay_as_the_parts_they_were_made_of(tmp_path):
+    """Compaction (in the writer, on disk, one segment at a time) keeps per block and per
+    ground-truth cell the latest part's values, also when a compacted part is compacted
+    again, and the timer samples in order; a run killed right after the part (before the
+    compaction) resumes from the parts it names."""
+    from dynmap.pipeline.mapping.state import compact_parts
+
+    cfg, methods, state = _new_state(tmp_path, track=True)
+    rng = np.random.default_rng(3)
+    folder = tmp_path / "checkpoint"
+    compacted = set()
+    for k in range(30):
+        origin, pts, p, truth = _scan(rng, 8.0 * min(k, 10))  # drives on, then stands
+        for grid in state.grids.values():
+            grid.insert_world(pts, origin, p)
+        _add_truth(state, pts, truth)
+        state.scans += 1
+        state.timer.add("insertion", 0.001 * k)
+        snap = state.snapshot(k + 1, cfg)
+        if snap.compact is not None:
+            # killed before compacting: the checkpoint is the parts, complete
+            before = tmp_path / f"before-{k}"
+            shutil.copytree(folder, before) if folder.exists() else before.mkdir()
+            type(snap)(snap.part, snap.arrays, snap.state, []).write(before)
+            _same(state, RunState.load(before, cfg, methods)[0], timer=False)
+        snap.write(folder)
+        parts = json.loads((folder / "state.json").read_text())["parts"]
+        assert sorted(f.name for f in folder.glob("part-*.npz")) == sorted(parts)
+        compacted.update(p for p in parts if p.endswith("-all.npz"))
+        loaded, _ = RunState.load(folder, cfg, methods)
+        _same(state, loaded, timer=False)
+        assert loaded.timer.samples["insertion"] == state.timer.samples["insertion"]
+    assert len(compacted) >= 2  # a compacted part was compacted again
+    with np.load(folder / parts[0]) as part:
+        segments = {f.split("/")[0] for f in part.files if f.startswith("seg")}
+    assert len(segments) > 1
+    # compacting the parts of the final checkpoint once more: the same state, the cells
+    # it reports are the ones it holds, and none is held twice
+    shifts = {name: g._shift for name, g in state.grids.items()}
+    cells = compact_parts(folder, parts, "part-again.npz", shifts)
+    with np.load(folder / "part-again.npz") as part:
+        keys = {}
+        for f in part.files:
+            if f.endswith("/keys") or f.endswith("/cells"):
+                keys.setdefault(f.split("/", 1)[1], []).append(part[f])
+    assert cells == sum(len(a) for v in keys.values() for a in v)
+    for name, arrays in keys.items():
+        both = np.concatenate(arrays)
+        assert len(np.unique(both, axis=0)) == len(both), name
+    saved = json.loads((folder / "state.json").read_text())
+    (folder / "state.json").write_text(json.dumps({**saved, "parts": ["part-again.npz"]}))
+    _same(state, RunState.load(folder, cfg, methods)[0], timer=False)

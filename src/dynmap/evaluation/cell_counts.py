@@ -39,10 +39,14 @@ def pack_cells(cells: np.ndarray) -> np.ndarray:
     return (c[:, 0] << (2 * BITS)) | (c[:, 1] << BITS) | c[:, 2]
 
 
-def unpack_cells(keys: np.ndarray) -> np.ndarray:
-    """(K,) keys of :func:`pack_cells` → (K, 3) int64 cells."""
+def unpack_cells(keys: np.ndarray, dtype=np.int64) -> np.ndarray:
+    """(K,) keys of :func:`pack_cells` → (K, 3) cells of ``dtype`` (int64, or int32: every
+    cell fits), one column at a time."""
     k = np.asarray(keys, dtype=np.int64)
-    return np.stack([(k >> (2 * BITS)) & MASK, (k >> BITS) & MASK, k & MASK], axis=1) - LIMIT
+    out = np.empty((len(k), 3), dtype)
+    for axis, shift in enumerate((2 * BITS, BITS, 0)):
+        out[:, axis] = ((k >> shift) & MASK) - LIMIT
+    return out
 
 
 @njit(cache=True, nogil=True)

@@ -419,16 +419,19 @@ class CellLabelCounts:
                             self._counts[sel, 1].astype(np.int64))
         return self._sorted
 
-    def ground_truth(self, mixed: str = "exclude") -> GroundTruthCells:
+    def ground_truth(self, mixed: str = "exclude", key_dtype=np.int64) -> GroundTruthCells:
         """Ground-truth cells by the same rules as :func:`ground_truth_cells`, classified in
-        the table (no sorted copy of it is made: 32 bytes per cell at the peak)."""
+        the table (no sorted copy of it is made: 32 bytes per cell at the peak, 20 with
+        ``key_dtype`` int32, as pictures of long runs take them)."""
         rule = _rule_code(mixed)
         n = _cc.class_totals_kernel(self._keys, self._counts, rule)
-        classes = _cc.class_keys_kernel(self._keys, self._counts, rule, n[0], n[1], n[2])
+        classes = list(_cc.class_keys_kernel(self._keys, self._counts, rule, n[0], n[1], n[2]))
         cells = []
-        for packed in classes:
+        while classes:
+            packed = classes.pop(0)  # dropped once unpacked
             packed.sort()  # packed keys sort like the cells
-            cells.append(_cc.unpack_cells(packed))
+            cells.append(_cc.unpack_cells(packed, key_dtype))
+            del packed
         return GroundTruthCells(*cells, self.voxel_size, mixed)
 
     def evaluate(self, static_keys, mixed: str = "exclude",

@@ -129,35 +129,61 @@ def load_map(path: str | Path) -> CountingGrid:
 
 
 def static_map_fields(grid: CountingGrid, threshold: float | None = None,
-                      min_observations: int | None = None
+                      min_observations: int | None = None, cells: GridCells | None = None
                       ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Cell centres and per-cell fields of the static map.
+    """Cell centres and per-cell fields of the static map (``cells``: the static cells,
+    when already at hand).
 
     Returns:
         centres: (M, 3) float64 cell centres, world frame [m].
         fields: ``m``, ``alpha``, ``beta`` (and ``mean_p`` when tracked), (M,) float32 each.
     """
-    cells: GridCells = grid.static_cells(threshold, min_observations)
+    if cells is None:
+        cells = grid.static_cells(threshold, min_observations)
     fields = {"m": cells.reflectance, "alpha": cells.alpha, "beta": cells.beta}
     if cells.sum_p is not None:
         fields["mean_p"] = cells.mean_probability
     return cells.centers(grid.voxel_size), fields
 
 
+#: static cells per chunk of a streamed export (about 40 MB of columns and records)
+EXPORT_CHUNK = 1 << 20
+
+
 def export_static_map(path: str | Path, grid: CountingGrid, threshold: float | None = None,
-                      min_observations: int | None = None, binary: bool = True) -> int:
+                      min_observations: int | None = None, binary: bool = True,
+                      cells: GridCells | None = None) -> int:
     """Write the static map's cell centres as ``.ply`` or ``.pcd`` (chosen by the suffix).
+
+    Binary files are written in chunks of :data:`EXPORT_CHUNK` cells
+    (:func:`write_cloud_stream`), so a long run's map needs no copy of its static cells as
+    points, fields and file at once (that was 520 MB at 4,500 scans).
+
+    Args:
+        cells: ``grid.static_cells(threshold, min_observations)`` when already at hand.
 
     Returns:
         the number of points written.
     """
     path = Path(path)
-    centres, fields = static_map_fields(grid, threshold, min_observations)
+    if cells is None:
+        cells = grid.static_cells(threshold, min_observations)
+    if binary:
+        def chunks():
+            for i in range(0, max(len(cells), 1), EXPORT_CHUNK):  # one chunk at least
+                sl = slice(i, i + EXPORT_CHUNK)
+                part = GridCells(cells.keys[sl], cells.alpha[sl], cells.beta[sl],
+                                 None if cells.sum_p is None else cells.sum_p[sl],
+                                 None if cells.end_count is None else cells.end_count[sl])
+                yield static_map_fields(grid, cells=part)
+
+        return write_cloud_stream(path, chunks())
+    centres, fields = static_map_fields(grid, cells=cells)
     suffix = path.suffix.lower()
     if suffix == ".ply":
-        write_ply(path, centres, fields, binary=binary)
+        write_ply(path, centres, fields, binary=False)
     elif suffix == ".pcd":
-        write_pcd(path, centres, fields, encoding="binary" if binary else "ascii")
+        write_pcd(path, centres, fields, encoding="ascii")
     else:
         raise ValueError(f"{path}: unknown point-cloud suffix {path.suffix!r} "
                          "(use .ply or .pcd)")

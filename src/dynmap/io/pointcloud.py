@@ -16,7 +16,6 @@ One convention for both formats: a cloud is (N, 3) coordinates plus named (N,) s
 
 from __future__ import annotations
 
-import io
 import os
 import shutil
 from collections.abc import Iterable
@@ -26,7 +25,7 @@ from typing import Literal
 import numpy as np
 
 from dynmap.errors import DataError
-from dynmap.io.atomic import atomic_write_bytes
+from dynmap.io.atomic import atomic_write_stream
 
 __all__ = ["cloud_columns", "read_pcd", "read_ply", "write_cloud_stream", "write_pcd",
            "write_ply"]
@@ -94,9 +93,8 @@ def write_ply(path: str | Path, points, fields: dict[str, np.ndarray] | None = N
         binary: binary little-endian (default) or ASCII.
         xyz_dtype: float32 (default) or float64 for the coordinates.
     """
-    buf = io.BytesIO()
-    _ply_data(_records(cloud_columns(points, fields, xyz_dtype)), binary).write(buf)
-    atomic_write_bytes(path, buf.getvalue())
+    data = _ply_data(_records(cloud_columns(points, fields, xyz_dtype)), binary)
+    atomic_write_stream(path, data.write)  # streamed: no copy of the file in memory
 
 
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:
@@ -161,9 +159,8 @@ def write_pcd(path: str | Path, points, fields: dict[str, np.ndarray] | None = N
                                 tuple(a.dtype.type for a in cols.values()))
     if viewpoint is not None:
         pc.metadata.viewpoint = tuple(float(v) for v in viewpoint)
-    buf = io.BytesIO()
-    pc.save(buf, encoding=_encoding(encoding))
-    atomic_write_bytes(path, buf.getvalue())
+    enc = _encoding(encoding)
+    atomic_write_stream(path, lambda f: pc.save(f, encoding=enc))  # no in-memory copy
 
 
 #: header keys every PCD file has (VERSION and VIEWPOINT are optional)

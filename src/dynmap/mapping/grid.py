@@ -21,8 +21,8 @@ an open-addressing hash table (linear probing, Fibonacci hashing of the packed b
 coordinates, load ≤ 0.5) maps block coordinates to block slots. The insertion kernels
 (:mod:`dynmap.mapping.insertion`) walk each beam with block-local coordinates and look the
 hash table up only when the walk enters another block (and the start block once per scan
-origin). Arrays grow by half between beams, never during one, so a beam is never applied twice;
-they are resized in place (``realloc``), so growing never holds two copies of the map. β is
+origin). Arrays grow by an eighth between beams, never during one, so a beam is never applied
+twice; they are resized in place (``realloc``), so growing never holds two copies of the map. β is
 float32: its integer counts are exact up to 2^24 ≈ 16.7 M beams per cell (only cells next to a
 sensor that stands still for hours reach that, and they stay free either way).
 
@@ -215,15 +215,16 @@ class CountingGrid:
                 self._nblk, self._table_keys, self._table_vals, self._masks, self._mask_scan)
 
     def _grow(self, min_cap: int) -> None:
-        """Enlarge the block capacity to at least ``min_cap`` (by a quarter, so at most a
-        fifth of the allocation is unused), keeping contents.
+        """Enlarge the block capacity to at least ``min_cap`` (by an eighth, so at most a
+        ninth of the allocation is unused: at 4,500 scans that is 250 MB, not the 500 a
+        quarter left), keeping contents.
 
         The arrays are resized in place where nothing else holds them (``realloc``: large
         blocks move by remapping pages, so growing needs no second copy of the map, and a
         small step costs little); the block table is rebuilt only when its size changes."""
         if min_cap <= self._cap:
             return
-        cap = max(int(min_cap), self._cap + self._cap // 4)
+        cap = max(int(min_cap), self._cap + self._cap // 8)
         for name, per_block in (("_alpha", self._ncell), ("_beta", self._ncell),
                                 ("_sum_p", self._ncell), ("_end_count", self._ncell),
                                 ("_masks", self._words), ("_mask_scan", 1), ("_blocks", 1)):
@@ -548,16 +549,18 @@ class CountingGrid:
 
     # -- flat arrays -----------------------------------------------------------------------
 
-    def to_cells(self, sort: bool = True, ends_only: bool = False) -> GridCells:
+    def to_cells(self, sort: bool = True, ends_only: bool = False,
+                 key_dtype=np.int64) -> GridCells:
         """Every observed cell (alpha + beta > 0, or any p tracked there) as flat arrays.
 
         Args:
             sort: order the cells by key (x, y, z); otherwise block allocation order.
             ends_only: only the cells where beams ended (needs ``track_probability``).
+            key_dtype: the keys' integer type (int32 halves them; cells fit it).
         """
         if ends_only and not self.config.track_probability:
             raise ValueError("end cells are only known with track_probability")
-        return self._block_cells(np.arange(self.num_blocks, dtype=np.int64),
+        return self._block_cells(np.arange(self.num_blocks, dtype=np.int64), key_dtype,
                                  mode=ENDS if ends_only else OBSERVED, sort=sort)
 
     def _block_cells(self, sel: np.ndarray, key_dtype=np.int64, mode: int = OBSERVED,

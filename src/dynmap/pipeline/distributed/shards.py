@@ -125,7 +125,7 @@ class ShardStore(MapStore):
                 "static_cells": [len(p.static.keys) for p in parts]}, indent=1))
         return {m: f"maps/{m}/" for m in self.summaries}
 
-    def export_static_map(self, path: Path, name: str) -> int:
+    def export_static_map(self, path: Path, name: str, cells=None) -> int:  # read per shard
         from dynmap.io.mapfiles import export_static_map_shards
 
         return export_static_map_shards(path, shard_files(self.out, name))

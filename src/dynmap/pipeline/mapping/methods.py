@@ -111,6 +111,8 @@ class MethodOutcome:
             own figure), or NaN where the method does not report it.
         note: a remark for the table (EM's iterations, DUFOMap's memory).
         extra: more figures for ``metrics.json`` (EM: ``iterations``, ``converged``).
+        grid_static: ``static`` is its map grid's :meth:`CountingGrid.static_cells` (so
+            the static map's export need not find them again).
     """
 
     key: str
@@ -119,6 +121,7 @@ class MethodOutcome:
     memory_bytes: float
     note: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    grid_static: bool = False
 
 
 def _keys_only(keys: np.ndarray) -> GridCells:
@@ -170,7 +173,7 @@ class MapMethod:
         """The finished map, from the run's grids and seconds (which it may add to)."""
         grid = grids[self.grid_name]
         return MethodOutcome(self.key, grid.static_cells(), seconds[self.key],
-                             grid.needed_bytes)
+                             grid.needed_bytes, grid_static=self.map_grid == self.grid_name)
 
     def kept_mask(self, grids: dict[str, CountingGrid], outcome: MethodOutcome,
                   frame: Frame, world: np.ndarray) -> np.ndarray:

@@ -352,12 +352,14 @@ class MapStore:
         """Write (or index) ``maps/``; returns ``sharded_maps`` (None: whole maps)."""
         raise NotImplementedError
 
-    def export_static_map(self, path: Path, name: str) -> int:
-        """Write grid ``name``'s static map as ``.ply``/``.pcd``; the number of points."""
+    def export_static_map(self, path: Path, name: str, cells: GridCells | None = None) -> int:
+        """Write grid ``name``'s static map as ``.ply``/``.pcd``; the number of points.
+        ``cells``: its static cells, where at hand."""
         raise NotImplementedError
 
     def mean_probability(self, name: str) -> GridCells | None:
-        """Every observed cell of grid ``name`` with its tracked p (None: not available)."""
+        """Every cell of grid ``name`` where beams ended, with its tracked p, in storage
+        order, int32 keys (None: not available)."""
         return None
 
     def grid(self, name: str) -> CountingGrid | None:
@@ -379,16 +381,17 @@ class GridStore(MapStore):
             save_map(out / "maps" / f"{name}.npz", grid)
         return None
 
-    def export_static_map(self, path: Path, name: str) -> int:
+    def export_static_map(self, path: Path, name: str, cells: GridCells | None = None) -> int:
         from dynmap.io.mapfiles import export_static_map
 
-        return export_static_map(path, self.grids[name])
+        return export_static_map(path, self.grids[name], cells=cells)
 
     def mean_probability(self, name: str) -> GridCells | None:
         grid = self.grids[name]
         if not grid.config.track_probability:
             return None
-        return grid.to_cells(ends_only=True)
+        # a picture needs no order; int32 keys: a long run has millions of end cells
+        return grid.to_cells(sort=False, ends_only=True, key_dtype=np.int32)
 
     def grid(self, name: str) -> CountingGrid | None:
         return self.grids.get(name)
@@ -418,10 +421,11 @@ def write_results(out: Path, cfg: MapRunConfig, methods: MethodSet, state: RunSt
     sharded = store.save_maps(out)
     exports: dict[str, ExportInfo] = {}
     if main_grid is not None:
+        static = outcomes[main].static if outcomes[main].grid_static else None
         for suffix in (".ply", ".pcd"):
             path = out / f"static_map{suffix}"
-            exports[suffix[1:]] = ExportInfo(path=path.name,
-                                             points=store.export_static_map(path, main_grid))
+            exports[suffix[1:]] = ExportInfo(
+                path=path.name, points=store.export_static_map(path, main_grid, static))
     points, dmb = _point_outputs(out, cfg, methods, state, outcomes, store, frames_again,
                                  scans, notices)
     pictures = map_pictures(out, cfg, state, outcomes, main, main_grid, store)
@@ -540,7 +544,7 @@ def map_pictures(out: Path, cfg: MapRunConfig, state: RunState,
     for objective in OBJECTIVES:
         if not state.labelled(objective):
             continue
-        gt = state.gt[objective].ground_truth(cfg.mixed_cells)
+        gt = state.gt[objective].ground_truth(cfg.mixed_cells, key_dtype=np.int32)
         rel = f"pictures/fig5_dynamic_removal_{objective}.png"
         plot_dynamic_removal(gt, {method_label(k): o.static.keys for k, o in outcomes.items()},
                              out / rel, objective=objective)

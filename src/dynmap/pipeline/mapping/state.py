@@ -18,13 +18,20 @@ in order; the per-scan timings go into the parts, each the samples since the las
 last, so that it names a complete checkpoint. Every file is
 written atomically. Loading replays the parts in order (each sets its cells' values: the
 latest wins), so the resumed maps are the saved ones bit for bit. Once the parts hold more
-than twice the cells of the whole state, the next checkpoint writes everything into one part
-and drops the others, so the folder stays within about three times the state.
+than twice the cells of the whole state, the writer thread compacts them on disk into one
+part (:func:`compact_parts`: per grid block and per ground-truth cell, the values of the
+latest part that holds it, which are the state's) and drops the others, so the folder stays
+within about three times the state. Compaction reads the parts one *segment* (the arrays of
+one original part) at a time, so it never holds a copy of the whole state in memory (a
+4,500-scan map is gigabytes); a compacted part keeps one segment per part it was made of
+(``segNNNN/<array>``), disjoint, and its timer samples concatenated.
 """
 
 from __future__ import annotations
 
 import json
+import re
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,9 +40,10 @@ import numpy as np
 
 from dynmap.classes import OBJECTIVES
 from dynmap.errors import DataError
+from dynmap.evaluation.cell_counts import pack_cells
 from dynmap.evaluation.iou import IoUAccumulator
 from dynmap.evaluation.map_metrics import CellLabelCounts
-from dynmap.io.atomic import atomic_save_npz, atomic_write_text
+from dynmap.io.atomic import atomic_save_npz, atomic_write_stream, atomic_write_text
 from dynmap.mapping.cells import GridCells
 from dynmap.mapping.grid import CountingGrid
 from dynmap.mapping.parts import GridPart
@@ -43,7 +51,7 @@ from dynmap.pipeline.mapping.config import MapRunConfig
 from dynmap.pipeline.mapping.methods import MappedScan, MethodSet
 from dynmap.timing import StageTimer
 
-__all__ = ["Checkpoint", "RunState"]
+__all__ = ["Checkpoint", "RunState", "compact_parts"]
 
 #: settings a resumed run may change
 _MAY_CHANGE_ON_RESUME = {"threads", "device", "insert_threads"}
@@ -70,21 +78,138 @@ class Checkpoint:
         part: the new part's file name; arrays: what it holds (copies, not the state's).
         state: what ``state.json`` holds (it names the parts that make the checkpoint).
         drop: parts the new ``state.json`` no longer names, deleted after it is written.
+        compact: the name of the part that the parts ``state`` names are then compacted
+            into (:func:`compact_parts`), or None.
+        block_shifts: grid name → log2 of its block edge in cells (for ``compact``).
     """
 
     part: str
     arrays: dict[str, np.ndarray]
     state: dict
     drop: list[str]
+    compact: str | None = None
+    block_shifts: dict[str, int] = field(default_factory=dict)
 
     def write(self, folder: Path) -> None:
         """Write into ``folder``: the part, then ``state.json`` (atomic, last: it names a
-        complete checkpoint), then the dropped parts go."""
+        complete checkpoint), then the dropped parts go. With ``compact``, the parts are
+        then compacted into one and a second ``state.json`` names it alone (a run killed
+        meanwhile resumes from the first)."""
         folder.mkdir(parents=True, exist_ok=True)
         atomic_save_npz(folder / self.part, compress=False, **self.arrays)
         atomic_write_text(folder / "state.json", json.dumps(self.state))
         for name in self.drop:
             (folder / name).unlink(missing_ok=True)
+        if self.compact is None:
+            return
+        sources = list(self.state["parts"])
+        cells = compact_parts(folder, sources, self.compact, self.block_shifts)
+        atomic_write_text(folder / "state.json", json.dumps(
+            {**self.state, "parts": [self.compact], "part_cells": cells}))
+        for name in sources:
+            if name != self.compact:
+                (folder / name).unlink(missing_ok=True)
+
+
+#: a compacted part's member names: ``segNNNN/<array>``
+_SEGMENT = re.compile(r"seg(\d{4})/(.+)")
+
+
+def _segments(files: Sequence[str]) -> list[dict[str, str]]:
+    """The members of one part file by segment, in order: array name → member name (a
+    plain part is one segment; timer samples belong to none)."""
+    out: dict[int, dict[str, str]] = {}
+    for member in files:
+        m = _SEGMENT.fullmatch(member)
+        seg, name = (int(m[1]), m[2]) if m else (-1, member)
+        if not name.startswith("timer/"):
+            out.setdefault(seg, {})[name] = member
+    return [out[k] for k in sorted(out)]
+
+
+def _in_sorted(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    """(K,) bool: which of ``keys`` are in the sorted, unique ``sorted_keys``."""
+    if not len(sorted_keys):
+        return np.zeros(len(keys), bool)
+    at = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+    return sorted_keys[at] == keys
+
+
+def _merged(sorted_keys: np.ndarray, more: np.ndarray) -> np.ndarray:
+    """The sorted union of sorted, unique ``sorted_keys`` and any ``more`` (disjoint)."""
+    # two sorted runs: a stable sort (timsort) merges them in linear time
+    return np.sort(np.concatenate([sorted_keys, np.unique(more)]), kind="stable")
+
+
+def compact_parts(folder: Path, parts: Sequence[str], name: str,
+                  block_shifts: dict[str, int]) -> int:
+    """Write checkpoint ``parts`` (oldest first) of ``folder`` as the one part ``name``
+    (atomic) and return the cells it holds.
+
+    Every grid's block is taken whole from the latest part that holds it (a part holds every
+    observed cell of each block it names, :meth:`CountingGrid.changed_cells`), every
+    ground-truth cell from the latest part that holds it: the same values a replay of all
+    the parts sets. Parts are read newest first, one segment at a time (so memory is one
+    segment and the sorted keys taken so far: 8 bytes a block and a ground-truth cell); each
+    segment's surviving cells become a segment of the new part (none where nothing
+    survives); the timer samples are concatenated in order.
+
+    Args:
+        block_shifts: grid name → log2 of its block edge in cells.
+    """
+    taken: dict[str, np.ndarray] = {}  # grid or objective → sorted packed keys written
+    timers: dict[str, list[np.ndarray]] = {}  # newest part first
+    cells = 0
+
+    def put(zf: zipfile.ZipFile, member: str, array: np.ndarray) -> None:
+        with zf.open(f"{member}.npy", "w", force_zip64=True) as entry:
+            np.lib.format.write_array(entry, np.ascontiguousarray(array),
+                                      allow_pickle=False)
+
+    def surviving(what: str, keys: np.ndarray) -> np.ndarray:
+        fresh = ~_in_sorted(keys, taken.get(what, np.zeros(0, np.int64)))
+        taken[what] = _merged(taken.get(what, np.zeros(0, np.int64)), keys[fresh])
+        return fresh
+
+    def write(f) -> None:
+        nonlocal cells
+        out_seg = 0
+        with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for part in reversed(parts):
+                with np.load(folder / part) as data:
+                    for member in data.files:
+                        if member.startswith("timer/"):
+                            timers.setdefault(member, []).append(data[member])
+                    for seg in reversed(_segments(data.files)):
+                        kept: dict[str, np.ndarray] = {}
+                        for grid, shift in block_shifts.items():
+                            keys = data[seg[f"{grid}/keys"]]
+                            blocks = pack_cells(keys.astype(np.int64) >> shift)
+                            keep = surviving(grid, blocks)  # a block goes whole or not
+                            for col in ("keys", "alpha", "beta", "sum_p", "end_count"):
+                                if f"{grid}/{col}" in seg:
+                                    kept[f"{grid}/{col}"] = (keys if col == "keys" else
+                                                             data[seg[f"{grid}/{col}"]])[keep]
+                        for array in seg:
+                            if array.startswith("gt/") and array.endswith("/cells"):
+                                prefix = array[:-len("cells")]
+                                gt_cells = data[seg[array]]
+                                keep = surviving(prefix, pack_cells(gt_cells))
+                                kept[array] = gt_cells[keep]
+                                for col in ("n_static", "n_dynamic"):
+                                    kept[prefix + col] = data[seg[prefix + col]][keep]
+                        n = sum(len(a) for k, a in kept.items()
+                                if k.endswith("/keys") or k.endswith("/cells"))
+                        if n:
+                            cells += n
+                            for array, values in kept.items():
+                                put(zf, f"seg{out_seg:04d}/{array}", values)
+                            out_seg += 1
+            for member, pieces in timers.items():
+                put(zf, member, np.concatenate(pieces[::-1]))
+
+    atomic_write_stream(folder / name, write)
+    return cells
 
 
 @dataclass
@@ -169,10 +294,8 @@ class RunState:
     def snapshot(self, next_position: int, cfg: MapRunConfig) -> Checkpoint:
         """What the next checkpoint writes, copied out of this state (so the files can be
         written while mapping goes on), and this state's change tracking restarted."""
-        total = sum(len(g) for g in self.gt.values()) + \
-            sum(g.num_cells for g in self.grids.values())
-        whole = not self.parts or self.part_cells > 2 * total
-        if whole:  # start again from one part holding everything
+        whole = not self.parts  # the first part holds everything
+        if whole:
             for grid in self.grids.values():
                 grid._all_changed = True
             self.gt_epoch = {}
@@ -204,9 +327,14 @@ class RunState:
             arrays[f"timer/{stage}"] = np.asarray(values[lo:hi], dtype=np.float64)
             self.timer_saved[stage] = max(lo, hi)
         part = f"part-{next_position:07d}.npz"
-        old = self.parts
-        self.parts = [part] if whole else [*self.parts, part]
-        self.part_cells = cells_written if whole else self.part_cells + cells_written
+        self.parts = [*self.parts, part]
+        self.part_cells += cells_written
+        total = sum(len(g) for g in self.gt.values()) + \
+            sum(g.num_cells for g in self.grids.values())
+        compact = None
+        if len(self.parts) > 1 and self.part_cells > 2 * total:
+            # the writer compacts the parts into one holding the state (its cells: total)
+            compact = f"part-{next_position:07d}-all.npz"
         state = {"next_position": next_position, "scans": self.scans,
                  "labelled_scans": self.labelled_scans, "dropped_points": self.dropped_points,
                  "confusion": self.iou.confusion.tolist(),
@@ -215,10 +343,13 @@ class RunState:
                  "figures": [f for f in list(self.figures) if f[0] < next_position],
                  "parts": list(self.parts), "part_cells": self.part_cells,
                  "config": cfg.model_dump(mode="json")}
+        if compact is not None:
+            self.parts, self.part_cells = [compact], total
         for grid in self.grids.values():
             grid.mark_changes()
         self.gt_epoch = {objective: gt.next_epoch() for objective, gt in self.gt.items()}
-        return Checkpoint(part, arrays, state, [n for n in old if n not in self.parts])
+        return Checkpoint(part, arrays, state, [], compact,
+                          {name: grid._shift for name, grid in self.grids.items()})
 
     @staticmethod
     def exists(folder: Path) -> bool:
@@ -251,16 +382,24 @@ class RunState:
                 raise DataError(path, f"checkpoint part unreadable ({exc}); start a new "
                                       "--out") from None
             with data:
-                for name, grid in out.grids.items():
-                    tracked = f"{name}/sum_p" in data.files
-                    grid.set_cells(GridCells(
-                        data[f"{name}/keys"], data[f"{name}/alpha"], data[f"{name}/beta"],
-                        data[f"{name}/sum_p"] if tracked else None,
-                        data[f"{name}/end_count"] if tracked else None))
-                for objective, gt in out.gt.items():
-                    gt.set_counts(data[f"gt/{objective}/cells"],
-                                  data[f"gt/{objective}/n_static"],
-                                  data[f"gt/{objective}/n_dynamic"])
+                for seg in _segments(data.files):  # one array of one segment at a time
+                    missing = [a for a in [*(f"{g}/keys" for g in out.grids),
+                                           *(f"gt/{o}/cells" for o in out.gt)] if a not in seg]
+                    if missing:
+                        raise DataError(path, f"checkpoint part lacks {', '.join(missing)}; "
+                                              "start a new --out")
+
+                    def get(array: str, seg=seg, data=data):
+                        return data[seg[array]] if array in seg else None
+
+                    for name, grid in out.grids.items():
+                        grid.set_cells(GridCells(
+                            get(f"{name}/keys"), get(f"{name}/alpha"), get(f"{name}/beta"),
+                            get(f"{name}/sum_p"), get(f"{name}/end_count")))
+                    for objective, gt in out.gt.items():
+                        gt.set_counts(get(f"gt/{objective}/cells"),
+                                      get(f"gt/{objective}/n_static"),
+                                      get(f"gt/{objective}/n_dynamic"))
                 for key in data.files:
                     if key.startswith("timer/"):
                         out.timer.samples[key[len("timer/"):]].extend(data[key].tolist())
