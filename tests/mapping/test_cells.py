@@ -1,4 +1,4 @@
-"""Cell-key ordering (one int64 code per cell) against numpy's lexsort."""
+"""Cell-key ordering (one int64 code per cell) against numpy's lexsort; block runs."""
 
 from __future__ import annotations
 
@@ -65,3 +65,27 @@ def test_key_codes_width_limit():
     wide[1, 0] = 1 << 21
     assert key_codes(wide) is None
     assert np.array_equal(key_order(wide), _lexsort(wide))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_block_runs_equal_the_plain_runs(seed):
+    """Runs of consecutive cells of one block against a loop over the cells: random cells
+    (negative ones too) in block order and shuffled, int32 and int64, one cell, none."""
+    from dynmap.mapping.cells import block_runs, pack_keys
+
+    rng = np.random.default_rng(seed)
+    n = [0, 1, 500, 5000][seed]
+    cells = rng.integers(-40, 40, (n, 3))
+    by_block = cells[np.lexsort((cells >> 3).T[::-1])]
+    for keys in (by_block, cells):
+        for dtype in (np.int64, np.int32):
+            starts, blocks = block_runs(keys.astype(dtype), 3)
+            want_starts, want_blocks = [], []
+            for i, b in enumerate(pack_keys(keys >> 3)):
+                if not want_blocks or b != want_blocks[-1]:
+                    want_starts.append(i)
+                    want_blocks.append(b)
+            assert starts.tolist() == [*want_starts, n]
+            assert blocks.tolist() == want_blocks
+    with pytest.raises(ValueError, match="integer"):
+        block_runs(np.zeros((2, 3)), 3)

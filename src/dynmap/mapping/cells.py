@@ -12,6 +12,7 @@ from dynmap.geometry import rotation_error
 from dynmap.mapping.kernels import BITS as _BITS
 from dynmap.mapping.kernels import LIMIT as _LIMIT
 from dynmap.mapping.kernels import MASK as _MASK
+from dynmap.mapping.kernels import _block_runs_kernel
 
 __all__ = ["GridCells", "PointLookup", "block_shard", "key_codes", "key_order",
            "mean_probability_per_cell", "pack_keys", "surface_free_fraction"]
@@ -100,6 +101,23 @@ def pack_keys(keys: np.ndarray) -> np.ndarray:
         raise ValueError(f"cell indices must lie in [-{_LIMIT}, {_LIMIT}) to be packed")
     m = np.int64(_MASK)
     return ((k[:, 0] & m) << (2 * _BITS)) | ((k[:, 1] & m) << _BITS) | (k[:, 2] & m)
+
+
+def block_runs(keys: np.ndarray, shift: int) -> tuple[np.ndarray, np.ndarray]:
+    """The runs of consecutive cells that share a block, in (K, 3) integer cells (the
+    order :meth:`CountingGrid.changed_cells` lists them: block by block).
+
+    Args:
+        shift: log2 of the block edge in cells (block = cell >> shift).
+
+    Returns:
+        starts: (R + 1,) int64, run r is cells ``starts[r]:starts[r + 1]``;
+        blocks: (R,) int64 :func:`pack_keys` codes of the runs' blocks.
+    """
+    k = np.asarray(keys)
+    if k.ndim != 2 or k.shape[1] != 3 or not np.issubdtype(k.dtype, np.integer):
+        raise ValueError(f"keys must be an (K, 3) integer array, got {k.dtype} {k.shape}")
+    return _block_runs_kernel(np.ascontiguousarray(k), int(shift))
 
 
 def block_shard(block_keys: np.ndarray, n_shards: int) -> np.ndarray:

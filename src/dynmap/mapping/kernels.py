@@ -259,6 +259,35 @@ def _static_at_kernel(points, voxel_size, threshold, alpha, beta, table_keys, ta
 
 
 @njit(cache=True, nogil=True)
+def _block_runs_kernel(keys, shift):
+    """Runs of consecutive cells of one block in (K, 3) integer cells: (starts (R + 1,)
+    int64, the last = K; packed block keys (R,) int64, :func:`_pack`). Two passes, so
+    nothing the size of the cells is allocated."""
+    n = keys.shape[0]
+    r = 0
+    last = np.int64(0)
+    for i in range(n):
+        b = _pack(np.int64(keys[i, 0]) >> shift, np.int64(keys[i, 1]) >> shift,
+                  np.int64(keys[i, 2]) >> shift)
+        if i == 0 or b != last:
+            r += 1
+            last = b
+    starts = np.empty(r + 1, np.int64)
+    blocks = np.empty(r, np.int64)
+    r = 0
+    for i in range(n):
+        b = _pack(np.int64(keys[i, 0]) >> shift, np.int64(keys[i, 1]) >> shift,
+                  np.int64(keys[i, 2]) >> shift)
+        if i == 0 or b != last:
+            starts[r] = i
+            blocks[r] = b
+            r += 1
+            last = b
+    starts[r] = n
+    return starts, blocks
+
+
+@njit(cache=True, nogil=True)
 def _count_observed_blocks_kernel(alpha, beta, nblocks, ncell):
     """Blocks among the first ``nblocks`` with a cell of α + β > 0."""
     count = 0

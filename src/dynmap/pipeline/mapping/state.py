@@ -44,7 +44,7 @@ from dynmap.evaluation.cell_counts import pack_cells
 from dynmap.evaluation.iou import IoUAccumulator
 from dynmap.evaluation.map_metrics import CellLabelCounts
 from dynmap.io.atomic import atomic_save_npz, atomic_write_stream, atomic_write_text
-from dynmap.mapping.cells import GridCells
+from dynmap.mapping.cells import GridCells, block_runs
 from dynmap.mapping.grid import CountingGrid
 from dynmap.mapping.parts import GridPart
 from dynmap.pipeline.mapping.config import MapRunConfig
@@ -147,12 +147,13 @@ def compact_parts(folder: Path, parts: Sequence[str], name: str,
     (atomic) and return the cells it holds.
 
     Every grid's block is taken whole from the latest part that holds it (a part holds every
-    observed cell of each block it names, :meth:`CountingGrid.changed_cells`), every
-    ground-truth cell from the latest part that holds it: the same values a replay of all
-    the parts sets. Parts are read newest first, one segment at a time (so memory is one
-    segment and the sorted keys taken so far: 8 bytes a block and a ground-truth cell); each
-    segment's surviving cells become a segment of the new part (none where nothing
-    survives); the timer samples are concatenated in order.
+    observed cell of each block it names, block by block, :meth:`CountingGrid.changed_cells`),
+    every ground-truth cell from the latest part that holds it: the same values a replay of
+    all the parts sets. Parts are read newest first, one segment and one array at a time (so
+    memory is an array of a segment, its surviving rows, a byte a cell, and the sorted keys
+    taken so far: 8 bytes a block and a ground-truth cell); each segment's surviving cells
+    become a segment of the new part (none where nothing survives); the timer samples are
+    concatenated in order.
 
     Args:
         block_shifts: grid name → log2 of its block edge in cells.
@@ -181,30 +182,25 @@ def compact_parts(folder: Path, parts: Sequence[str], name: str,
                         if member.startswith("timer/"):
                             timers.setdefault(member, []).append(data[member])
                     for seg in reversed(_segments(data.files)):
-                        kept: dict[str, np.ndarray] = {}
+                        # which cells survive: per grid by block runs (8 bytes a block,
+                        # a bit a cell), per objective by cell
+                        keep: dict[str, np.ndarray] = {}
                         for grid, shift in block_shifts.items():
-                            keys = data[seg[f"{grid}/keys"]]
-                            blocks = pack_cells(keys.astype(np.int64) >> shift)
-                            keep = surviving(grid, blocks)  # a block goes whole or not
-                            for col in ("keys", "alpha", "beta", "sum_p", "end_count"):
-                                if f"{grid}/{col}" in seg:
-                                    kept[f"{grid}/{col}"] = (keys if col == "keys" else
-                                                             data[seg[f"{grid}/{col}"]])[keep]
+                            starts, blocks = block_runs(data[seg[f"{grid}/keys"]], shift)
+                            keep[grid] = np.repeat(surviving(grid, blocks), np.diff(starts))
                         for array in seg:
                             if array.startswith("gt/") and array.endswith("/cells"):
                                 prefix = array[:-len("cells")]
-                                gt_cells = data[seg[array]]
-                                keep = surviving(prefix, pack_cells(gt_cells))
-                                kept[array] = gt_cells[keep]
-                                for col in ("n_static", "n_dynamic"):
-                                    kept[prefix + col] = data[seg[prefix + col]][keep]
-                        n = sum(len(a) for k, a in kept.items()
-                                if k.endswith("/keys") or k.endswith("/cells"))
-                        if n:
-                            cells += n
-                            for array, values in kept.items():
-                                put(zf, f"seg{out_seg:04d}/{array}", values)
-                            out_seg += 1
+                                keep[prefix] = surviving(prefix, pack_cells(data[seg[array]]))
+                        n = sum(int(k.sum()) for k in keep.values())
+                        if not n:
+                            continue
+                        cells += n
+                        for array, member in seg.items():  # one column at a time
+                            owner = array.rsplit("/", 1)[0]
+                            owner = owner + "/" if owner.startswith("gt/") else owner
+                            put(zf, f"seg{out_seg:04d}/{array}", data[member][keep[owner]])
+                        out_seg += 1
             for member, pieces in timers.items():
                 put(zf, member, np.concatenate(pieces[::-1]))
 
