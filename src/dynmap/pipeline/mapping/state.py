@@ -112,7 +112,7 @@ class Checkpoint:
 
 
 #: a compacted part's member names: ``segNNNN/<array>``
-_SEGMENT = re.compile(r"seg(\d{4})/(.+)")
+_SEGMENT = re.compile(r"seg(\d+)/(.+)")
 
 
 def _segments(files: Sequence[str]) -> list[dict[str, str]]:
