@@ -145,11 +145,13 @@ def test_table_lookup_scores_equal_the_sorted_path(rule):
     lab = rng.choice([0, 0, 0, 1, 2], 3000)
     counts = CellLabelCounts(0.5, capacity=16)
     counts.add(pts, lab)
-    counts.add_counts(np.array([[40, 40, 40]]), [0], [0])  # a cell without points: neither
+    n = len(counts)
+    counts.add_counts(np.array([[40, 40, 40]]), [0], [0])  # a cell without points: none
+    assert len(counts) == n
     gt = ground_truth_cells(pts, lab, 0.5, mixed=rule)
     mine = counts.ground_truth(rule)
     assert np.array_equal(mine.dynamic, gt.dynamic) and np.array_equal(mine.static, gt.static)
-    assert mine.mixed.tolist() == sorted(gt.mixed.tolist() + [[40, 40, 40]])
+    assert mine.mixed.tolist() == gt.mixed.tolist()
     cells = np.floor(pts[rng.random(3000) < 0.4] / 0.5).astype(np.int64)
     far = np.array([[2 ** 22, 0, 0], [-(2 ** 22), 5, 5], [100, 100, 100]])
     for static_keys in (cells, cells.astype(np.int32), np.concatenate([cells, cells, far]),
@@ -269,3 +271,46 @@ def test_changes_since_replay_and_bad_input():
         live.add(np.full((1, 3), np.nan), np.array([0]))
     with pytest.raises(ValueError, match="outside the range"):
         live.add(np.array([[0.0, 0.0, 1e7]]), np.array([1]))
+
+
+def test_objectives_sharing_one_table_count_as_tables_of_their_own():
+    """Two objectives in one table (one lookup a point) against a table each: the same
+    cells, counts, figures and changes, through growth, cells labelled in one objective
+    only, a scan without the second objective's labels, a replay of the changes, a merge."""
+    rng = np.random.default_rng(21)
+    shared = CellLabelCounts.shared(0.5, ["a", "b"], capacity=16)
+    alone = {name: CellLabelCounts(0.5, capacity=16) for name in ("a", "b")}
+    replay = {name: CellLabelCounts(0.5) for name in ("a", "b")}
+    epochs = {"a": 0, "b": 0}
+    for k in range(6):
+        pts = rng.uniform(-6, 6, (800, 3)) + k
+        labels = {"a": rng.choice([0, 1, 2], 800), "b": rng.choice([0, 1, 2, 2, 2], 800)}
+        if k == 3:
+            del labels["b"]  # a scan with one objective's labels only
+        CellLabelCounts.add_together({shared[n]: lab for n, lab in labels.items()}, pts)
+        for n, lab in labels.items():
+            alone[n].add(pts, lab)
+        for n in ("a", "b"):
+            got, want = shared[n].counts(), alone[n].counts()
+            for x, y in zip(got, want, strict=True):
+                np.testing.assert_array_equal(x, y)
+            assert len(shared[n]) == len(alone[n])
+            cells, n_sta, n_dyn = shared[n].changes_since(epochs[n])
+            assert ((n_sta > 0) | (n_dyn > 0)).all()  # never the other objective's cells
+            replay[n].set_counts(cells, n_sta, n_dyn)
+            for x, y in zip(replay[n].counts(), want, strict=True):
+                np.testing.assert_array_equal(x, y)
+        epochs = CellLabelCounts.next_epochs(shared)
+        assert epochs["a"] == epochs["b"] == k + 1  # one epoch a checkpoint for the table
+    static_keys = np.unique(np.floor(rng.uniform(-6, 12, (3000, 3)) / 0.5).astype(int), axis=0)
+    for n in ("a", "b"):
+        for rule in ("exclude", "majority", "any_dynamic"):
+            assert shared[n].evaluate(static_keys, rule).as_dict() == pytest.approx(
+                alone[n].evaluate(static_keys, rule).as_dict(), nan_ok=True)
+            g, w = shared[n].ground_truth(rule), alone[n].ground_truth(rule)
+            for x, y in ((g.dynamic, w.dynamic), (g.static, w.static), (g.mixed, w.mixed)):
+                np.testing.assert_array_equal(x, y)
+        merged = CellLabelCounts.merge([shared[n], alone[n]])
+        for x, y in zip(merged.counts()[1:], alone[n].counts()[1:], strict=True):
+            np.testing.assert_array_equal(x, 2 * y)
+    assert shared["a"].memory_bytes < alone["a"].memory_bytes + alone["b"].memory_bytes

@@ -7,7 +7,9 @@ Cell keys are packed with an offset, ``((kx + 2^20) << 42) | ((ky + 2^20) << 21)
 index must lie in [-2^20, 2^20) (262 km at 0.25 m). Each slot holds the key (int64), the
 static and dynamic point counts (int32: 2^31 points in one cell is beyond any sequence) and
 the epoch of its last change (int32; what a checkpoint writes): 20 bytes, at a load of at
-most 0.7 (linear probing stays short there), so 29-57 bytes per labelled cell. The slots
+most 0.7 (linear probing stays short there), so 29-57 bytes per labelled cell. A table may
+hold several *channels* (objectives) of counts, 8 bytes each, found with one lookup a point;
+a cell without a count in a channel is not one of that channel's cells. The slots
 changed in the current epoch are also listed (int32, at most :data:`CHANGED_CAP`), so a
 checkpoint finds them without reading the whole table.
 """
@@ -116,15 +118,18 @@ def _stamp(h, epochs, epoch, changed, n_changed):
 
 @njit(cache=True, nogil=True)
 def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch, changed,
-                        n_changed, used, bits, start):
-    """Count points ``start …`` (labels 0 static, 1 dynamic; 2 skipped) in their cells
-    ``floor(x / voxel_size)``; the slots first changed in ``epoch`` are appended to
-    ``changed`` (:func:`_stamp`).
+                        n_changed, used, used_ch, bits, start):
+    """Count points ``start …`` in their cells ``floor(x / voxel_size)``, once per channel:
+    ``labels`` (C, N), per channel 0 static, 1 dynamic, 2 skipped; ``counts`` (slots, 2 C),
+    channel c's static and dynamic counts in columns 2c and 2c + 1; ``used_ch`` (C,) the
+    cells with a count in each channel. A point skipped in every channel makes no cell. The
+    slots first changed in ``epoch`` are appended to ``changed`` (:func:`_stamp`).
 
     Returns the first point not counted: ``len(points)`` when done, a smaller index when the
     table needs to grow first, ``-1 - i`` when point ``i`` lies outside the packable range.
     """
     limit = max_load(keys.shape[0])
+    n_ch = labels.shape[0]
     last_key = np.int64(_EMPTY)  # consecutive points of a scan often share a cell
     h = np.int64(0)
     # a small direct-mapped cache of this call's cells (key → slot): the points of one
@@ -133,8 +138,11 @@ def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch,
     cache_keys = np.full(1 << _CACHE_BITS, _EMPTY, np.int64)
     cache_slots = np.zeros(1 << _CACHE_BITS, np.int64)
     for i in range(start, points.shape[0]):
-        lab = labels[i]
-        if lab > 1:
+        counted = False
+        for c in range(n_ch):
+            if labels[c, i] <= 1:
+                counted = True
+        if not counted:
             continue
         if used[0] >= limit:
             return i
@@ -144,36 +152,49 @@ def count_points_kernel(points, labels, voxel_size, keys, counts, epochs, epoch,
         if key == _EMPTY:
             return -1 - i
         if key != last_key:
-            c = _slot(key, _CACHE_BITS)
-            if cache_keys[c] == key:
-                h = cache_slots[c]
+            k = _slot(key, _CACHE_BITS)
+            if cache_keys[k] == key:
+                h = cache_slots[k]
             else:
                 h = _find_or_insert(key, keys, used, bits)
-                cache_keys[c] = key
-                cache_slots[c] = h
+                cache_keys[k] = key
+                cache_slots[k] = h
             last_key = key
-        counts[h, lab] += 1
+        for c in range(n_ch):
+            lab = labels[c, i]
+            if lab <= 1:
+                if counts[h, 2 * c] == 0 and counts[h, 2 * c + 1] == 0:
+                    used_ch[c] += 1
+                counts[h, 2 * c + lab] += 1
         _stamp(h, epochs, epoch, changed, n_changed)
     return points.shape[0]
 
 
 @njit(cache=True, nogil=True)
-def add_counts_kernel(cell_keys, n_static, n_dynamic, overwrite, keys, counts, epochs, epoch,
-                      changed, n_changed, used, bits, start):
-    """Add (or, with ``overwrite``, set) the counts of packed cells ``start …`` (changed slots
-    listed as in :func:`count_points_kernel`); returns the first one not done (the table
-    needs to grow first) or ``len(cell_keys)``."""
+def add_counts_kernel(cell_keys, n_static, n_dynamic, overwrite, channel, keys, counts, epochs,
+                      epoch, changed, n_changed, used, used_ch, bits, start):
+    """Add (or, with ``overwrite``, set) channel ``channel``'s counts of packed cells
+    ``start …`` (``used_ch`` kept and changed slots listed as in
+    :func:`count_points_kernel`); returns the first one not done (the table needs to grow
+    first) or ``len(cell_keys)``."""
     limit = max_load(keys.shape[0])
+    a = 2 * channel
     for i in range(start, cell_keys.shape[0]):
         if used[0] >= limit:
             return i
         h = _find_or_insert(cell_keys[i], keys, used, bits)
+        was = counts[h, a] != 0 or counts[h, a + 1] != 0
         if overwrite:
-            counts[h, 0] = n_static[i]
-            counts[h, 1] = n_dynamic[i]
+            counts[h, a] = n_static[i]
+            counts[h, a + 1] = n_dynamic[i]
         else:
-            counts[h, 0] += n_static[i]
-            counts[h, 1] += n_dynamic[i]
+            counts[h, a] += n_static[i]
+            counts[h, a + 1] += n_dynamic[i]
+        now = counts[h, a] != 0 or counts[h, a + 1] != 0
+        if now and not was:
+            used_ch[channel] += 1
+        elif was and not now:
+            used_ch[channel] -= 1
         _stamp(h, epochs, epoch, changed, n_changed)
     return cell_keys.shape[0]
 
@@ -190,8 +211,8 @@ def rehash_kernel(keys, counts, epochs, new_keys, new_counts, new_epochs, bits):
         while new_keys[h] != _EMPTY:
             h = (h + 1) & mask
         new_keys[h] = key
-        new_counts[h, 0] = counts[s, 0]
-        new_counts[h, 1] = counts[s, 1]
+        for c in range(counts.shape[1]):
+            new_counts[h, c] = counts[s, c]
         new_epochs[h] = epochs[s]
 
 
@@ -233,8 +254,8 @@ def class_totals_kernel(keys, counts, rule):
     table by ``rule``."""
     out = np.zeros(5, np.int64)
     for h in range(keys.shape[0]):
-        if keys[h] == _EMPTY:
-            continue
+        if keys[h] == _EMPTY or (counts[h, 0] == 0 and counts[h, 1] == 0):
+            continue  # empty, or a cell of another channel only
         c = _cell_class(counts[h, 0], counts[h, 1], rule)
         if c == 1:
             out[0] += 1
@@ -281,8 +302,8 @@ def class_keys_kernel(keys, counts, rule, n_dyn_cells, n_sta_cells, n_mix_cells)
     b = 0
     m = 0
     for h in range(keys.shape[0]):
-        if keys[h] == _EMPTY:
-            continue
+        if keys[h] == _EMPTY or (counts[h, 0] == 0 and counts[h, 1] == 0):
+            continue  # as class_totals_kernel
         c = _cell_class(counts[h, 0], counts[h, 1], rule)
         if c == 1:
             dyn[a] = keys[h]

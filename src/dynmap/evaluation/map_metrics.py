@@ -242,6 +242,44 @@ def evaluate_map(static_keys, points_world, labels, voxel_size: float,
                      sa, da, aa, ha, n_s, n_d)
 
 
+class _CountTable:
+    """The hash table behind one or more :class:`CellLabelCounts` (one per channel)."""
+
+    def __init__(self, size: int, channels: int) -> None:
+        self.channels = channels
+        self.epoch = 1
+        self.alloc(size)
+        self.used_ch = np.zeros(channels, np.int64)  # cells with a count, per channel
+
+    def alloc(self, size: int) -> None:
+        self.bits = size.bit_length() - 1
+        self.keys = np.full(size, _cc.EMPTY, np.int64)
+        self.counts = np.zeros((size, 2 * self.channels), np.int32)
+        self.epochs = np.zeros(size, np.int32)
+        self.used = np.zeros(1, np.int64)
+        # the slots changed in the current epoch (n_changed past the list's end: overflow)
+        self.changed = np.empty(min(_cc.max_load(size), _cc.CHANGED_CAP), np.int32)
+        self.n_changed = np.zeros(1, np.int64)
+
+    def grow(self) -> None:
+        keys, counts, epochs = self.keys, self.counts, self.epochs
+        used = int(self.used[0])
+        self.alloc(2 * len(keys))
+        _cc.rehash_kernel(keys, counts, epochs, self.keys, self.counts, self.epochs, self.bits)
+        self.used[0] = used
+        # the slots moved: list the current epoch's changes again (growth is rare; empty
+        # slots hold epoch 0, never the current one)
+        slots = np.flatnonzero(self.epochs == self.epoch)
+        n = min(len(slots), len(self.changed))
+        self.changed[:n] = slots[:n]
+        self.n_changed[0] = len(slots)
+
+    @property
+    def memory_bytes(self) -> int:
+        return int(self.keys.nbytes + self.counts.nbytes + self.epochs.nbytes
+                   + self.changed.nbytes)
+
+
 class CellLabelCounts:
     """Streaming ground truth: per cell, how many labelled static and dynamic points fell in
     it, accumulated scan by scan so a long sequence never holds all its points at once.
@@ -252,6 +290,10 @@ class CellLabelCounts:
     :func:`evaluate_map` on the concatenated points (the point figures only depend on the
     per-cell counts, since a point is kept when its cell is).
 
+    Several objectives can share one table (:meth:`shared`, :meth:`add_together`): one lookup
+    a point for all of them, and one key and epoch a cell; each is then a *channel* of it,
+    and a cell holds a channel's cells only where that channel has a count.
+
     Every change is stamped with the current epoch (:meth:`next_epoch`), so a checkpoint
     writes only the cells changed since the last one (:meth:`changes_since`) and a resumed
     run replays them (:meth:`set_counts`).
@@ -261,93 +303,129 @@ class CellLabelCounts:
         capacity: initial number of cells the table holds before it grows (doubling).
     """
 
-    def __init__(self, voxel_size: float, capacity: int = 1 << 16) -> None:
+    def __init__(self, voxel_size: float, capacity: int = 1 << 16, *,
+                 _table: _CountTable | None = None, _channel: int = 0) -> None:
         self.voxel_size = _check_voxel(voxel_size)
+        if _table is None:
+            size = 16
+            while _cc.max_load(size) < capacity:
+                size *= 2
+            _table = _CountTable(size, 1)
+        self._t = _table
+        self._c = _channel
+        self._sorted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    @classmethod
+    def shared(cls, voxel_size: float, names: Sequence[str], capacity: int = 1 << 16
+               ) -> dict[str, CellLabelCounts]:
+        """One accumulator per name, all in one table (a channel each)."""
         size = 16
         while _cc.max_load(size) < capacity:
             size *= 2
-        self._alloc(size)
-        self.epoch = 1
-        self._sorted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        table = _CountTable(size, len(names))
+        return {name: cls(voxel_size, _table=table, _channel=c) for c, name in enumerate(names)}
 
-    def _alloc(self, size: int) -> None:
-        self._bits = size.bit_length() - 1
-        self._keys = np.full(size, _cc.EMPTY, np.int64)
-        self._counts = np.zeros((size, 2), np.int32)
-        self._epochs = np.zeros(size, np.int32)
-        self._used = np.zeros(1, np.int64)
-        # the slots changed in the current epoch (n_changed past the list's end: overflow)
-        self._changed = np.empty(min(_cc.max_load(size), _cc.CHANGED_CAP), np.int32)
-        self._n_changed = np.zeros(1, np.int64)
+    # the table's arrays as one channel sees them
+    @property
+    def _keys(self) -> np.ndarray:
+        return self._t.keys
 
-    def _grow(self) -> None:
-        keys, counts, epochs = self._keys, self._counts, self._epochs
-        used = int(self._used[0])
-        self._alloc(2 * len(keys))
-        _cc.rehash_kernel(keys, counts, epochs, self._keys, self._counts, self._epochs,
-                          self._bits)
-        self._used[0] = used
-        # the slots moved: list the current epoch's changes again (growth is rare; empty
-        # slots hold epoch 0, never the current one)
-        slots = np.flatnonzero(self._epochs == self.epoch)
-        n = min(len(slots), len(self._changed))
-        self._changed[:n] = slots[:n]
-        self._n_changed[0] = len(slots)
+    @property
+    def _counts(self) -> np.ndarray:
+        """(slots, 2) this channel's static and dynamic counts (a view)."""
+        return self._t.counts[:, 2 * self._c:2 * self._c + 2]
+
+    @property
+    def _epochs(self) -> np.ndarray:
+        return self._t.epochs
+
+    @property
+    def epoch(self) -> int:
+        return self._t.epoch
+
+    def _held(self) -> np.ndarray:
+        """Slots holding one of this channel's cells."""
+        c = self._counts
+        return (self._t.keys != _cc.EMPTY) & ((c[:, 0] != 0) | (c[:, 1] != 0))
 
     def __len__(self) -> int:
-        return int(self._used[0])
+        return int(self._t.used_ch[self._c])
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes held by the table."""
-        return int(self._keys.nbytes + self._counts.nbytes + self._epochs.nbytes
-                   + self._changed.nbytes)
+        """Bytes held by the table (shared by its channels)."""
+        return self._t.memory_bytes
 
     def add(self, points_world, labels) -> None:
         """Add one scan's (N, 3) world points with (N,) labels 0/1/2 (2 is left out)."""
+        rows = [None] * self._t.channels
+        rows[self._c] = labels
+        self._count(points_world, rows)
+
+    @staticmethod
+    def add_together(labels: dict[CellLabelCounts, np.ndarray], points_world) -> None:
+        """Add one scan's (N, 3) world points to several accumulators, each with its (N,)
+        labels 0/1/2; those of one table (:meth:`shared`) with one lookup a point."""
+        tables: dict[int, list[CellLabelCounts]] = {}
+        for v in labels:
+            tables.setdefault(id(v._t), []).append(v)
+        for views in tables.values():
+            rows: list = [None] * views[0]._t.channels
+            for v in views:
+                rows[v._c] = labels[v]
+            views[0]._count(points_world, rows)
+            for v in views:
+                v._sorted = None
+
+    def _count(self, points_world, rows: list) -> None:
         pts = np.asarray(points_world)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"points_world must have shape (N, 3), got {pts.shape}")
-        lab = np.asarray(labels)
-        if lab.shape != (len(pts),):
-            raise ValueError(f"labels must have shape ({len(pts)},), got {lab.shape}")
+        lab = np.full((len(rows), len(pts)), 2, np.uint8)
+        for c, row in enumerate(rows):
+            if row is None:
+                continue  # a channel without labels for this scan: left out
+            r = np.asarray(row)
+            if r.shape != (len(pts),):
+                raise ValueError(f"labels must have shape ({len(pts)},), got {r.shape}")
+            if len(r) and (not np.issubdtype(r.dtype, np.integer) or r.min() < 0
+                           or r.max() > 2):
+                bad = r[~np.isin(r, (0, 1, 2))]
+                raise ValueError("labels must be 0 (static), 1 (dynamic) or 2 (ignore); got "
+                                 f"{np.unique(bad)[:5].tolist()}")
+            lab[c] = r
         if len(pts) == 0:
             return
-        if not np.issubdtype(lab.dtype, np.integer) or lab.min() < 0 or lab.max() > 2:
-            bad = lab[~np.isin(lab, (0, 1, 2))]
-            raise ValueError("labels must be 0 (static), 1 (dynamic) or 2 (ignore); got "
-                             f"{np.unique(bad)[:5].tolist()}")
         if not np.isfinite(pts).all():
             raise ValueError("points_world contains NaN or infinite coordinates")
         pts = np.ascontiguousarray(pts, dtype=np.float64)
-        lab = np.ascontiguousarray(lab, dtype=np.uint8)
         self._sorted = None
+        t = self._t
         start = 0
         while True:
-            start = _cc.count_points_kernel(pts, lab, self.voxel_size, self._keys,
-                                            self._counts, self._epochs, self.epoch,
-                                            self._changed, self._n_changed,
-                                            self._used, self._bits, start)
+            start = _cc.count_points_kernel(pts, lab, self.voxel_size, t.keys, t.counts,
+                                            t.epochs, t.epoch, t.changed, t.n_changed,
+                                            t.used, t.used_ch, t.bits, start)
             if start < 0:
                 raise ValueError(f"point {pts[-1 - start].tolist()} lies outside the range "
                                  f"of cells that can be counted (|index| < {_cc.LIMIT})")
             if start >= len(pts):
                 return
-            self._grow()
+            t.grow()
 
     def _add_packed(self, keys, n_static, n_dynamic, overwrite: bool) -> None:
         self._sorted = None
         n_sta = np.ascontiguousarray(n_static, np.int32)
         n_dyn = np.ascontiguousarray(n_dynamic, np.int32)
+        t = self._t
         start = 0
         while True:
-            start = _cc.add_counts_kernel(keys, n_sta, n_dyn, overwrite, self._keys,
-                                          self._counts, self._epochs, self.epoch,
-                                          self._changed, self._n_changed,
-                                          self._used, self._bits, start)
+            start = _cc.add_counts_kernel(keys, n_sta, n_dyn, overwrite, self._c, t.keys,
+                                          t.counts, t.epochs, t.epoch, t.changed,
+                                          t.n_changed, t.used, t.used_ch, t.bits, start)
             if start >= len(keys):
                 return
-            self._grow()
+            t.grow()
 
     @classmethod
     def from_counts(cls, voxel_size: float, cells, n_static, n_dynamic) -> CellLabelCounts:
@@ -370,10 +448,24 @@ class CellLabelCounts:
             self._add_packed(_cc.pack_cells(cells), n_static, n_dynamic, overwrite=True)
 
     def next_epoch(self) -> int:
-        """Start a new epoch (e.g. right after a checkpoint); returns the finished one."""
-        self.epoch += 1
-        self._n_changed[0] = 0
-        return self.epoch - 1
+        """Start a new epoch (e.g. right after a checkpoint); returns the finished one.
+        Accumulators of one table share their epochs: see :meth:`next_epochs`."""
+        t = self._t
+        t.epoch += 1
+        t.n_changed[0] = 0
+        return t.epoch - 1
+
+    @staticmethod
+    def next_epochs(counts: dict[str, CellLabelCounts]) -> dict[str, int]:
+        """:meth:`next_epoch` once per table of ``counts`` (name → accumulator): the
+        finished epoch of each."""
+        finished: dict[int, int] = {}  # table → its finished epoch
+        out = {}
+        for name, c in counts.items():
+            if id(c._t) not in finished:
+                finished[id(c._t)] = c.next_epoch()
+            out[name] = finished[id(c._t)]
+        return out
 
     def changes_since(self, epoch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(cells (K, 3) int64, static counts (K,), dynamic counts (K,)) of the cells changed
@@ -381,15 +473,19 @@ class CellLabelCounts:
 
         After the epoch just finished (a checkpoint's case) this costs O(K), from the list of
         the current epoch's changed slots; an earlier ``epoch`` (or more changes than the
-        list holds) reads the whole table."""
-        n = int(self._n_changed[0])
-        if epoch >= self.epoch:
+        list holds) reads the whole table. Of a shared table, a cell changed in another
+        channel only may come again with its unchanged counts."""
+        t = self._t
+        n = int(t.n_changed[0])
+        if epoch >= t.epoch:
             sel = np.zeros(0, np.int64)
-        elif epoch == self.epoch - 1 and n <= len(self._changed):
-            sel = np.sort(self._changed[:n]).astype(np.int64)
+        elif epoch == t.epoch - 1 and n <= len(t.changed):
+            sel = np.sort(t.changed[:n]).astype(np.int64)
         else:
-            sel = np.flatnonzero((self._epochs > epoch) & (self._keys != _cc.EMPTY))
-        return (_cc.unpack_cells(self._keys[sel]), self._counts[sel, 0].astype(np.int64),
+            sel = np.flatnonzero((t.epochs > epoch) & (t.keys != _cc.EMPTY))
+        c = self._counts[sel]
+        sel = sel[(c[:, 0] != 0) | (c[:, 1] != 0)]  # this channel's cells only
+        return (_cc.unpack_cells(t.keys[sel]), self._counts[sel, 0].astype(np.int64),
                 self._counts[sel, 1].astype(np.int64))
 
     @classmethod
@@ -403,7 +499,7 @@ class CellLabelCounts:
             if part.voxel_size != out.voxel_size:
                 raise ValueError(f"cannot merge ground truth at voxel sizes {out.voxel_size} "
                                  f"and {part.voxel_size}")
-            sel = np.flatnonzero(part._keys != _cc.EMPTY)
+            sel = np.flatnonzero(part._held())
             if len(sel):
                 out._add_packed(part._keys[sel], part._counts[sel, 0], part._counts[sel, 1],
                                 overwrite=False)
@@ -412,7 +508,7 @@ class CellLabelCounts:
     def counts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(cells (K, 3) int64 sorted, static point counts (K,), dynamic point counts (K,))."""
         if self._sorted is None:
-            sel = np.flatnonzero(self._keys != _cc.EMPTY)
+            sel = np.flatnonzero(self._held())
             sel = sel[np.argsort(self._keys[sel])]
             self._sorted = (_cc.unpack_cells(self._keys[sel]),
                             self._counts[sel, 0].astype(np.int64),
@@ -457,7 +553,7 @@ class CellLabelCounts:
         n_dyn, n_sta, n_mix, tot_s, tot_d = (int(x) for x in _cc.class_totals_kernel(
             self._keys, self._counts, rule))
         kept_dyn, kept_sta, kept_s, kept_d = (int(x) for x in _cc.kept_totals_kernel(
-            cells, self._keys, self._counts, self._bits, rule))
+            cells, self._keys, self._counts, self._t.bits, rule))
         sa, da, aa, ha = point_figures(kept_s, tot_s, tot_d - kept_d, tot_d)
         return MapScores(_pct(n_dyn - kept_dyn, n_dyn), _pct(kept_sta, n_sta), n_dyn, n_sta,
                          n_mix, sa, da, aa, ha, tot_s, tot_d)

@@ -248,8 +248,8 @@ class RunState:
     timer_saved: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.gt is None:
-            self.gt = {obj: CellLabelCounts(self.voxel_size) for obj in OBJECTIVES}
+        if self.gt is None:  # one table for both objectives: one lookup a point
+            self.gt = CellLabelCounts.shared(self.voxel_size, OBJECTIVES)
 
     @classmethod
     def new(cls, cfg: MapRunConfig, methods: MethodSet, first: int = 0) -> RunState:
@@ -270,8 +270,8 @@ class RunState:
         self.labelled_scans += 1
         with self.timer("ground truth"):  # one sample per labelled scan
             world = scan.world_points()
-            for objective, labels in scan.truth.items():
-                self.gt[objective].add(world, labels)
+            CellLabelCounts.add_together({self.gt[objective]: labels for objective, labels
+                                          in scan.truth.items()}, world)
         labels = scan.truth.get("movable")
         if score_p and labels is not None:
             keep = labels != 2
@@ -343,7 +343,7 @@ class RunState:
             self.parts, self.part_cells = [compact], total
         for grid in self.grids.values():
             grid.mark_changes()
-        self.gt_epoch = {objective: gt.next_epoch() for objective, gt in self.gt.items()}
+        self.gt_epoch = CellLabelCounts.next_epochs(self.gt)
         return Checkpoint(part, arrays, state, [], compact,
                           {name: grid._shift for name, grid in self.grids.items()})
 
@@ -401,7 +401,7 @@ class RunState:
                         out.timer.samples[key[len("timer/"):]].extend(data[key].tolist())
         for grid in out.grids.values():
             grid.mark_changes()
-        out.gt_epoch = {objective: gt.next_epoch() for objective, gt in out.gt.items()}
+        out.gt_epoch = CellLabelCounts.next_epochs(out.gt)
         out.parts = list(state["parts"])
         out.part_cells = int(state["part_cells"])
         out.scans = state["scans"]
