@@ -89,3 +89,14 @@ def test_block_runs_equal_the_plain_runs(seed):
             assert blocks.tolist() == want_blocks
     with pytest.raises(ValueError, match="integer"):
         block_runs(np.zeros((2, 3)), 3)
+
+
+def test_in_sorted_equals_isin():
+    """Membership by binary search against np.isin: random codes, repeats, none on either side."""
+    from dynmap.mapping.cells import in_sorted
+
+    rng = np.random.default_rng(8)
+    for n, m in ((0, 5), (5, 0), (300, 40), (2000, 2000)):
+        codes = rng.integers(-50, 50, n)
+        table = np.sort(rng.integers(-50, 50, m))
+        assert np.array_equal(in_sorted(codes, table), np.isin(codes, table))

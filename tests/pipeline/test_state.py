@@ -183,7 +183,7 @@ def test_compacted_parts_replay_as_the_parts_they_were_made_of(tmp_path):
             # killed before compacting: the checkpoint is the parts, complete
             before = tmp_path / f"before-{k}"
             shutil.copytree(folder, before) if folder.exists() else before.mkdir()
-            type(snap)(snap.part, snap.arrays, snap.state, []).write(before)
+            type(snap)(snap.part, snap.arrays, snap.state).write(before)
             _same(state, RunState.load(before, cfg, methods)[0], timer=False)
         snap.write(folder)
         parts = json.loads((folder / "state.json").read_text())["parts"]

@@ -245,7 +245,11 @@ def evaluate_map(static_keys, points_world, labels, voxel_size: float,
 class _CountTable:
     """The hash table behind one or more :class:`CellLabelCounts` (one per channel)."""
 
-    def __init__(self, size: int, channels: int) -> None:
+    def __init__(self, capacity: int, channels: int) -> None:
+        """A table that holds ``capacity`` cells before it grows."""
+        size = 16
+        while _cc.max_load(size) < capacity:
+            size *= 2
         self.channels = channels
         self.epoch = 1
         self.alloc(size)
@@ -306,12 +310,7 @@ class CellLabelCounts:
     def __init__(self, voxel_size: float, capacity: int = 1 << 16, *,
                  _table: _CountTable | None = None, _channel: int = 0) -> None:
         self.voxel_size = _check_voxel(voxel_size)
-        if _table is None:
-            size = 16
-            while _cc.max_load(size) < capacity:
-                size *= 2
-            _table = _CountTable(size, 1)
-        self._t = _table
+        self._t = _CountTable(capacity, 1) if _table is None else _table
         self._c = _channel
         self._sorted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -319,10 +318,7 @@ class CellLabelCounts:
     def shared(cls, voxel_size: float, names: Sequence[str], capacity: int = 1 << 16
                ) -> dict[str, CellLabelCounts]:
         """One accumulator per name, all in one table (a channel each)."""
-        size = 16
-        while _cc.max_load(size) < capacity:
-            size *= 2
-        table = _CountTable(size, len(names))
+        table = _CountTable(capacity, len(names))
         return {name: cls(voxel_size, _table=table, _channel=c) for c, name in enumerate(names)}
 
     # the table's arrays as one channel sees them
@@ -484,9 +480,9 @@ class CellLabelCounts:
         else:
             sel = np.flatnonzero((t.epochs > epoch) & (t.keys != _cc.EMPTY))
         c = self._counts[sel]
-        sel = sel[(c[:, 0] != 0) | (c[:, 1] != 0)]  # this channel's cells only
-        return (_cc.unpack_cells(t.keys[sel]), self._counts[sel, 0].astype(np.int64),
-                self._counts[sel, 1].astype(np.int64))
+        held = (c[:, 0] != 0) | (c[:, 1] != 0)  # this channel's cells only
+        return (_cc.unpack_cells(t.keys[sel[held]]), c[held, 0].astype(np.int64),
+                c[held, 1].astype(np.int64))
 
     @classmethod
     def merge(cls, parts: Sequence[CellLabelCounts]) -> CellLabelCounts:

@@ -171,11 +171,7 @@ def export_static_map(path: str | Path, grid: CountingGrid, threshold: float | N
     if binary:
         def chunks():
             for i in range(0, max(len(cells), 1), EXPORT_CHUNK):  # one chunk at least
-                sl = slice(i, i + EXPORT_CHUNK)
-                part = GridCells(cells.keys[sl], cells.alpha[sl], cells.beta[sl],
-                                 None if cells.sum_p is None else cells.sum_p[sl],
-                                 None if cells.end_count is None else cells.end_count[sl])
-                yield static_map_fields(grid, cells=part)
+                yield static_map_fields(grid, cells=cells.take(slice(i, i + EXPORT_CHUNK)))
 
         return write_cloud_stream(path, chunks())
     centres, fields = static_map_fields(grid, cells=cells)

@@ -14,8 +14,8 @@ from dynmap.mapping.kernels import LIMIT as _LIMIT
 from dynmap.mapping.kernels import MASK as _MASK
 from dynmap.mapping.kernels import _block_runs_kernel
 
-__all__ = ["GridCells", "PointLookup", "block_shard", "key_codes", "key_order",
-           "mean_probability_per_cell", "pack_keys", "surface_free_fraction"]
+__all__ = ["GridCells", "PointLookup", "block_runs", "block_shard", "in_sorted", "key_codes",
+           "key_order", "mean_probability_per_cell", "pack_keys", "surface_free_fraction"]
 
 
 @dataclass(frozen=True)
@@ -60,12 +60,15 @@ class GridCells:
         """(M, 3) float64 cell centres, world frame [m]."""
         return (self.keys.astype(np.float64) + 0.5) * voxel_size
 
+    def take(self, index) -> GridCells:
+        """The cells ``index`` selects (an index array, a mask or a slice), every field."""
+        return GridCells(self.keys[index], self.alpha[index], self.beta[index],
+                         None if self.sum_p is None else self.sum_p[index],
+                         None if self.end_count is None else self.end_count[index])
+
     def sorted(self) -> GridCells:
         """The same cells in lexicographic key order (x, then y, then z)."""
-        order = key_order(self.keys)
-        return GridCells(self.keys[order], self.alpha[order], self.beta[order],
-                         None if self.sum_p is None else self.sum_p[order],
-                         None if self.end_count is None else self.end_count[order])
+        return self.take(key_order(self.keys))
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,15 @@ def pack_keys(keys: np.ndarray) -> np.ndarray:
         raise ValueError(f"cell indices must lie in [-{_LIMIT}, {_LIMIT}) to be packed")
     m = np.int64(_MASK)
     return ((k[:, 0] & m) << (2 * _BITS)) | ((k[:, 1] & m) << _BITS) | (k[:, 2] & m)
+
+
+def in_sorted(codes: np.ndarray, sorted_codes: np.ndarray) -> np.ndarray:
+    """(K,) bool: which of ``codes`` are in the sorted ``sorted_codes`` (a binary search
+    each: no sorted copy of both, as ``np.isin`` makes)."""
+    if not len(sorted_codes):
+        return np.zeros(len(codes), bool)
+    at = np.minimum(np.searchsorted(sorted_codes, codes), len(sorted_codes) - 1)
+    return sorted_codes[at] == codes
 
 
 def block_runs(keys: np.ndarray, shift: int) -> tuple[np.ndarray, np.ndarray]:

@@ -259,31 +259,34 @@ def _static_at_kernel(points, voxel_size, threshold, alpha, beta, table_keys, ta
 
 
 @njit(cache=True, nogil=True)
+def _block_runs_pass(keys, shift, starts, blocks):
+    """The number of runs of :func:`_block_runs_kernel`; with room in ``starts`` and
+    ``blocks``, each run's first cell and packed block written there."""
+    fill = blocks.shape[0] > 0
+    r = 0
+    last = np.int64(0)
+    for i in range(keys.shape[0]):
+        b = _pack(np.int64(keys[i, 0]) >> shift, np.int64(keys[i, 1]) >> shift,
+                  np.int64(keys[i, 2]) >> shift)
+        if i == 0 or b != last:
+            if fill:
+                starts[r] = i
+                blocks[r] = b
+            r += 1
+            last = b
+    return r
+
+
+@njit(cache=True, nogil=True)
 def _block_runs_kernel(keys, shift):
     """Runs of consecutive cells of one block in (K, 3) integer cells: (starts (R + 1,)
     int64, the last = K; packed block keys (R,) int64, :func:`_pack`). Two passes, so
     nothing the size of the cells is allocated."""
-    n = keys.shape[0]
-    r = 0
-    last = np.int64(0)
-    for i in range(n):
-        b = _pack(np.int64(keys[i, 0]) >> shift, np.int64(keys[i, 1]) >> shift,
-                  np.int64(keys[i, 2]) >> shift)
-        if i == 0 or b != last:
-            r += 1
-            last = b
+    r = _block_runs_pass(keys, shift, np.zeros(0, np.int64), np.zeros(0, np.int64))
     starts = np.empty(r + 1, np.int64)
     blocks = np.empty(r, np.int64)
-    r = 0
-    for i in range(n):
-        b = _pack(np.int64(keys[i, 0]) >> shift, np.int64(keys[i, 1]) >> shift,
-                  np.int64(keys[i, 2]) >> shift)
-        if i == 0 or b != last:
-            starts[r] = i
-            blocks[r] = b
-            r += 1
-            last = b
-    starts[r] = n
+    _block_runs_pass(keys, shift, starts, blocks)
+    starts[r] = keys.shape[0]
     return starts, blocks
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from numba import njit
 
 from dynmap.evaluation.map_metrics import GroundTruthCells
+from dynmap.mapping.cells import in_sorted
 from dynmap.mapping.grid import GridCells, pack_keys
 
 __all__ = [
@@ -365,13 +366,9 @@ def plot_dynamic_removal(gt: GroundTruthCells, static_maps: Mapping[str, np.ndar
     for name, keys in maps.items():
         code = np.zeros_like(code)
         r.paint(code, keys, 1, where=shown[name])
-        kept = np.zeros(len(dyn), dtype=bool)
-        if len(keys) and len(dyn):
-            # a shown dynamic cell in the map is a shown map cell: search all, sorted once
-            packed = np.sort(pack_keys(keys))
-            at = np.minimum(np.searchsorted(packed, packed_dyn), len(packed) - 1)
-            kept = packed[at] == packed_dyn
-            del packed
+        # a shown dynamic cell in the map is a shown map cell: search all, sorted once
+        kept = in_sorted(packed_dyn, np.sort(pack_keys(keys))) if len(keys) and len(dyn) \
+            else np.zeros(len(dyn), dtype=bool)
         r.paint(code, dyn, 2, where=~kept)
         r.paint(code, dyn, 3, where=kept)
         share = 100.0 * (~kept).sum() / len(dyn) if len(dyn) else float("nan")

@@ -44,7 +44,7 @@ from dynmap.evaluation.cell_counts import pack_cells
 from dynmap.evaluation.iou import IoUAccumulator
 from dynmap.evaluation.map_metrics import CellLabelCounts
 from dynmap.io.atomic import atomic_save_npz, atomic_write_stream, atomic_write_text
-from dynmap.mapping.cells import GridCells, block_runs
+from dynmap.mapping.cells import GridCells, block_runs, in_sorted
 from dynmap.mapping.grid import CountingGrid
 from dynmap.mapping.parts import GridPart
 from dynmap.pipeline.mapping.config import MapRunConfig
@@ -77,7 +77,6 @@ class Checkpoint:
     Attributes:
         part: the new part's file name; arrays: what it holds (copies, not the state's).
         state: what ``state.json`` holds (it names the parts that make the checkpoint).
-        drop: parts the new ``state.json`` no longer names, deleted after it is written.
         compact: the name of the part that the parts ``state`` names are then compacted
             into (:func:`compact_parts`), or None.
         block_shifts: grid name → log2 of its block edge in cells (for ``compact``).
@@ -86,20 +85,17 @@ class Checkpoint:
     part: str
     arrays: dict[str, np.ndarray]
     state: dict
-    drop: list[str]
     compact: str | None = None
     block_shifts: dict[str, int] = field(default_factory=dict)
 
     def write(self, folder: Path) -> None:
         """Write into ``folder``: the part, then ``state.json`` (atomic, last: it names a
-        complete checkpoint), then the dropped parts go. With ``compact``, the parts are
-        then compacted into one and a second ``state.json`` names it alone (a run killed
-        meanwhile resumes from the first)."""
+        complete checkpoint). With ``compact``, the parts are then compacted into one, a
+        second ``state.json`` names it alone (a run killed meanwhile resumes from the
+        first), and the others go."""
         folder.mkdir(parents=True, exist_ok=True)
         atomic_save_npz(folder / self.part, compress=False, **self.arrays)
         atomic_write_text(folder / "state.json", json.dumps(self.state))
-        for name in self.drop:
-            (folder / name).unlink(missing_ok=True)
         if self.compact is None:
             return
         sources = list(self.state["parts"])
@@ -125,14 +121,6 @@ def _segments(files: Sequence[str]) -> list[dict[str, str]]:
         if not name.startswith("timer/"):
             out.setdefault(seg, {})[name] = member
     return [out[k] for k in sorted(out)]
-
-
-def _in_sorted(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
-    """(K,) bool: which of ``keys`` are in the sorted, unique ``sorted_keys``."""
-    if not len(sorted_keys):
-        return np.zeros(len(keys), bool)
-    at = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
-    return sorted_keys[at] == keys
 
 
 def _merged(sorted_keys: np.ndarray, more: np.ndarray) -> np.ndarray:
@@ -168,7 +156,7 @@ def compact_parts(folder: Path, parts: Sequence[str], name: str,
                                       allow_pickle=False)
 
     def surviving(what: str, keys: np.ndarray) -> np.ndarray:
-        fresh = ~_in_sorted(keys, taken.get(what, np.zeros(0, np.int64)))
+        fresh = ~in_sorted(keys, taken.get(what, np.zeros(0, np.int64)))
         taken[what] = _merged(taken.get(what, np.zeros(0, np.int64)), keys[fresh])
         return fresh
 
@@ -190,15 +178,15 @@ def compact_parts(folder: Path, parts: Sequence[str], name: str,
                             keep[grid] = np.repeat(surviving(grid, blocks), np.diff(starts))
                         for array in seg:
                             if array.startswith("gt/") and array.endswith("/cells"):
-                                prefix = array[:-len("cells")]
-                                keep[prefix] = surviving(prefix, pack_cells(data[seg[array]]))
+                                objective = array.rsplit("/", 1)[0]  # gt/<objective>
+                                keep[objective] = surviving(objective,
+                                                            pack_cells(data[seg[array]]))
                         n = sum(int(k.sum()) for k in keep.values())
                         if not n:
                             continue
                         cells += n
                         for array, member in seg.items():  # one column at a time
-                            owner = array.rsplit("/", 1)[0]
-                            owner = owner + "/" if owner.startswith("gt/") else owner
+                            owner = array.rsplit("/", 1)[0]  # its grid or gt/<objective>
                             put(zf, f"seg{out_seg:04d}/{array}", data[member][keep[owner]])
                         out_seg += 1
             for member, pieces in timers.items():
@@ -344,7 +332,7 @@ class RunState:
         for grid in self.grids.values():
             grid.mark_changes()
         self.gt_epoch = CellLabelCounts.next_epochs(self.gt)
-        return Checkpoint(part, arrays, state, [], compact,
+        return Checkpoint(part, arrays, state, compact,
                           {name: grid._shift for name, grid in self.grids.items()})
 
     @staticmethod
