@@ -33,6 +33,7 @@ from dynmap.model.object_bank import (
 from dynmap.model.samples import SampleConfig, point_labels, scan_samples
 from dynmap.projection import scan_rings
 from dynmap.sensors import HDL64E
+from dynmap.sim.materials import R_FALL
 from dynmap.sim.objects import truck_model, van_model
 from dynmap.sim.raycast import cast_rays
 
@@ -207,19 +208,22 @@ def test_rotated_object_hides_what_its_surface_covers(bank_obj):
         assert inside or (same.any() and new_r[same].min() + tol < r[i])
 
 
-def test_resampled_object_thins_out_with_range(bank_obj):
+@pytest.mark.parametrize("distance", [27.0, 6.0])
+def test_resampled_object_density_follows_range(bank_obj, distance):
+    """Farther (27 m) thins the car out, nearer (6 m, ``resample_min_range_ratio`` < 1)
+    fills it in; either way its points lie on the surface the sensor saw."""
     obj = bank_obj.objects[0]
     pts, inten, ring, labels = scene(room=40.0, seed=4)
     ins = ScanInserter(pts, inten, ring, labels, HDL64E, CFG, np.random.default_rng(0))
-    placed = ins.bank_resample(obj, place=(27.0, -0.2), mirror=False)
+    placed = ins.bank_resample(obj, place=(distance, -0.2), mirror=False)
     assert placed is not None and placed.source == "bank-resample"
     res = ins.result()
     new = res.insert_source == SRC_RESAMPLE
     ratio = new.sum() / len(obj.points)
-    expect = (obj.box.distance / 27.0) ** 2  # points per area scale with 1 / range²
+    expect = (obj.box.distance / distance) ** 2  # points per area scale with 1 / range²
     assert 0.5 * expect < ratio < 1.5 * expect
     # on the object's surface, moved there, up to the range noise
-    d = 27.0 - obj.box.distance
+    d = distance - obj.box.distance
     u = np.array(obj.box.center) / obj.box.distance
     q = _rotated(obj, -0.2, placed.box.base_z - obj.ground_z)
     az0 = -0.2
@@ -228,7 +232,10 @@ def test_resampled_object_thins_out_with_range(bank_obj):
     t = cast_triangles_reference(np.zeros(3), unit(got), q, obj.triangles)[0]
     assert np.isfinite(t).all() and u.shape == (2,)
     assert np.abs(np.linalg.norm(got, axis=1) - t).max() < 6 * CFG.range_noise_m
-    assert (res.intensity[new] <= obj.intensity.max() + 1e-6).all()
+    # brighter nearer by the range fall-off, never beyond it (+ the 0.01 rounding)
+    gain = max(1.0, (1 + (obj.box.distance + 3) ** 4 / R_FALL ** 4)
+               / (1 + max(distance - 3, 0) ** 4 / R_FALL ** 4))
+    assert (res.intensity[new] <= min(1.0, obj.intensity.max() * gain) + 0.006).all()
     assert (res.ring[new] >= 0).all()
 
 

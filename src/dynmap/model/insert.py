@@ -54,12 +54,16 @@ The object's base goes to the ground height there.
     sampled them) and lose the points behind it; object points behind a closer target
     return in the same pixel are dropped, and target returns behind an object point in the
     same pixel are removed.
-  - **resample**: moved to a new range (at least ``resample_min_range_ratio`` times its own,
-    so the sensor model thins it out rather than inventing detail) and azimuth, its base on
-    the new ground; the target's own beams are cast against its surface and every hit
-    before the measured range becomes a point (intensity of the nearest surface point, with
-    the simulator's range fall-off; range noise and dropouts as above). A real object seen
-    from nearer gives fewer points farther away, exactly as the target's beams sample it.
+  - **resample**: moved to a new range (at least ``resample_min_range_ratio`` times its own)
+    and azimuth, its base on the new ground; the target's own beams are cast against its
+    surface and every hit before the measured range becomes a point (intensity of the
+    nearest surface point, with the simulator's range fall-off; range noise and dropouts as
+    above). A real object seen from nearer gives fewer points farther away, exactly as the
+    target's beams sample it. With a ratio below 1 it can also come nearer: then the beams
+    sample its surface more finely than the source scan did, so between the source's scan
+    lines the surface is the flat facets of the stitched triangles (interpolated, not
+    measured) and a part the source saw with no point (a thin arm between two lines) stays
+    missing.
 
 Labels: inserted points are dynamic (1); ``object_class`` says which class (codes of
 :data:`dynmap.model.object_bank.INSERT_CLASSES`) and ``insert_source`` how each point came
@@ -141,7 +145,8 @@ class InsertConfig(Strict):
         "(the rest are rotated about the sensor's axis, keeping their range).")
     resample_min_range_ratio: float = Field(
         1.0, gt=0, description="A re-cast bank object goes at least this times its own range "
-        "(>= 1: thinned out by the sensor model, never made denser than it was seen).")
+        "(>= 1: only thinned out by the sensor model; < 1: may come nearer, its surface "
+        "then interpolated between the source's scan lines).")
     mirror_probability: float = Field(0.5, ge=0, le=1, description="Chance to mirror a bank "
                                       "object left-right (keeps ranges, elevations, beams).")
     aligned_yaw_share: float = Field(
