@@ -232,9 +232,11 @@ def test_resampled_object_density_follows_range(bank_obj, distance):
     t = cast_triangles_reference(np.zeros(3), unit(got), q, obj.triangles)[0]
     assert np.isfinite(t).all() and u.shape == (2,)
     assert np.abs(np.linalg.norm(got, axis=1) - t).max() < 6 * CFG.range_noise_m
-    # brighter nearer by the range fall-off, never beyond it (+ the 0.01 rounding)
-    gain = max(1.0, (1 + (obj.box.distance + 3) ** 4 / R_FALL ** 4)
-               / (1 + max(distance - 3, 0) ** 4 / R_FALL ** 4))
+    # brighter nearer by the range fall-off, never beyond it (+ the 0.01 rounding): at most
+    # the fall-off from the object's farthest source point to its nearest new one
+    farthest = np.linalg.norm(obj.points.astype(np.float64), axis=1).max()
+    nearest = np.linalg.norm(got, axis=1).min()
+    gain = max(1.0, (1 + (farthest / R_FALL) ** 4) / (1 + (nearest / R_FALL) ** 4))
     assert (res.intensity[new] <= min(1.0, obj.intensity.max() * gain) + 0.006).all()
     assert (res.ring[new] >= 0).all()
 
