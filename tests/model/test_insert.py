@@ -281,6 +281,33 @@ def test_labels_counts_and_seeding(bank_obj):
     assert off.objects == () and off.skipped == 0
 
 
+def test_own_object_share_copies_the_scans_own_objects(bank_obj):
+    # the bank's car comes from scan "src": inserted into "src" itself only as an own copy
+    pts, inten, ring, labels = scene(room=25.0, seed=5)
+    cfg = CFG.model_copy(update={"objects_per_scan": (3, 3), "synthetic_share": 0.0,
+                                 "class_mix": {"car": 1.0}, "range_bands_m": [(5.0, 22.0)],
+                                 "range_band_weights": [1.0]})
+    never = insert_objects(pts, inten, ring, labels, HDL64E, cfg, np.random.default_rng(3),
+                           bank_obj, exclude_source="src")
+    assert never.objects and all(p.source == "synthetic" for p in never.objects)
+    same = insert_objects(pts, inten, ring, labels, HDL64E, cfg.model_copy(
+        update={"own_object_share": 0.0}), np.random.default_rng(3), bank_obj,
+        exclude_source="src")  # share 0 draws nothing more: the same scan, bit for bit
+    np.testing.assert_array_equal(same.points, never.points)
+    own = insert_objects(pts, inten, ring, labels, HDL64E, cfg.model_copy(
+        update={"own_object_share": 1.0}), np.random.default_rng(3), bank_obj,
+        exclude_source="src")
+    _check_consistent(own, pts, labels)
+    assert own.objects
+    assert all(p.source.startswith("bank") and p.bank_source == "src" for p in own.objects)
+    # a scan the bank holds nothing of falls back to the usual draws
+    other = insert_objects(pts, inten, ring, labels, HDL64E, cfg.model_copy(
+        update={"own_object_share": 1.0}), np.random.default_rng(3), bank_obj,
+        exclude_source="elsewhere")
+    assert other.objects and all(p.bank_source == "src" for p in other.objects
+                                 if p.source != "synthetic")
+
+
 def test_label_grow_marks_the_scan_points_around_an_object():
     pts, inten, ring, labels = scene(room=20.0, seed=6)
     cfg = CFG.model_copy(update={"label_grow_m": 0.4, "objects_per_scan": (2, 2),

@@ -123,6 +123,27 @@ def test_draw_excludes_the_source_and_used_objects():
     assert len(ObjectBank(())) == 0
 
 
+def test_draw_own_takes_the_scans_own_objects_by_class_weight():
+    pts, inten, ring, labels, box = _source_scan()
+    ped = ObjectBox("pedestrian", box.center, box.base_z, (0.8, 0.8, 1.8), 0.0)
+    scans = [LabelledScan(pts, inten, ring, labels, (box,), key="a"),
+             LabelledScan(pts, inten, ring, labels, (box, ped), key="b")]
+    bank = build_object_bank(scans, HDL64E, min_points=1)
+    assert bank.classes() == {"car": 2, "pedestrian": 1}
+    rng = np.random.default_rng(0)
+    assert {bank.draw_own(rng, "a", {"car": 1.0, "pedestrian": 1.0}).source
+            for _ in range(20)} == {"a"}
+    drawn = [bank.draw_own(rng, "b", {"car": 1.0, "pedestrian": 3.0}) for _ in range(400)]
+    assert {o.source for o in drawn} == {"b"}
+    share = np.mean([o.cls == "pedestrian" for o in drawn])
+    assert abs(share - 0.75) < 4 * math.sqrt(0.75 * 0.25 / 400)  # binomial, 4 sigma
+    assert all(bank.draw_own(rng, "b", {"pedestrian": 1.0}).cls == "pedestrian"
+               for _ in range(10))
+    assert bank.draw_own(rng, "a", {"pedestrian": 1.0}) is None  # "a" holds no person
+    assert bank.draw_own(rng, "c", {"car": 1.0}) is None  # no such scan
+    assert bank.draw_own(rng, None, {"car": 1.0}) is None
+
+
 def test_object_box_checks_its_class():
     with pytest.raises(ValueError, match="unknown object class"):
         ObjectBox("tram", (0.0, 0.0), 0.0, (1.0, 1.0, 1.0), 0.0)

@@ -2,21 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import yaml
 
-REPO = Path(__file__).resolve().parents[2]
+from script_modules import load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("real_study", REPO / "scripts" /
-                                                  "real_study.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("real_study")
 
 
 def test_rows_train_evaluate_and_are_skipped_when_done(tiny_kitti, tiny_seq, tmp_path):

@@ -3,22 +3,16 @@ resume without redoing finished steps."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+from script_modules import load_script
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location(
-        "train_shipped_model", REPO / "scripts" / "train_shipped_model.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("train_shipped_model")
 
 
 def test_recipe_runs_end_to_end_and_resumes(tiny_kitti, tmp_path):

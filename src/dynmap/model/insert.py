@@ -65,6 +65,12 @@ The object's base goes to the ground height there.
     measured) and a part the source saw with no point (a thin arm between two lines) stays
     missing.
 
+* *own copies* (share ``own_object_share``, off by default): one of the scan's own real
+  objects, rotated or re-cast to a new place in the same scan while the original stays
+  (the instance rotate-paste of PolarMix, Xiao et al. 2022). With a few real training scans
+  a network can learn where each scan's objects stood: frame 000028's pedestrian, moved
+  within its own scan, is found only near where it was labelled.
+
 Labels: inserted points are dynamic (1); ``object_class`` says which class (codes of
 :data:`dynmap.model.object_bank.INSERT_CLASSES`) and ``insert_source`` how each point came
 to be (:data:`INSERT_SOURCES`). With ``label_grow_m`` > 0 the scan's own points inside an
@@ -140,6 +146,13 @@ class InsertConfig(Strict):
         description="Ranges an object's centre is drawn from (uniform in a band) [m].")
     range_band_weights: list[float] = Field(
         default_factory=lambda: [0.6, 0.4], description="Relative weight of each range band.")
+    own_object_share: float = Field(
+        0.0, ge=0, le=1, description="Share of the objects that are one of the scan's own "
+        "real objects (class drawn by ``class_mix`` among those it holds), copied to a new "
+        "place in the same scan (the original stays), as PolarMix's rotate-paste does: with "
+        "few training scans the network otherwise learns *where* each scan's objects stood "
+        "and takes the same object anywhere else in that scene for static. 0: a scan never "
+        "receives its own objects; scans without real objects draw as usual.")
     bank_resample_share: float = Field(
         0.5, ge=0, le=1, description="Share of bank objects moved to a new range and re-cast "
         "(the rest are rotated about the sensor's axis, keeping their range).")
@@ -904,7 +917,8 @@ def insert_objects(points: np.ndarray, intensity: np.ndarray | None, ring: np.nd
         config: what to insert and how (``enabled`` is the caller's switch, not read here).
         rng: every random draw.
         bank: real objects (:func:`dynmap.model.object_bank.build_object_bank`) or None.
-        exclude_source: bank objects from this scan are not used (the scan's own objects).
+        exclude_source: the scan's own key in the bank: its objects are not drawn as other
+            scans' objects, only as its own copies (``own_object_share``).
 
     Returns:
         The augmented scan; the input unchanged (same values, new arrays) where the scan
@@ -921,7 +935,11 @@ def insert_objects(points: np.ndarray, intensity: np.ndarray | None, ring: np.nd
     for _ in range(n_objects):
         cls = names[int(rng.choice(len(names), p=w / w.sum()))]
         obj = None
-        if bank is not None and len(bank) and rng.random() >= config.synthetic_share:
+        if (bank is not None and config.own_object_share > 0
+                and rng.random() < config.own_object_share):
+            obj = bank.draw_own(rng, exclude_source, config.class_mix, used)
+        if obj is None and bank is not None and len(bank) and (
+                rng.random() >= config.synthetic_share):
             obj = bank.draw(rng, cls, exclude_source, used)
         if obj is None:
             done = ins.synthetic(cls)

@@ -258,6 +258,26 @@ class ObjectBank:
         return pool[int(rng.integers(len(pool)))]
 
 
+    def draw_own(self, rng: np.random.Generator, source: Hashable, weights: dict[str, float],
+                 used: Sequence[BankObject] = ()) -> BankObject | None:
+        """One of scan ``source``'s own objects: a class among those it holds drawn by
+        ``weights`` (class -> relative weight; classes without a weight are never drawn),
+        then an object of it uniformly, preferring ones not in ``used``; None if the scan
+        holds none of the weighted classes."""
+        if source is None:
+            return None
+        own = [o for o in self.objects if o.source == source and weights.get(o.cls, 0.0) > 0]
+        if not own:
+            return None
+        classes = sorted({o.cls for o in own})
+        w = np.array([weights[c] for c in classes], dtype=np.float64)
+        cls = classes[int(rng.choice(len(classes), p=w / w.sum()))]
+        pool = [o for o in own if o.cls == cls]
+        fresh = [o for o in pool if all(o is not u for u in used)]
+        pool = fresh or pool
+        return pool[int(rng.integers(len(pool)))]
+
+
 def elevation_rows(points: np.ndarray, sensor: SensorModel) -> np.ndarray:
     """(N,) int64 row of every point by its elevation against ``sensor``'s table (−1 beyond
     the outer rows' boundaries), as the unordered projection path bins them."""
