@@ -6,7 +6,7 @@ kept: :meth:`dynmap.model.insert.ScanInserter.bank_rotate`)
 
 * at its own place (the check that cutting and putting back changes nothing),
 * at other azimuths of its own scan (its shadow stays where it stood), and
-* at the same azimuths of the other scans,
+* at the same azimuths of the other scans (or of the scans of ``--into``),
 
 and the share of its points the model finds (p > 0.5, camera view, as ``dynmap evaluate``
 computes it) is reported per object and pooled. A model that learnt the object finds it in
@@ -14,6 +14,9 @@ all three; one that learnt the scene finds it only at its own place. Example::
 
     python scripts/moved_objects.py --model light \\
         --data ../shared/data/kitti_object_train/training --out moved.json
+
+``--data ../shared/data/kitti_object/training --into …/kitti_object_train/training`` asks
+the same of the validation frames' objects, put into the training scans.
 
 Prints a table and writes the numbers to ``--out`` (JSON).
 """
@@ -32,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default="light", help="shipped name or checkpoint path")
     ap.add_argument("--data", required=True, help="KITTI object training/ folder")
+    ap.add_argument("--into", default=None,
+                    help="KITTI object folder whose scans the objects also go into (default: "
+                    "the other scans of --data)")
     ap.add_argument("--classes", default="pedestrian,cyclist",
                     help="object classes to move (of car, van, truck, pedestrian, cyclist)")
     ap.add_argument("--azimuths", default="-40:40:5",
@@ -68,12 +74,17 @@ def main(argv: list[str] | None = None) -> int:
     azimuths = np.radians(np.arange(lo, hi + step / 2, step))
     predictor = Predictor(args.model, threads=args.threads)
     sensor = predictor.sensor  # the model's (HDL-64E for the shipped ones)
-    reader = open_dataset(args.data, "kitti-object", sensor=sensor)
-    scans = []
-    for i in range(len(reader)):
-        f = reader[i]
-        ring = scan_rings(f.points, sensor, None, ordered="auto")
-        scans.append((f, ring, point_labels(f)))
+    def load(folder):
+        reader = open_dataset(folder, "kitti-object", sensor=sensor)
+        scans = []
+        for i in range(len(reader)):
+            f = reader[i]
+            ring = scan_rings(f.points, sensor, None, ordered="auto")
+            scans.append((f, ring, point_labels(f)))
+        return reader, scans
+
+    reader, scans = load(args.data)
+    targets = scans if args.into is None else load(args.into)[1]
     bank = build_object_bank([labelled_scan_from_frame(f, lab, ring, key=i)
                               for i, (f, ring, lab) in enumerate(scans)], sensor)
     config = InsertConfig(enabled=True, probability=1.0)
@@ -104,10 +115,14 @@ def main(argv: list[str] | None = None) -> int:
         cut = (f.points[keep], f.intensity[keep], ring[keep], lab[keep])
         own_az = obj.box.azimuth
         at_home = found(*cut, obj, own_az)
-        away = [found(*cut, obj, a) for a in azimuths
-                if abs(math.remainder(a - own_az, 2 * math.pi)) > math.radians(6)]
+        tried = [a for a in azimuths
+                 if abs(math.remainder(a - own_az, 2 * math.pi)) > math.radians(6)]
+        away = [found(*cut, obj, a) for a in tried]
+        by_azimuth = [[round(math.degrees(a), 1), v] for a, v in zip(tried, away, strict=True)
+                      if v is not None]
         others = [found(g.points, g.intensity, r, lb, obj, a)
-                  for j, (g, r, lb) in enumerate(scans) if j != src for a in azimuths]
+                  for j, (g, r, lb) in enumerate(targets)
+                  if args.into is not None or j != src for a in azimuths]
         away = [v for v in away if v is not None]
         others = [v for v in others if v is not None]
         rows.append({"frame": reader.frame_ids[src], "class": obj.cls,
@@ -116,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
                      "own_place": at_home,
                      "own_scan_moved": float(np.mean(away)) if away else None,
                      "own_scan_placements": len(away),
+                     "own_scan_by_azimuth": by_azimuth,
                      "other_scans": float(np.mean(others)) if others else None,
                      "other_scan_placements": len(others)})
 
@@ -135,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         *(fmt(pooled[k]) for k in ("own_place", "own_scan_moved", "other_scans"))))
     if args.out is not None:
         atomic_write_text(args.out, json.dumps({"model": str(args.model), "data": args.data,
-                                                "objects": rows, "mean": pooled}, indent=1))
+                                                "into": args.into, "objects": rows,
+                                                "mean": pooled}, indent=1))
     return 0
 
 

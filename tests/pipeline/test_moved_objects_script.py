@@ -33,6 +33,10 @@ def test_moved_objects_with_the_tiny_model(tiny_kitti, tiny_model, tmp_path, cap
         for k in ("own_place", "own_scan_moved", "other_scans"):
             assert r[k] is None or 0.0 <= r[k] <= 1.0
         assert (r["own_scan_moved"] is None) == (r["own_scan_placements"] == 0)
+        assert len(r["own_scan_by_azimuth"]) == r["own_scan_placements"]
+        if r["own_scan_placements"]:
+            assert np.mean([v for _, v in r["own_scan_by_azimuth"]]) == pytest.approx(
+                r["own_scan_moved"])
     assert "mean over objects" in capsys.readouterr().out
 
 
@@ -62,3 +66,16 @@ def test_bad_arguments_are_refused(tiny_kitti, bad, capsys):
     with pytest.raises(SystemExit) as e:
         _module().main(["--data", str(tiny_kitti), *bad])
     assert e.value.code == 2 and bad[-1].split("=")[-1] in capsys.readouterr().err
+
+
+def test_into_puts_the_objects_into_another_folders_scans(tiny_kitti, tiny_model, tmp_path):
+    import tiny_lidar
+
+    other = tiny_lidar.write_kitti_object(tmp_path / "other" / "training", 2, seed=7)
+    out = tmp_path / "moved.json"
+    assert _module().main(["--model", str(tiny_model), "--data", str(tiny_kitti),
+                           "--into", str(other), "--out", str(out), *ARGS]) == 0
+    res = json.loads(out.read_text())
+    assert res["into"] == str(other)
+    assert any(r["other_scan_placements"] > 0 for r in res["objects"])
+    assert all(r["other_scan_placements"] <= 2 * 5 for r in res["objects"])
