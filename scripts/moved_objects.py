@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     azimuths = np.radians(np.arange(lo, hi + step / 2, step))
     predictor = Predictor(args.model, threads=args.threads)
     sensor = predictor.sensor  # the model's (HDL-64E for the shipped ones)
+
     def load(folder):
         reader = open_dataset(folder, "kitti-object", sensor=sensor)
         scans = []

@@ -249,14 +249,8 @@ class ObjectBank:
              used: Sequence[BankObject] = ()) -> BankObject | None:
         """A uniformly drawn object of class ``cls`` not from scan ``exclude`` and not in
         ``used`` (unless only used ones are left); None if there is none."""
-        pool = [o for o in self.objects if o.cls == cls
-                and (exclude is None or o.source != exclude)]
-        fresh = [o for o in pool if all(o is not u for u in used)]
-        pool = fresh or pool
-        if not pool:
-            return None
-        return pool[int(rng.integers(len(pool)))]
-
+        return _pick_unused(rng, [o for o in self.objects if o.cls == cls
+                                  and (exclude is None or o.source != exclude)], used)
 
     def draw_own(self, rng: np.random.Generator, source: Hashable, weights: dict[str, float],
                  used: Sequence[BankObject] = ()) -> BankObject | None:
@@ -272,10 +266,16 @@ class ObjectBank:
         classes = sorted({o.cls for o in own})
         w = np.array([weights[c] for c in classes], dtype=np.float64)
         cls = classes[int(rng.choice(len(classes), p=w / w.sum()))]
-        pool = [o for o in own if o.cls == cls]
-        fresh = [o for o in pool if all(o is not u for u in used)]
-        pool = fresh or pool
-        return pool[int(rng.integers(len(pool)))]
+        return _pick_unused(rng, [o for o in own if o.cls == cls], used)
+
+
+def _pick_unused(rng: np.random.Generator, pool: list[BankObject],
+                 used: Sequence[BankObject]) -> BankObject | None:
+    """A uniformly drawn object of ``pool`` not in ``used`` (any of ``pool`` where all are
+    used); None for an empty pool."""
+    fresh = [o for o in pool if all(o is not u for u in used)]
+    pool = fresh or pool
+    return pool[int(rng.integers(len(pool)))] if pool else None
 
 
 def elevation_rows(points: np.ndarray, sensor: SensorModel) -> np.ndarray:
