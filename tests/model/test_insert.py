@@ -308,6 +308,43 @@ def test_own_object_share_copies_the_scans_own_objects(bank_obj):
                                  if p.source != "synthetic")
 
 
+def test_own_copies_per_object_come_on_top_of_the_usual_insertions(bank_obj):
+    pts, inten, ring, labels = scene(room=25.0, seed=5)
+    cfg = CFG.model_copy(update={"objects_per_scan": (2, 2), "class_mix": {"car": 1.0},
+                                 "range_bands_m": [(5.0, 22.0)], "range_band_weights": [1.0]})
+
+    def run(copies, source="src", **update):
+        c = cfg.model_copy(update={"own_copies_per_object": copies, **update})
+        return insert_objects(pts, inten, ring, labels, HDL64E, c, np.random.default_rng(4),
+                              bank_obj, exclude_source=source)
+
+    base = run({})
+    assert len(base.objects) + base.skipped == 2
+    assert all(p.source == "synthetic" for p in base.objects)  # own objects never drawn
+    # nothing to copy: no further draws, the same scan bit for bit
+    for unchanged, same in ((run({"car": 0}), base), (run({"pedestrian": 3}), base),
+                            (run({"car": 2}, "elsewhere"), run({}, "elsewhere"))):
+        np.testing.assert_array_equal(unchanged.points, same.points)
+        assert unchanged.objects == same.objects
+    more = run({"car": 2})
+    _check_consistent(more, pts, labels)
+    assert more.objects[:len(base.objects)] == base.objects  # the usual ones come first
+    copies = more.objects[len(base.objects):]
+    assert len(copies) + more.skipped - base.skipped == 2 and copies
+    assert all(p.source.startswith("bank") and p.bank_source == "src" for p in copies)
+    # a scan that draws no insertion gets no copies either
+    off = run({"car": 2}, probability=0.0)
+    np.testing.assert_array_equal(off.points, pts)
+    assert off.objects == ()
+
+
+def test_own_copies_per_object_checks_its_classes_and_counts():
+    with pytest.raises(ValueError, match="unknown classes"):
+        InsertConfig(own_copies_per_object={"tram": 1})
+    with pytest.raises(ValueError, match=">= 0"):
+        InsertConfig(own_copies_per_object={"pedestrian": -1})
+
+
 def test_label_grow_marks_the_scan_points_around_an_object():
     pts, inten, ring, labels = scene(room=20.0, seed=6)
     cfg = CFG.model_copy(update={"label_grow_m": 0.4, "objects_per_scan": (2, 2),

@@ -142,6 +142,11 @@ def test_draw_own_takes_the_scans_own_objects_by_class_weight():
     assert bank.draw_own(rng, "a", {"pedestrian": 1.0}) is None  # "a" holds no person
     assert bank.draw_own(rng, "c", {"car": 1.0}) is None  # no such scan
     assert bank.draw_own(rng, None, {"car": 1.0}) is None
+    b = bank.objects
+    assert bank.own_objects("b", {"car": 1, "pedestrian": 2}) == [o for o in b
+                                                                  if o.source == "b"]
+    assert [o.cls for o in bank.own_objects("b", {"pedestrian": 1, "car": 0})] == ["pedestrian"]
+    assert bank.own_objects("c", {"car": 1}) == [] and bank.own_objects(None, {"car": 1}) == []
 
 
 def test_object_box_checks_its_class():

@@ -65,9 +65,11 @@ The object's base goes to the ground height there.
     measured) and a part the source saw with no point (a thin arm between two lines) stays
     missing.
 
-* *own copies* (share ``own_object_share``, off by default): one of the scan's own real
-  objects, rotated or re-cast to a new place in the same scan while the original stays
-  (the instance rotate-paste of PolarMix, Xiao et al. 2022). With a few real training scans
+* *own copies* (off by default): one of the scan's own real objects, rotated or re-cast
+  to a new place in the same scan while the original stays (the instance rotate-paste of
+  PolarMix, Xiao et al. 2022), either as a share of the usual insertions
+  (``own_object_share``) or on top of them, a number of copies of every own object of the
+  chosen classes (``own_copies_per_object``). With a few real training scans
   a network can learn where each scan's objects stood: frame 000028's pedestrian, moved
   within its own scan, is found only near where it was labelled.
 
@@ -153,6 +155,14 @@ class InsertConfig(Strict):
         "few training scans the network otherwise learns *where* each scan's objects stood "
         "and takes the same object anywhere else in that scene for static. 0: a scan never "
         "receives its own objects; scans without real objects draw as usual.")
+    own_copies_per_object: dict[str, int] = Field(
+        default_factory=dict, description="Class -> copies: in a scan that draws insertion, "
+        "every one of its own real objects of such a class is also copied this many times to "
+        "new places in the same scan (the original stays), on top of the "
+        "``objects_per_scan`` insertions (which ``own_object_share`` takes a share of). "
+        "E.g. {pedestrian: 2, cyclist: 2}: the few real people are seen at more than the "
+        "one place they stood without taking insertions away from other scans' objects. "
+        "Empty: nothing more is drawn.")
     bank_resample_share: float = Field(
         0.5, ge=0, le=1, description="Share of bank objects moved to a new range and re-cast "
         "(the rest are rotated about the sensor's axis, keeping their range).")
@@ -221,6 +231,16 @@ class InsertConfig(Strict):
             raise ValueError(f"unknown classes {bad}; known: {', '.join(_FACTORIES)}")
         if any(w < 0 for w in v.values()) or sum(v.values()) <= 0:
             raise ValueError("class weights must be >= 0 with a positive sum")
+        return v
+
+    @field_validator("own_copies_per_object")
+    @classmethod
+    def _copies(cls, v: dict[str, int]) -> dict[str, int]:
+        bad = [k for k in v if k not in _FACTORIES]
+        if bad:
+            raise ValueError(f"unknown classes {bad}; known: {', '.join(_FACTORIES)}")
+        if any(n < 0 for n in v.values()):
+            raise ValueError(f"copies per object must be >= 0, got {v}")
         return v
 
     @model_validator(mode="after")
@@ -918,7 +938,8 @@ def insert_objects(points: np.ndarray, intensity: np.ndarray | None, ring: np.nd
         rng: every random draw.
         bank: real objects (:func:`dynmap.model.object_bank.build_object_bank`) or None.
         exclude_source: the scan's own key in the bank: its objects are not drawn as other
-            scans' objects, only as its own copies (``own_object_share``).
+            scans' objects, only as its own copies (``own_object_share``,
+            ``own_copies_per_object``).
 
     Returns:
         The augmented scan; the input unchanged (same values, new arrays) where the scan
@@ -943,16 +964,26 @@ def insert_objects(points: np.ndarray, intensity: np.ndarray | None, ring: np.nd
             obj = bank.draw(rng, cls, exclude_source, used)
         if obj is None:
             done = ins.synthetic(cls)
-        elif len(obj.triangles) and rng.random() < config.bank_resample_share:
-            done = ins.bank_resample(obj) or ins.bank_rotate(obj)
         else:
-            done = ins.bank_rotate(obj) or ins.bank_resample(obj)
-        if obj is not None:
+            done = _place_bank_object(ins, obj, config, rng)
             used.append(obj)
         skipped += done is None
+    if draw and bank is not None and any(config.own_copies_per_object.values()):
+        for obj in bank.own_objects(exclude_source, config.own_copies_per_object):
+            for _ in range(config.own_copies_per_object[obj.cls]):
+                skipped += _place_bank_object(ins, obj, config, rng) is None
     if config.label_grow_m > 0:
         ins.relabel()
     return ins.result(skipped)
+
+
+def _place_bank_object(ins: ScanInserter, obj: BankObject, config: InsertConfig,
+                       rng: np.random.Generator) -> PlacedObject | None:
+    """Put a real object into ``ins``'s scan, re-cast (share ``bank_resample_share``, where
+    it has a surface) or rotated, trying the other way where the first finds no place."""
+    if len(obj.triangles) and rng.random() < config.bank_resample_share:
+        return ins.bank_resample(obj) or ins.bank_rotate(obj)
+    return ins.bank_rotate(obj) or ins.bank_resample(obj)
 
 
 @dataclass(frozen=True, eq=False)

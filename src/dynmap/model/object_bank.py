@@ -258,15 +258,20 @@ class ObjectBank:
         ``weights`` (class -> relative weight; classes without a weight are never drawn),
         then an object of it uniformly, preferring ones not in ``used``; None if the scan
         holds none of the weighted classes."""
-        if source is None:
-            return None
-        own = [o for o in self.objects if o.source == source and weights.get(o.cls, 0.0) > 0]
+        own = self.own_objects(source, weights)
         if not own:
             return None
         classes = sorted({o.cls for o in own})
         w = np.array([weights[c] for c in classes], dtype=np.float64)
         cls = classes[int(rng.choice(len(classes), p=w / w.sum()))]
         return _pick_unused(rng, [o for o in own if o.cls == cls], used)
+
+    def own_objects(self, source: Hashable, weights: dict[str, float]) -> list[BankObject]:
+        """Scan ``source``'s objects of the classes with a positive weight in ``weights``,
+        in bank order (none for ``source`` None)."""
+        if source is None:
+            return []
+        return [o for o in self.objects if o.source == source and weights.get(o.cls, 0) > 0]
 
 
 def _pick_unused(rng: np.random.Generator, pool: list[BankObject],
