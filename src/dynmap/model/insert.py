@@ -128,6 +128,13 @@ _FACTORIES = {"car": car_model, "van": van_model, "truck": truck_model,
               "pedestrian": pedestrian_model, "cyclist": cyclist_model}
 
 
+def _refuse_unknown_classes(by_class: dict) -> None:
+    """ValueError naming the keys of ``by_class`` that are no insertable class."""
+    bad = [k for k in by_class if k not in _FACTORIES]
+    if bad:
+        raise ValueError(f"unknown classes {bad}; known: {', '.join(_FACTORIES)}")
+
+
 class InsertConfig(Strict):
     """Object insertion into real scans (module docstring); off unless ``enabled``."""
 
@@ -226,9 +233,7 @@ class InsertConfig(Strict):
     @field_validator("class_mix")
     @classmethod
     def _classes(cls, v: dict[str, float]) -> dict[str, float]:
-        bad = [k for k in v if k not in _FACTORIES]
-        if bad:
-            raise ValueError(f"unknown classes {bad}; known: {', '.join(_FACTORIES)}")
+        _refuse_unknown_classes(v)
         if any(w < 0 for w in v.values()) or sum(v.values()) <= 0:
             raise ValueError("class weights must be >= 0 with a positive sum")
         return v
@@ -236,9 +241,7 @@ class InsertConfig(Strict):
     @field_validator("own_copies_per_object")
     @classmethod
     def _copies(cls, v: dict[str, int]) -> dict[str, int]:
-        bad = [k for k in v if k not in _FACTORIES]
-        if bad:
-            raise ValueError(f"unknown classes {bad}; known: {', '.join(_FACTORIES)}")
+        _refuse_unknown_classes(v)
         if any(n < 0 for n in v.values()):
             raise ValueError(f"copies per object must be >= 0, got {v}")
         return v
