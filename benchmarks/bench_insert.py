@@ -7,6 +7,7 @@ simulated objects only). Per scan, single-threaded, median milliseconds:
 * ``beams``: the scan as beams (points and empty pixels) and its ground grid;
 * ``synthetic`` / ``bank`` / ``mixed``: inserting 4 objects (beams included), simulated,
   real (rotated or re-cast), or half and half (the default mix);
+* ``mixed+hn``: ``mixed`` and two static hard negatives (``hard_negatives_per_scan``);
 * ``images``: the 20 training images of the scan (4 projections, 16 augmentations), without
   and with insertion (``mixed``, probability 1);
 * ``step``: one training step of the ``light`` network on a batch of 8 images (a scan's 20
@@ -85,7 +86,9 @@ def main() -> None:
     base = InsertConfig(enabled=True, probability=1.0, objects_per_scan=(4, 4))
     configs = {"synthetic": base.model_copy(update={"synthetic_share": 1.0}),
                "bank": base.model_copy(update={"synthetic_share": 0.0}),
-               "mixed": base}
+               "mixed": base,
+               # the mixed insertions and two static hard negatives (wall faces, bins, ...)
+               "mixed+hn": base.model_copy(update={"hard_negatives_per_scan": (2, 2)})}
     sample_cfg = SampleConfig()
     net = build_model("light", 3, seed=0)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
@@ -123,7 +126,7 @@ def main() -> None:
                                               key), max(3, args.repeats // 2)))
         rows.append(row)
     print(f"object insertion per scan, {source}, 1 thread, median [ms]")
-    head = ("points", "beams", "synth", "bank", "mixed", "imgs", "imgs+ins")
+    head = ("points", "beams", "synth", "bank", "mixed", "mixed+hn", "imgs", "imgs+ins")
     print(" ".join(f"{h:>9s}" for h in head))
     for r in rows:
         print(f"{r[0]:9d} " + " ".join(f"{v:9.1f}" for v in r[1:]))
@@ -131,9 +134,11 @@ def main() -> None:
     print(f"{'median':>9s} " + " ".join(f"{v:9.1f}" for v in med))
     print(f"light training step, batch of 8 images 64x512: {step_ms:.0f} ms "
           f"(a scan's 20 images: {2.5 * step_ms:.0f} ms)")
-    print(f"insertion (mixed) adds {med[5] - med[4]:.0f} ms to the {med[4]:.0f} ms of a scan's "
-          f"20 images; with the training steps a scan costs {med[4] + 2.5 * step_ms:.0f} ms "
-          f"without, {med[5] + 2.5 * step_ms:.0f} ms with insertion")
+    imgs, imgs_ins = med[5], med[6]
+    print(f"insertion (mixed) adds {imgs_ins - imgs:.0f} ms to the {imgs:.0f} ms of a scan's "
+          f"20 images; with the training steps a scan costs {imgs + 2.5 * step_ms:.0f} ms "
+          f"without, {imgs_ins + 2.5 * step_ms:.0f} ms with insertion; two hard negatives "
+          f"add {med[4] - med[3]:.0f} ms")
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ import pytest
 import tiny_lidar
 from dynmap.io.readers import open_dataset
 from dynmap.model.insert import (
+    SRC_HARD_NEGATIVE,
     SRC_RESAMPLE,
     SRC_ROTATE,
     SRC_SYNTHETIC,
@@ -25,6 +26,7 @@ from dynmap.model.insert import (
 from dynmap.model.insert_geometry import cast_triangles_reference
 from dynmap.model.object_bank import (
     CLASS_CODE,
+    STATIC_BOX,
     LabelledScan,
     ObjectBox,
     build_object_bank,
@@ -33,6 +35,7 @@ from dynmap.model.object_bank import (
 from dynmap.model.samples import SampleConfig, point_labels, scan_samples
 from dynmap.projection import scan_rings
 from dynmap.sensors import HDL64E
+from dynmap.sim.clutter import clutter_model
 from dynmap.sim.materials import R_FALL
 from dynmap.sim.objects import truck_model, van_model
 from dynmap.sim.raycast import cast_rays
@@ -53,6 +56,12 @@ def kept_mask(res, n):
     kept = np.zeros(n, bool)
     kept[res.scan_index[res.scan_index >= 0]] = True
     return kept
+
+
+def assert_untouched(res, pts):
+    """A scan that drew no insertion comes back as it was, with nothing placed."""
+    np.testing.assert_array_equal(res.points, pts)
+    assert res.objects == ()
 
 
 def unit(p):
@@ -86,28 +95,35 @@ def test_synthetic_object_hides_exactly_the_points_behind_it():
     placed = ins.synthetic("van", place=(12.0, 0.5), yaw=0.3, model=model)
     assert placed is not None and placed.box.base_z == pytest.approx(-1.73, abs=0.03)
     res = ins.result()
+    hidden, new = check_cast(res, pts, placed, model.parts(0.0), SRC_SYNTHETIC)
+    on_wall = np.abs(np.abs(pts[:, 0]) - 20.0) < 0.1
+    assert (hidden & on_wall).sum() > 200  # the van's shadow on the wall
+    assert new.sum() > 500
+    assert (res.labels[new] == 1).all() and (res.object_class[new] == CLASS_CODE["van"]).all()
+    assert (res.ring[new] >= 0).all() and (res.ring[new] < 64).all()
+
+
+def check_cast(res, pts, placed, parts, source):
+    """Oracle for a ray-cast insertion: every scan point's own beam cast against the
+    object's ``parts`` (object frame) where it was placed. The scan points hidden by it or
+    inside its box are exactly those gone, and its new points (``source``) lie on its
+    surface up to the range noise. Returns (hidden scan points, new points) masks."""
     kept = kept_mask(res, len(pts))
-    # oracle: every scan point's own beam cast against the van's primitives
-    prims = model.parts(0.0).transformed(*placed.box.center, placed.box.yaw)
+    prims = parts.transformed(*placed.box.center, placed.box.yaw)
+    origin = np.array([0.0, 0.0, -placed.box.base_z])
     r = np.linalg.norm(pts.astype(np.float64), axis=1)
-    hits = cast_rays(np.array([0.0, 0.0, -placed.box.base_z]), unit(pts), prims, t_max=200.0,
-                     ground_z=None)
+    hits = cast_rays(origin, unit(pts), prims, t_max=200.0, ground_z=None)
     hidden = (hits.hit >= 0) & (hits.t < r)
     inside = placed.box.contains(pts, 0.0, CFG.ground_tolerance_m, 0.0)
     np.testing.assert_array_equal(~kept, hidden | inside)
-    on_wall = np.abs(np.abs(pts[:, 0]) - 20.0) < 0.1
-    assert (hidden & on_wall).sum() > 200  # the van's shadow on the wall
     assert (~kept).sum() == placed.removed
-    new = res.insert_source == SRC_SYNTHETIC
-    assert new.sum() == placed.points > 500
-    # the new points lie on the van's surface, up to the range noise
-    nh = cast_rays(np.array([0.0, 0.0, -placed.box.base_z]), unit(res.points[new]), prims,
-                   t_max=200.0, ground_z=None)
+    new = res.insert_source == source
+    assert new.sum() == placed.points
+    nh = cast_rays(origin, unit(res.points[new]), prims, t_max=200.0, ground_z=None)
     assert (nh.hit >= 0).all()
     err = np.linalg.norm(res.points[new].astype(np.float64), axis=1) - nh.t
     assert np.abs(err).max() < 6 * CFG.range_noise_m
-    assert (res.labels[new] == 1).all() and (res.object_class[new] == CLASS_CODE["van"]).all()
-    assert (res.ring[new] >= 0).all() and (res.ring[new] < 64).all()
+    return hidden, new
 
 
 @pytest.mark.parametrize("how", ["synthetic", "bank-rotate", "bank-resample"])
@@ -249,9 +265,10 @@ def _check_consistent(res, pts, labels):
     for a in (res.labels, res.object_class, res.insert_source, res.scan_index, res.intensity):
         assert len(a) == n
     ins = res.inserted
-    assert (res.labels[ins] == 1).all()
-    assert np.isin(res.object_class[ins], np.arange(1, 6)).all()
-    assert (res.object_class[~ins] == 0).all()
+    static = res.insert_source == SRC_HARD_NEGATIVE
+    assert (res.labels[ins & ~static] == 1).all() and (res.labels[static] == 0).all()
+    assert np.isin(res.object_class[ins & ~static], np.arange(1, 6)).all()
+    assert (res.object_class[~ins | static] == 0).all()
     own = res.scan_index >= 0
     np.testing.assert_array_equal(own, ~ins)
     assert (np.diff(res.scan_index[own]) > 0).all()  # the scan's points in their order
@@ -333,9 +350,7 @@ def test_own_copies_per_object_come_on_top_of_the_usual_insertions(bank_obj):
     assert len(copies) + more.skipped - base.skipped == 2 and copies
     assert all(p.source.startswith("bank") and p.bank_source == "src" for p in copies)
     # a scan that draws no insertion gets no copies either
-    off = run({"car": 2}, probability=0.0)
-    np.testing.assert_array_equal(off.points, pts)
-    assert off.objects == ()
+    assert_untouched(run({"car": 2}, probability=0.0), pts)
 
 
 def test_own_copies_per_object_checks_its_classes_and_counts():
@@ -343,6 +358,71 @@ def test_own_copies_per_object_checks_its_classes_and_counts():
         InsertConfig(own_copies_per_object={"tram": 1})
     with pytest.raises(ValueError, match=">= 0"):
         InsertConfig(own_copies_per_object={"pedestrian": -1})
+
+
+def test_hard_negative_is_static_and_hides_exactly_the_points_behind_it():
+    pts, inten, ring, labels = scene(room=20.0)
+    ins = ScanInserter(pts, inten, ring, labels, HDL64E, CFG, np.random.default_rng(0))
+    # a wall face 10 m ahead, across the line of sight (its face towards the sensor)
+    placed = ins.hard_negative("wall_face", place=(10.0, 0.3), yaw=0.3 + math.pi / 2)
+    assert placed is not None and placed.source == "hard-negative"
+    assert placed.box.cls == STATIC_BOX and placed.box.base_z == pytest.approx(-1.73, abs=0.03)
+    res = ins.result()
+    # the same wall (same seed: the inserter's first draw builds it)
+    parts, size = clutter_model("wall_face", np.random.default_rng(0))
+    assert size == pytest.approx(placed.box.size)
+    hidden, new = check_cast(res, pts, placed, parts, SRC_HARD_NEGATIVE)
+    assert hidden.sum() > 1000 and new.sum() > 1000
+    assert (res.labels[new] == 0).all() and (res.object_class[new] == 0).all()
+    assert res.points[new, 2].max() - res.points[new, 2].min() > 1.5  # taller than a car
+
+
+def test_hard_negatives_come_after_the_movable_objects():
+    pts, inten, ring, labels = scene(room=25.0, seed=5)
+    cfg = CFG.model_copy(update={"objects_per_scan": (2, 2), "range_bands_m": [(5.0, 22.0)],
+                                 "range_band_weights": [1.0]})
+
+    def run(**update):
+        return insert_objects(pts, inten, ring, labels, HDL64E, cfg.model_copy(update=update),
+                              np.random.default_rng(4))
+
+    base = run()
+    # (0, 0) draws nothing more, whatever the mix says: the same scan bit for bit
+    same = run(hard_negatives_per_scan=(0, 0), hard_negative_mix={"bench": 1.0})
+    np.testing.assert_array_equal(same.points, base.points)
+    np.testing.assert_array_equal(same.labels, base.labels)
+    more = run(hard_negatives_per_scan=(3, 3), hard_negative_range_m=(6.0, 14.0))
+    _check_consistent(more, pts, labels)
+    assert more.objects[:len(base.objects)] == base.objects
+    extra = more.objects[len(base.objects):]
+    assert extra and len(extra) + more.skipped - base.skipped == 3
+    for p in extra:
+        assert p.source == "hard-negative" and p.box.cls == STATIC_BOX
+        assert 6.0 - 1e-6 <= p.box.distance <= 14.0 + 1e-6
+    assert (more.insert_source == SRC_HARD_NEGATIVE).sum() > 0
+    # label_grow_m turns the scan's points around movable objects dynamic, never those
+    # around a hard negative
+    grow = run(hard_negatives_per_scan=(3, 3), hard_negative_range_m=(6.0, 14.0),
+               label_grow_m=0.4)
+    own = grow.insert_source == 0
+    movable = np.any([q.box.contains(grow.points, 0.4) for q in base.objects], axis=0)
+    np.testing.assert_array_equal(grow.labels[own & ~movable],
+                                  labels[grow.scan_index[own & ~movable]])
+    assert (grow.labels[own & movable] == 1).any()
+    assert_untouched(run(hard_negatives_per_scan=(3, 3), probability=0.0), pts)
+
+
+def test_hard_negative_options_are_checked():
+    with pytest.raises(ValueError, match="unknown hard-negative kinds"):
+        InsertConfig(hard_negative_mix={"statue": 1.0})
+    with pytest.raises(ValueError, match="positive sum"):
+        InsertConfig(hard_negative_mix={"bench": 0.0})
+    with pytest.raises(ValueError, match="hard_negatives_per_scan"):
+        InsertConfig(hard_negatives_per_scan=(2, 1))
+    with pytest.raises(ValueError, match="hard_negative_range_m"):
+        InsertConfig(hard_negative_range_m=(10.0, 5.0))
+    with pytest.raises(ValueError, match="unknown object class"):
+        ObjectBox("wall", (1.0, 0.0), 0.0, (1.0, 1.0, 1.0), 0.0)
 
 
 def test_label_grow_marks_the_scan_points_around_an_object():

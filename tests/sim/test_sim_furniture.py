@@ -45,6 +45,40 @@ def test_street_furniture_is_static_and_stands_on_the_ground(kind):
         cl.add_clutter(PrimitiveBuilder(), np.random.default_rng(0), 0, 0, 0, "statue")
 
 
+@pytest.mark.parametrize("kind", list(cl.STATIC_KINDS))
+def test_clutter_model_is_centred_static_and_inside_its_box(kind):
+    for seed in range(40):  # wall faces draw door panels of many widths: no draw may fail
+        prims, (length, width, height) = cl.clutter_model(kind, np.random.default_rng(seed))
+        _static_only(prims)
+        xy, z = prims.xy_bounds(), prims.z_bounds()
+        assert np.abs(xy[:, [0, 2]]).max() == pytest.approx(length / 2)
+        assert np.abs(xy[:, [1, 3]]).max() == pytest.approx(width / 2)
+        assert z[:, 1].max() == pytest.approx(height) and z[:, 0].min() == pytest.approx(0.0,
+                                                                                      abs=0.05)
+        if kind == "wall_face":
+            assert 2.0 <= length <= 7.0 + 0.01 and 1.8 <= height <= 3.2
+            assert 0.15 <= width <= 0.44 + 1e-9
+    with pytest.raises(ValueError, match="clutter"):
+        cl.clutter_model("statue", np.random.default_rng(0))
+
+
+def test_wall_face_stops_beams_and_may_carry_a_door():
+    doors = 0
+    for seed in range(20):
+        b = PrimitiveBuilder()
+        cl.add_wall_face(b, np.random.default_rng(seed), -3.0, 5.0, 3.0, 5.0)
+        prims = b.build()
+        leaves = prims.ungrouped()
+        doors += len(leaves) == 2
+        # a beam at 1 m height towards the face ends on its near side
+        hits = cast_rays(np.array([0.0, 0.0, 1.0]), np.array([[0.0, 1.0, 0.0]]), prims,
+                         ground_z=None)
+        k = hits.hit[0]
+        assert k >= 0 and prims.kind[k] != GROUP
+        assert hits.t[0] == pytest.approx(5.0 - prims.params[k, 4], abs=1e-6)  # half-thickness
+    assert 3 <= doors <= 17
+
+
 def test_walls_and_guard_rails_follow_their_line():
     b = PrimitiveBuilder()
     rng = np.random.default_rng(1)

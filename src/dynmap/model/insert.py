@@ -73,10 +73,19 @@ The object's base goes to the ground height there.
   a network can learn where each scan's objects stood: frame 000028's pedestrian, moved
   within its own scan, is found only near where it was labelled.
 
-Labels: inserted points are dynamic (1); ``object_class`` says which class (codes of
-:data:`dynmap.model.object_bank.INSERT_CLASSES`) and ``insert_source`` how each point came
-to be (:data:`INSERT_SOURCES`). With ``label_grow_m`` > 0 the scan's own points inside an
-inserted object's box grown by that much (as KITTI box labels are) become dynamic too.
+* *hard negatives* (off by default, ``hard_negatives_per_scan``): static things of a car's or
+  a person's size that are no movable object — wall faces (garage fronts, gates, facade
+  segments), low walls, bins, cabinets, benches, planters, bollards
+  (:func:`dynmap.sim.clutter.clutter_model`) — ray-cast into the scan as synthetic objects
+  are, at ``hard_negative_range_m``, after the movable objects (so a wall may hide one), and
+  labelled **static**: where a network has learnt "a flat vertical face at 10 m is a car's
+  side", they show it the same face that is not.
+
+Labels: inserted movable-object points are dynamic (1), hard-negative points static (0);
+``object_class`` says which class (codes of :data:`dynmap.model.object_bank.INSERT_CLASSES`)
+and ``insert_source`` how each point came to be (:data:`INSERT_SOURCES`). With
+``label_grow_m`` > 0 the scan's own points inside an inserted movable object's box grown by
+that much (as KITTI box labels are) become dynamic too.
 """
 
 from __future__ import annotations
@@ -101,12 +110,14 @@ from dynmap.model.insert_geometry import (
 from dynmap.model.object_bank import (
     CLASS_CODE,
     INSERT_CLASSES,
+    STATIC_BOX,
     BankObject,
     ObjectBank,
     ObjectBox,
 )
 from dynmap.sensors import SensorModel
 from dynmap.sim import materials as mt
+from dynmap.sim.clutter import STATIC_KINDS, clutter_model
 from dynmap.sim.objects import (
     ObjectModel,
     car_model,
@@ -116,10 +127,12 @@ from dynmap.sim.objects import (
     van_model,
 )
 from dynmap.sim.raycast import cast_rays
+from dynmap.sim.shapes import PrimitiveSet
 
 #: ``insert_source`` codes: how a point of an augmented scan came to be.
-INSERT_SOURCES: tuple[str, ...] = ("scan", "synthetic", "bank-rotate", "bank-resample")
-SRC_SCAN, SRC_SYNTHETIC, SRC_ROTATE, SRC_RESAMPLE = range(4)
+INSERT_SOURCES: tuple[str, ...] = ("scan", "synthetic", "bank-rotate", "bank-resample",
+                                   "hard-negative")
+SRC_SCAN, SRC_SYNTHETIC, SRC_ROTATE, SRC_RESAMPLE, SRC_HARD_NEGATIVE = range(5)
 #: Footprint of the recording car around the sensor (x from, x to, y from, y to) [m]:
 #: nothing is placed on it.
 EGO_FOOTPRINT = (-3.0, 2.0, -1.2, 1.2)
@@ -170,6 +183,20 @@ class InsertConfig(Strict):
         "E.g. {pedestrian: 2, cyclist: 2}: the few real people are seen at more than the "
         "one place they stood without taking insertions away from other scans' objects. "
         "Empty: nothing more is drawn.")
+    hard_negatives_per_scan: tuple[int, int] = Field(
+        (0, 0), description="Fewest and most static hard negatives (uniform) ray-cast into a "
+        "scan that draws insertion, after its movable objects, labelled static: wall faces "
+        "(garage fronts, gates), low walls, street furniture (``hard_negative_mix``). "
+        "(0, 0): none, and nothing more is drawn.")
+    hard_negative_mix: dict[str, float] = Field(
+        default_factory=lambda: {"wall_face": 0.5, "low_wall": 0.1, "cabinet": 0.1,
+                                 "wheelie_bin": 0.1, "bench": 0.05, "planter": 0.05,
+                                 "bollard": 0.05, "bike_stand": 0.05},
+        description="Relative frequency of each hard-negative kind "
+        "(:data:`dynmap.sim.clutter.STATIC_KINDS`).")
+    hard_negative_range_m: tuple[float, float] = Field(
+        (5.0, 20.0), description="Horizontal distances a hard negative's centre is drawn "
+        "from (uniform) [m]: where cars stand close enough to show their side.")
     bank_resample_share: float = Field(
         0.5, ge=0, le=1, description="Share of bank objects moved to a new range and re-cast "
         "(the rest are rotated about the sensor's axis, keeping their range).")
@@ -246,11 +273,30 @@ class InsertConfig(Strict):
             raise ValueError(f"copies per object must be >= 0, got {v}")
         return v
 
+    @field_validator("hard_negative_mix")
+    @classmethod
+    def _kinds(cls, v: dict[str, float]) -> dict[str, float]:
+        bad = [k for k in v if k not in STATIC_KINDS]
+        if bad:
+            raise ValueError(f"unknown hard-negative kinds {bad}; known: "
+                             f"{', '.join(STATIC_KINDS)}")
+        if any(w < 0 for w in v.values()) or sum(v.values()) <= 0:
+            raise ValueError("hard-negative weights must be >= 0 with a positive sum")
+        return v
+
     @model_validator(mode="after")
     def _check(self) -> InsertConfig:
         lo, hi = self.objects_per_scan
         if not 1 <= lo <= hi:
             raise ValueError(f"objects_per_scan must satisfy 1 <= lo <= hi, got {lo}, {hi}")
+        lo, hi = self.hard_negatives_per_scan
+        if not 0 <= lo <= hi:
+            raise ValueError(f"hard_negatives_per_scan must satisfy 0 <= lo <= hi, got {lo}, "
+                             f"{hi}")
+        a, b = self.hard_negative_range_m
+        if not 2.0 <= a < b:
+            raise ValueError(f"hard_negative_range_m must satisfy 2 <= from < to, got ({a}, "
+                             f"{b})")
         if not self.range_bands_m or len(self.range_bands_m) != len(self.range_band_weights):
             raise ValueError("range_bands_m and range_band_weights need the same, non-zero "
                              "length")
@@ -273,7 +319,8 @@ class PlacedObject:
 
     Attributes:
         box: the object's box in the augmented scan (base on the ground there).
-        source: ``synthetic``, ``bank-rotate`` or ``bank-resample``.
+        source: ``synthetic``, ``bank-rotate``, ``bank-resample`` or ``hard-negative``
+            (box class :data:`~dynmap.model.object_bank.STATIC_BOX`).
         points: visible points it added (an object inserted later may hide some).
         removed: scan points it hid (or that stood inside it).
         bank_source: key of the scan a bank object came from (None for synthetic).
@@ -479,15 +526,15 @@ class ScanBeams:
         self.source = np.concatenate([self.source, np.full(k, source, np.uint8)])
 
     def set_returns(self, idx: np.ndarray, ranges: np.ndarray, intensity: np.ndarray,
-                    object_class: int, source: int) -> None:
+                    object_class: int, source: int, label: int = 1) -> None:
         """Beams ``idx`` now return from an inserted object at ``ranges`` (inf: the object
-        took the beam but gave no return)."""
+        took the beam but gave no return), labelled ``label``."""
         r = np.asarray(ranges, dtype=np.float64)
         self.ranges[idx] = r
         fin = np.isfinite(r)
         self.xyz[idx[fin]] = (self.dirs[idx[fin]] * r[fin, None]).astype(np.float32)
         self.intensity[idx] = intensity
-        self.labels[idx] = 1
+        self.labels[idx] = label
         self.object_class[idx] = object_class
         self.source[idx] = source
 
@@ -617,18 +664,21 @@ class ScanInserter:
             self._candidates = (s, b)
         return self._candidates
 
-    def draw_place(self, distance: float | None = None, min_distance: float = 0.0
-                   ) -> tuple[float, float] | None:
+    def draw_place(self, distance: float | None = None, min_distance: float = 0.0,
+                   band: tuple[float, float] | None = None) -> tuple[float, float] | None:
         """(horizontal distance [m], azimuth [rad]) of a candidate place: a random ground cell
-        with a known height in a range band, beyond ``min_distance`` (or at ``distance``),
-        and a random spot in it; None where there is none."""
+        with a known height in a range band (``range_bands_m``, or ``band``), beyond
+        ``min_distance`` (or at ``distance``), and a random spot in it; None where there is
+        none."""
         c = self.config
         s, b = self._cells()
         bin_m = self.beams.ground.bin_m
         if distance is None:
-            bands = [(max(lo, min_distance), hi) for lo, hi in c.range_bands_m]
+            bands, weights = ((c.range_bands_m, c.range_band_weights) if band is None
+                              else ([band], [1.0]))
+            bands = [(max(lo, min_distance), hi) for lo, hi in bands]
             w = np.array([wt if lo < hi else 0.0
-                          for (lo, hi), wt in zip(bands, c.range_band_weights, strict=True)])
+                          for (lo, hi), wt in zip(bands, weights, strict=True)])
             if w.sum() <= 0:
                 return None
             lo, hi = bands[int(self.rng.choice(len(w), p=w / w.sum()))]
@@ -734,28 +784,48 @@ class ScanInserter:
 
     def commit_returns(self, idx: np.ndarray, ranges: np.ndarray, intensity: np.ndarray,
                        kept: np.ndarray, cls: str, source: int) -> tuple[int, int]:
-        """Beams ``idx`` now end on the object; returns (new points, scan points hidden)."""
+        """Beams ``idx`` now end on the object (static for :data:`STATIC_BOX`, dynamic
+        otherwise); returns (new points, scan points hidden)."""
         b = self.beams
         kept = kept & (ranges >= self.sensor.min_range) & (ranges <= self.sensor.max_range)
         hidden = int((np.isfinite(b.ranges[idx]) & (b.source[idx] == SRC_SCAN)).sum())
-        b.set_returns(idx, np.where(kept, ranges, np.inf), intensity, CLASS_CODE[cls], source)
+        static = cls == STATIC_BOX
+        b.set_returns(idx, np.where(kept, ranges, np.inf), intensity,
+                      0 if static else CLASS_CODE[cls], source, label=0 if static else 1)
         return int(kept.sum()), hidden
 
-    # -- the three ways in
+    # -- the ways in
 
     def synthetic(self, cls: str, place: tuple[float, float] | None = None,
                   yaw: float | None = None, model: ObjectModel | None = None
                   ) -> PlacedObject | None:
         """A simulator object of class ``cls`` (or ``model``) at ``place`` = (horizontal
         distance [m], azimuth [rad]) heading ``yaw`` [rad], or at random ones."""
-        c = self.config
         if model is None:
             model = _FACTORIES[cls](self.rng)
         phase = float(self.rng.uniform(0, 2 * np.pi)) if model.animated else 0.0
-        parts = model.parts(phase)
-        length, width, height = model.size
+        return self._cast(cls, model.parts(phase), model.size, place, yaw, None)
+
+    def hard_negative(self, kind: str, place: tuple[float, float] | None = None,
+                      yaw: float | None = None) -> PlacedObject | None:
+        """A static hard negative of ``kind`` (:data:`~dynmap.sim.clutter.STATIC_KINDS`) at
+        ``place`` = (horizontal distance [m], azimuth [rad]) heading ``yaw`` [rad], or at
+        random ones in ``hard_negative_range_m``; its points are labelled static."""
+        parts, size = clutter_model(kind, self.rng)
+        return self._cast(STATIC_BOX, parts, size, place, yaw,
+                          self.config.hard_negative_range_m)
+
+    def _cast(self, cls: str, parts: PrimitiveSet, size: tuple[float, float, float],
+              place: tuple[float, float] | None, yaw: float | None,
+              band: tuple[float, float] | None) -> PlacedObject | None:
+        """Simulator ``parts`` (object frame, base on z = 0, inside a box of ``size``
+        centred on the origin) placed and ray-cast along the scan's beams (``synthetic``,
+        ``hard_negative``)."""
+        c = self.config
+        static = cls == STATIC_BOX
+        length, width, height = size
         for _ in range(1 if place is not None else c.max_tries):
-            where = place if place is not None else self.draw_place()
+            where = place if place is not None else self.draw_place(band=band)
             if where is None:
                 continue
             r, az = where
@@ -783,8 +853,9 @@ class ScanInserter:
                                            cos, r_meas, self.rng, c.dropout)
             if int(kept.sum()) < c.min_points:
                 continue
-            n, hidden = self.commit_returns(idx, r_meas, inten, kept, cls, SRC_SYNTHETIC)
-            return self.finish(box, "synthetic", n, hidden)
+            n, hidden = self.commit_returns(idx, r_meas, inten, kept, cls,
+                                            SRC_HARD_NEGATIVE if static else SRC_SYNTHETIC)
+            return self.finish(box, "hard-negative" if static else "synthetic", n, hidden)
         return None
 
     def _bank_pose(self, obj: BankObject, azimuth: float, distance: float | None,
@@ -901,6 +972,8 @@ class ScanInserter:
         g = self.config.label_grow_m
         b = self.beams
         for p in self.placed:
+            if p.box.cls == STATIC_BOX:
+                continue
             idx = b.window(p.box, g, p.box.base_z, p.box.base_z + p.box.size[2])
             idx = idx[np.isfinite(b.ranges[idx]) & (b.source[idx] == SRC_SCAN)]
             inside = idx[p.box.contains(b.xyz[idx], g)]
@@ -975,6 +1048,13 @@ def insert_objects(points: np.ndarray, intensity: np.ndarray | None, ring: np.nd
         for obj in bank.own_objects(exclude_source, config.own_copies_per_object):
             for _ in range(config.own_copies_per_object[obj.cls]):
                 skipped += _place_bank_object(ins, obj, config, rng) is None
+    lo, hi = config.hard_negatives_per_scan
+    if draw and hi > 0:
+        kinds = list(config.hard_negative_mix)
+        wk = np.array([config.hard_negative_mix[k] for k in kinds], dtype=np.float64)
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            kind = kinds[int(rng.choice(len(kinds), p=wk / wk.sum()))]
+            skipped += ins.hard_negative(kind) is None
     if config.label_grow_m > 0:
         ins.relabel()
     return ins.result(skipped)
@@ -1005,6 +1085,6 @@ class Insertion:
                               self.bank, exclude_source)
 
 
-__all__ = ["EGO_FOOTPRINT", "INSERT_CLASSES", "INSERT_SOURCES", "InsertConfig", "InsertResult",
-           "Insertion", "PlacedObject", "ScanBeams", "ScanInserter", "column_of",
-           "insert_objects", "material_returns"]
+__all__ = ["EGO_FOOTPRINT", "INSERT_CLASSES", "INSERT_SOURCES", "SRC_HARD_NEGATIVE",
+           "InsertConfig", "InsertResult", "Insertion", "PlacedObject", "ScanBeams",
+           "ScanInserter", "column_of", "insert_objects", "material_returns"]

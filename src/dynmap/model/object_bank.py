@@ -40,6 +40,9 @@ from dynmap.sensors import SensorModel
 #: Object classes of inserted points; the index is the per-point code.
 INSERT_CLASSES: tuple[str, ...] = ("none", "car", "van", "truck", "pedestrian", "cyclist")
 CLASS_CODE: dict[str, int] = {c: i for i, c in enumerate(INSERT_CLASSES)}
+#: Box class of a static hard negative (a wall, a bin) that insertion adds: not movable, so
+#: no per-point class code (its points are ``none``, labelled static).
+STATIC_BOX = "static"
 #: KITTI label_2 type -> class (Tram, Misc and DontCare are not banked).
 KITTI_TYPE_CLASS: dict[str, str] = {"Car": "car", "Van": "van", "Truck": "truck",
                                     "Pedestrian": "pedestrian", "Person_sitting": "pedestrian",
@@ -57,7 +60,8 @@ class ObjectBox:
     """An upright object box in the sensor frame.
 
     Attributes:
-        cls: one of :data:`INSERT_CLASSES` (not ``none``).
+        cls: one of :data:`INSERT_CLASSES` (not ``none``), or :data:`STATIC_BOX` for an
+            inserted static hard negative.
         center: (x, y) of the box centre [m].
         base_z: height of the box's bottom [m].
         size: (length along ``yaw``, width, height) [m].
@@ -71,9 +75,9 @@ class ObjectBox:
     yaw: float
 
     def __post_init__(self) -> None:
-        if self.cls not in CLASS_CODE or self.cls == "none":
+        if (self.cls not in CLASS_CODE or self.cls == "none") and self.cls != STATIC_BOX:
             raise ValueError(f"unknown object class {self.cls!r}; known: "
-                             + ", ".join(INSERT_CLASSES[1:]))
+                             + ", ".join((*INSERT_CLASSES[1:], STATIC_BOX)))
         if min(self.size) <= 0:
             raise ValueError(f"box size must be positive, got {self.size}")
 

@@ -2,12 +2,12 @@
 a person's or a bush's size and height that must stay in the map).
 
 Wheelie bins and litter bins, bollards, benches, low walls, guard rails on posts, utility
-poles, electrical cabinets, planters with a bush, bicycle stands; signs, lamp posts and
-fences are in :mod:`dynmap.sim.objects`. Each is added straight into a
-:class:`~dynmap.sim.shapes.PrimitiveBuilder` in world coordinates (``yaw`` turns its front,
-its local +x, about +z) with a SemanticKITTI static class: other-object (99) for bins,
-benches, cabinets and stands, pole (80) for bollards and poles, fence (51) for guard rails,
-other-structure (52) for walls and planters.
+poles, electrical cabinets, planters with a bush, bicycle stands, wall faces (garage doors,
+gates, facade segments); signs, lamp posts and fences are in :mod:`dynmap.sim.objects`. Each
+is added straight into a :class:`~dynmap.sim.shapes.PrimitiveBuilder` in world coordinates
+(``yaw`` turns its front, its local +x, about +z) with a SemanticKITTI static class:
+other-object (99) for bins, benches, cabinets and stands, pole (80) for bollards and poles, fence
+(51) for guard rails, other-structure (52) for walls and planters.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from dynmap.sim.materials import draw_rho, material_id
-from dynmap.sim.shapes import PrimitiveBuilder
+from dynmap.sim.shapes import PrimitiveBuilder, PrimitiveSet
 from dynmap.sim.vegetation import add_bush
 
 FENCE, OTHER_STRUCTURE, POLE, OTHER_OBJECT = 51, 52, 80, 99
@@ -184,6 +184,71 @@ def add_guard_rail(b: PrimitiveBuilder, rng: np.random.Generator, x0: float, y0:
             s += post_every
         b.group_from(start)
         pos += seg
+
+
+#: Materials of a wall face and how often each is drawn: rendered and bare walls, and the
+#: dark metal, wood and plastic of garage doors and gates.
+WALL_MATERIALS = {"plaster": 0.25, "concrete": 0.2, "brick": 0.15, "galvanised": 0.15,
+                  "wood": 0.1, "plastic": 0.15}
+
+
+def add_wall_face(b: PrimitiveBuilder, rng: np.random.Generator, x0: float, y0: float,
+                  x1: float, y1: float, height: float | None = None) -> None:
+    """A flat vertical face from (x0, y0) to (x1, y1), 1.8-3.2 m high and 0.15-0.4 m thick:
+    a garage front, a gate or a stretch of facade. Half of them carry a door panel of
+    another material (a garage or gate door, 2.2-3 m wide, 1.9-2.3 m high) on both sides:
+    at a car's distance the side of a car and such a face differ mostly in height and
+    length."""
+    length = math.hypot(x1 - x0, y1 - y0)
+    if length < 0.3:
+        return
+    h = float(height if height is not None else rng.uniform(1.8, 3.2))
+    t = float(rng.uniform(0.15, 0.4))
+    names = list(WALL_MATERIALS)
+    w = np.array(list(WALL_MATERIALS.values()))
+    mat = str(rng.choice(names, p=w / w.sum()))
+    yaw = math.atan2(y1 - y0, x1 - x0)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    start = len(b)
+    b.add_box((cx, cy, h / 2), (length, t, h), yaw, sem=OTHER_STRUCTURE, material=M(mat),
+              rho=draw_rho(rng, mat))
+    if rng.random() < 0.5 and length > 2.6:
+        door = str(rng.choice(["galvanised", "wood", "plastic"]))
+        dw = float(min(rng.uniform(2.2, 3.0), length - 0.4))
+        dh = float(min(rng.uniform(1.9, 2.3), h - 0.1))
+        slack = max((length - dw) / 2 - 0.2, 0.0)  # the door stays 0.2 m from each end
+        u = float(rng.uniform(-slack, slack))
+        dx, dy = _at(cx, cy, yaw, u, 0.0)
+        b.add_box((dx, dy, dh / 2), (dw, t + 0.04, dh), yaw, sem=OTHER_STRUCTURE,
+                  material=M(door), rho=draw_rho(rng, door))
+    b.group_from(start)
+
+
+#: What :func:`clutter_model` builds: every :data:`CLUTTER_KINDS` piece, low walls and wall
+#: faces.
+STATIC_KINDS = ("wall_face", "low_wall", *CLUTTER_KINDS)
+
+
+def clutter_model(kind: str, rng: np.random.Generator
+                  ) -> tuple[PrimitiveSet, tuple[float, float, float]]:
+    """One static piece of :data:`STATIC_KINDS` on its own, in its object frame (centred on
+    the origin, its base on z = 0, facing +x; a wall runs along x, 2-7 m long, a low wall
+    1.5-5 m), and the (length along x, width, height) [m] of a box around it centred on
+    the origin: a hard negative to insert into a scan."""
+    b = PrimitiveBuilder()
+    if kind == "wall_face":
+        half = float(rng.uniform(2.0, 7.0)) / 2
+        add_wall_face(b, rng, -half, 0.0, half, 0.0)
+    elif kind == "low_wall":
+        half = float(rng.uniform(1.5, 5.0)) / 2
+        add_low_wall(b, rng, -half, 0.0, half, 0.0)
+    else:
+        add_clutter(b, rng, 0.0, 0.0, 0.0, kind)
+    prims = b.build()
+    xy, z = prims.xy_bounds(), prims.z_bounds()
+    size = (2 * float(np.abs(xy[:, [0, 2]]).max()), 2 * float(np.abs(xy[:, [1, 3]]).max()),
+            float(z[:, 1].max()))
+    return prims, size
 
 
 def add_clutter(b: PrimitiveBuilder, rng: np.random.Generator, x: float, y: float,
