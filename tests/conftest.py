@@ -34,3 +34,9 @@ def kitti_object_dir(shared_data: Path) -> Path:
 def semantickitti_seq(shared_data: Path) -> Path:
     """``semantickitti/sequences/00`` with velodyne/, labels/, poses.txt, calib.txt, times.txt."""
     return _require(shared_data / "semantickitti" / "sequences" / "00")
+
+
+@pytest.fixture(scope="session")
+def kitti_train_dir(shared_data: Path) -> Path:
+    """``kitti_object_train/training``: the 18 real KITTI object frames for training."""
+    return _require(shared_data / "kitti_object_train" / "training")

@@ -524,11 +524,8 @@ def test_scan_samples_with_insertion(bank_obj):
 
 
 @pytest.mark.realdata
-def test_insertion_into_real_training_frames(shared_data):
-    root = shared_data / "kitti_object_train" / "training"
-    if not root.exists():
-        pytest.skip("kitti_object_train not present")
-    reader = open_dataset(root, "kitti-object", sensor=HDL64E)
+def test_insertion_into_real_training_frames(kitti_train_dir):
+    reader = open_dataset(kitti_train_dir, "kitti-object", sensor=HDL64E)
     scans = []
     for i in range(len(reader)):
         f = reader[i]
@@ -559,7 +556,7 @@ def test_insertion_into_real_training_frames(shared_data):
         for p in res.objects:
             assert p.box.contains(dyn, 0.0, 0.25, 0.0).sum() <= CFG.max_occupied
     assert placed >= 10
-    crop = shared_data / "kitti_object_fovcrop" / "training"
+    crop = kitti_train_dir.parents[1] / "kitti_object_fovcrop" / "training"
     if crop.exists():  # a cropped scan: rows from the elevation, beams only where it looks
         f = open_dataset(crop, "kitti-object", sensor=HDL64E)[0]
         lab = point_labels(f)
@@ -570,6 +567,38 @@ def test_insertion_into_real_training_frames(shared_data):
         az = np.degrees(np.arctan2(res.points[res.inserted, 1], res.points[res.inserted, 0]))
         span = np.degrees(np.arctan2(f.points[:, 1], f.points[:, 0]))
         assert az.min() >= span.min() - 1 and az.max() <= span.max() + 1
+
+
+@pytest.mark.realdata
+def test_hard_negatives_in_real_training_frames(kitti_train_dir):
+    reader = open_dataset(kitti_train_dir, "kitti-object", sensor=HDL64E)
+    cfg = CFG.model_copy(update={"objects_per_scan": (1, 1), "synthetic_share": 1.0,
+                                 "hard_negatives_per_scan": (3, 3)})
+    placed = 0
+    for i in range(0, len(reader), 4):
+        f = reader[i]
+        ring = scan_rings(f.points, HDL64E, None, ordered=True)
+        lab = point_labels(f)
+        res = insert_objects(f.points, f.intensity, ring, lab, HDL64E, cfg,
+                             np.random.default_rng(i))
+        _check_consistent(res, f.points, lab)
+        mine = res.insert_source == SRC_HARD_NEGATIVE
+        walls = [p for p in res.objects if p.source == "hard-negative"]
+        placed += len(walls)
+        for p in walls:
+            assert 5.0 - 1e-6 <= p.box.distance <= 20.0 + 1e-6
+            assert abs(math.degrees(p.box.azimuth)) < 55  # in the camera's (labelled) view
+            own = p.box.contains(res.points, 0.05, -0.1, 0.1) & mine
+            if own.sum() >= 20:  # standing on the scan's ground
+                assert res.points[own, 2].min() < p.box.base_z + 0.5
+        noise = 6 * cfg.range_noise_m  # a face seen head-on: the range noise is across it
+        inside = [p.box.contains(res.points[mine], noise, -noise, noise) for p in walls]
+        assert not mine.any() or np.logical_or.reduce(inside).all()
+        # the scan's own movable objects keep their place and their labels
+        dyn = res.points[(res.labels == 1) & ~res.inserted]
+        for p in walls:
+            assert p.box.contains(dyn, 0.0, 0.25, 0.0).sum() <= cfg.max_occupied
+    assert placed >= 6
 
 
 def test_rotated_object_from_another_unit_takes_the_target_beams(bank_obj):

@@ -157,11 +157,8 @@ def test_object_box_checks_its_class():
 
 
 @pytest.mark.realdata
-def test_bank_from_real_training_frames(shared_data):
-    root = shared_data / "kitti_object_train" / "training"
-    if not root.exists():
-        pytest.skip("kitti_object_train not present")
-    reader = open_dataset(root, "kitti-object", sensor=HDL64E)
+def test_bank_from_real_training_frames(kitti_train_dir):
+    reader = open_dataset(kitti_train_dir, "kitti-object", sensor=HDL64E)
     scans, n_boxes = [], 0
     for i in range(len(reader)):
         f = reader[i]
@@ -190,7 +187,7 @@ def test_bank_from_real_training_frames(shared_data):
         assert obj.box.contains(obj.points, 0.1 + 1e-6, 0.0, 0.1 + 1e-6).all()
         gap.append(obj.points[:, 2].min() - obj.ground_z)
     assert np.mean(np.array(gap) < 0.6) >= 0.9  # the objects reach down to their ground
-    crop = shared_data / "kitti_object_fovcrop" / "training"
+    crop = kitti_train_dir.parents[1] / "kitti_object_fovcrop" / "training"
     if crop.exists():
         f = open_dataset(crop, "kitti-object", sensor=HDL64E)[0]
         cropped = build_object_bank([labelled_scan_from_frame(f, point_labels(f), None)],
