@@ -141,11 +141,20 @@ _FACTORIES = {"car": car_model, "van": van_model, "truck": truck_model,
               "pedestrian": pedestrian_model, "cyclist": cyclist_model}
 
 
-def _refuse_unknown_classes(by_class: dict) -> None:
-    """ValueError naming the keys of ``by_class`` that are no insertable class."""
-    bad = [k for k in by_class if k not in _FACTORIES]
+def _refuse_unknown(keyed: dict, known, what: str = "classes") -> None:
+    """ValueError naming the keys of ``keyed`` that are not in ``known``."""
+    bad = [k for k in keyed if k not in known]
     if bad:
-        raise ValueError(f"unknown classes {bad}; known: {', '.join(_FACTORIES)}")
+        raise ValueError(f"unknown {what} {bad}; known: {', '.join(known)}")
+
+
+def _check_mix(mix: dict[str, float], known, what: str) -> dict[str, float]:
+    """``mix`` (name -> relative frequency) if its names are known and its weights are >= 0
+    with a positive sum; else ValueError."""
+    _refuse_unknown(mix, known, what)
+    if any(w < 0 for w in mix.values()) or sum(mix.values()) <= 0:
+        raise ValueError(f"weights of {what} must be >= 0 with a positive sum")
+    return mix
 
 
 class InsertConfig(Strict):
@@ -260,15 +269,12 @@ class InsertConfig(Strict):
     @field_validator("class_mix")
     @classmethod
     def _classes(cls, v: dict[str, float]) -> dict[str, float]:
-        _refuse_unknown_classes(v)
-        if any(w < 0 for w in v.values()) or sum(v.values()) <= 0:
-            raise ValueError("class weights must be >= 0 with a positive sum")
-        return v
+        return _check_mix(v, _FACTORIES, "classes")
 
     @field_validator("own_copies_per_object")
     @classmethod
     def _copies(cls, v: dict[str, int]) -> dict[str, int]:
-        _refuse_unknown_classes(v)
+        _refuse_unknown(v, _FACTORIES)
         if any(n < 0 for n in v.values()):
             raise ValueError(f"copies per object must be >= 0, got {v}")
         return v
@@ -276,13 +282,7 @@ class InsertConfig(Strict):
     @field_validator("hard_negative_mix")
     @classmethod
     def _kinds(cls, v: dict[str, float]) -> dict[str, float]:
-        bad = [k for k in v if k not in STATIC_KINDS]
-        if bad:
-            raise ValueError(f"unknown hard-negative kinds {bad}; known: "
-                             f"{', '.join(STATIC_KINDS)}")
-        if any(w < 0 for w in v.values()) or sum(v.values()) <= 0:
-            raise ValueError("hard-negative weights must be >= 0 with a positive sum")
-        return v
+        return _check_mix(v, STATIC_KINDS, "hard-negative kinds")
 
     @model_validator(mode="after")
     def _check(self) -> InsertConfig:
