@@ -12,6 +12,7 @@ from dynmap.classes import SEMANTICKITTI_CLASSES, SEMANTICKITTI_MOVABLE
 from dynmap.sim import clutter as cl
 from dynmap.sim import roads as ro
 from dynmap.sim import vegetation as vg
+from dynmap.sim.materials import draw_weighted
 from dynmap.sim.meshes import loft, ring_strip, tube, wheel
 from dynmap.sim.raycast import HIT_GROUND, HIT_NONE, cast_rays, cast_rays_reference
 from dynmap.sim.shapes import (
@@ -240,3 +241,16 @@ def test_ground_is_hit_through_the_gaps():
     d = np.tile(d / np.linalg.norm(d), (200, 1))
     hits = cast_rays(o, d, prims, seed=3)
     assert (hits.hit == HIT_GROUND).any() and (hits.hit >= 0).any()
+
+
+def test_draw_weighted_follows_the_weights():
+    rng = np.random.default_rng(0)
+    weights = {"a": 3.0, "b": 1.0, "never": 0.0}
+    draws = [draw_weighted(rng, weights) for _ in range(4000)]
+    assert "never" not in draws
+    # binomial share of "a": 0.75 with a standard deviation of 0.007 over 4000 draws
+    assert draws.count("a") / len(draws) == pytest.approx(0.75, abs=0.04)
+    # one draw per call, the same as numpy's own weighted choice of an index
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    for _ in range(20):
+        assert draw_weighted(a, weights) == list(weights)[int(b.choice(3, p=[0.75, 0.25, 0.0]))]

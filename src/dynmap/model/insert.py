@@ -118,6 +118,7 @@ from dynmap.model.object_bank import (
 from dynmap.sensors import SensorModel
 from dynmap.sim import materials as mt
 from dynmap.sim.clutter import STATIC_KINDS, clutter_model
+from dynmap.sim.materials import draw_weighted
 from dynmap.sim.objects import (
     ObjectModel,
     car_model,
@@ -1027,10 +1028,8 @@ def insert_objects(points: np.ndarray, intensity: np.ndarray | None, ring: np.nd
     ins = ScanInserter(points, intensity, ring, labels, sensor, config, rng)
     skipped = 0
     used: list[BankObject] = []
-    names = list(config.class_mix)
-    w = np.array([config.class_mix[k] for k in names], dtype=np.float64)
     for _ in range(n_objects):
-        cls = names[int(rng.choice(len(names), p=w / w.sum()))]
+        cls = draw_weighted(rng, config.class_mix)
         obj = None
         if (bank is not None and config.own_object_share > 0
                 and rng.random() < config.own_object_share):
@@ -1050,11 +1049,8 @@ def insert_objects(points: np.ndarray, intensity: np.ndarray | None, ring: np.nd
                 skipped += _place_bank_object(ins, obj, config, rng) is None
     lo, hi = config.hard_negatives_per_scan
     if draw and hi > 0:
-        kinds = list(config.hard_negative_mix)
-        wk = np.array([config.hard_negative_mix[k] for k in kinds], dtype=np.float64)
         for _ in range(int(rng.integers(lo, hi + 1))):
-            kind = kinds[int(rng.choice(len(kinds), p=wk / wk.sum()))]
-            skipped += ins.hard_negative(kind) is None
+            skipped += ins.hard_negative(draw_weighted(rng, config.hard_negative_mix)) is None
     if config.label_grow_m > 0:
         ins.relabel()
     return ins.result(skipped)

@@ -43,6 +43,8 @@ CLASS_CODE: dict[str, int] = {c: i for i, c in enumerate(INSERT_CLASSES)}
 #: Box class of a static hard negative (a wall, a bin) that insertion adds: not movable, so
 #: no per-point class code (its points are ``none``, labelled static).
 STATIC_BOX = "static"
+#: Every class an :class:`ObjectBox` may have.
+BOX_CLASSES: tuple[str, ...] = (*INSERT_CLASSES[1:], STATIC_BOX)
 #: KITTI label_2 type -> class (Tram, Misc and DontCare are not banked).
 KITTI_TYPE_CLASS: dict[str, str] = {"Car": "car", "Van": "van", "Truck": "truck",
                                     "Pedestrian": "pedestrian", "Person_sitting": "pedestrian",
@@ -75,9 +77,9 @@ class ObjectBox:
     yaw: float
 
     def __post_init__(self) -> None:
-        if (self.cls not in CLASS_CODE or self.cls == "none") and self.cls != STATIC_BOX:
+        if self.cls not in BOX_CLASSES:
             raise ValueError(f"unknown object class {self.cls!r}; known: "
-                             + ", ".join((*INSERT_CLASSES[1:], STATIC_BOX)))
+                             + ", ".join(BOX_CLASSES))
         if min(self.size) <= 0:
             raise ValueError(f"box size must be positive, got {self.size}")
 

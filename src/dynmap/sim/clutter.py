@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from dynmap.sim.materials import draw_rho, material_id
+from dynmap.sim.materials import draw_rho, draw_weighted, material_id
 from dynmap.sim.shapes import PrimitiveBuilder, PrimitiveSet
 from dynmap.sim.vegetation import add_bush
 
@@ -204,9 +204,7 @@ def add_wall_face(b: PrimitiveBuilder, rng: np.random.Generator, x0: float, y0: 
         return
     h = float(height if height is not None else rng.uniform(1.8, 3.2))
     t = float(rng.uniform(0.15, 0.4))
-    names = list(WALL_MATERIALS)
-    w = np.array(list(WALL_MATERIALS.values()))
-    mat = str(rng.choice(names, p=w / w.sum()))
+    mat = draw_weighted(rng, WALL_MATERIALS)
     yaw = math.atan2(y1 - y0, x1 - x0)
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     start = len(b)
@@ -256,9 +254,7 @@ def add_clutter(b: PrimitiveBuilder, rng: np.random.Generator, x: float, y: floa
     """One piece of street furniture at (x, y), facing ``yaw`` (``kind`` one of
     :data:`CLUTTER_KINDS`, random when None); returns the kind placed."""
     if kind is None:
-        names = list(CLUTTER_KINDS)
-        p = np.array(list(CLUTTER_KINDS.values()))
-        kind = str(rng.choice(names, p=p / p.sum()))
+        kind = draw_weighted(rng, CLUTTER_KINDS)
     if kind == "wheelie_bin":
         add_wheelie_bin(b, rng, x, y, yaw)
     elif kind == "litter_bin":

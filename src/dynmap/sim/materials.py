@@ -29,6 +29,7 @@ simulated pedestrians read like the points inside the training frames' pedestria
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,6 +124,14 @@ def material_table() -> dict[str, np.ndarray]:
     fields = ("rho", "rho_spread", "ambient", "exponent", "rel_noise", "p_zero", "p_drop",
               "roughness", "texture")
     return {f: np.array([getattr(m, f) for m in MATERIALS], dtype=np.float64) for f in fields}
+
+
+def draw_weighted(rng: np.random.Generator, weights: Mapping[str, float]) -> str:
+    """One key of ``weights`` (name -> relative frequency, >= 0 with a positive sum), drawn
+    with those frequencies (one ``rng.choice`` draw)."""
+    names = list(weights)
+    w = np.array([weights[k] for k in names], dtype=np.float64)
+    return names[int(rng.choice(len(names), p=w / w.sum()))]
 
 
 def draw_rho(rng: np.random.Generator, name: str, lo: float = 0.01, hi: float = 1.0) -> float:
