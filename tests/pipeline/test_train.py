@@ -175,3 +175,39 @@ def test_train_with_inserted_objects(tiny_kitti, tmp_path):
     assert (30.0, 60.0) in [tuple(b) for b in cfg["training"]["insert"]["range_bands_m"]]
     r = _cli("--out", run, "--resume", "--no-insert-objects", "--epochs", 1, *TINY)
     assert r.exit_code == 1 and "insert_objects" in r.output
+
+
+def test_fine_tune_takes_the_network_and_inputs_of_its_checkpoint(tiny_kitti, tiny_seq,
+                                                                   tmp_path):
+    pre = tmp_path / "pre"
+    r = _cli("--data", tiny_seq, "--out", pre, "--epochs", 1, *TINY)
+    assert r.exit_code == 0, r.output
+    # no --channels / --model-arg: the run folder's best.pt gives them
+    tuned = tmp_path / "tuned"
+    r = _cli("--data", tiny_kitti, "--out", tuned, "--epochs", 1, "--init-from", pre,
+             "--sensor", "vlp16", "--lr", "1e-4", "--threads", "1", "--no-progress")
+    assert r.exit_code == 0, r.output
+    cfg = yaml.safe_load((tuned / "config.yaml").read_text())["training"]
+    assert cfg["init_from"] == str(pre) and cfg["channels"] == ["rangediff", "intensity"]
+    assert cfg["model_kwargs"] == {"widths": [8, 8, 16, 16]}
+    _, meta = load_checkpoint(tuned / "best.pt")
+    _, pre_meta = load_checkpoint(pre / "best.pt")
+    assert meta["means"] == pre_meta["means"]  # the checkpoint's normalisation, not its own
+    # the shipped model by name
+    light = tmp_path / "light"
+    r = _cli("--data", tiny_kitti, "--out", light, "--epochs", 1, "--init-from", "light",
+             "--max-scans", 1, "--sensor", "vlp16", "--lr", "1e-4", "--threads", "1",
+             "--origin-shifts", "0", "--augment-per-image", "1", "--no-progress")
+    assert r.exit_code == 0, r.output
+    cfg = yaml.safe_load((light / "config.yaml").read_text())["training"]
+    assert cfg["channels"] == ["rangediff", "intensity", "height"] and cfg["model"] == "light"
+    # what cannot start a fine-tune says so
+    for bad, says in (("nonsense-model", "does not exist"), (pre / "best.onnx", "ONNX")):
+        if str(bad).endswith(".onnx"):
+            bad.write_bytes(b"not read")
+        r = _cli("--data", tiny_kitti, "--out", tmp_path / "bad", "--init-from", bad,
+                 *BASE)
+        assert r.exit_code == 1 and says in r.output, r.output
+    r = _cli("--data", tiny_kitti, "--out", tmp_path / "bad", "--init-from", pre,
+             "--channels", "range", "--sensor", "vlp16", "--no-progress")
+    assert r.exit_code == 1 and "channels" in r.output, r.output

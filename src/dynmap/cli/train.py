@@ -105,10 +105,11 @@ def train(
     model_arg: list[str] = typer.Option(None, "--model-arg", help="Extra network argument "
                                         "KEY=VALUE, repeatable, e.g. --model-arg "
                                         "widths=[8,16,32,64] for a smaller light net."),
-    init_from: Path = typer.Option(None, "--init-from", help="Start from this checkpoint's "
-                                   "weights and channel normalisation (fine-tuning, e.g. a "
-                                   "model pretrained on the synthetic world); same network "
-                                   "and channels."),
+    init_from: str = typer.Option(None, "--init-from", help="Start from this model's "
+                                  "weights and channel normalisation (fine-tuning): light, "
+                                  "light-noint, a run folder or a .pt file. --model, "
+                                  "--model-arg, --channels and --normalize default to its "
+                                  "own; a lower --lr (e.g. 2e-4) keeps what it learnt."),
     mix: list[str] = typer.Option(None, "--mix", help="Another labelled dataset to mix into "
                                   "the training, as PATH (every scan every epoch) or "
                                   "PATH:RATIO (RATIO × as many scans per epoch as the main "
@@ -207,7 +208,13 @@ def train(
     from dynmap.errors import DataError
     from dynmap.io.readers import detect_format
     from dynmap.model.samples import parse_channels
-    from dynmap.pipeline.train import MixSource, TrainRunConfig, load_run_config, train_run
+    from dynmap.pipeline.train import (
+        MixSource,
+        TrainRunConfig,
+        init_from_architecture,
+        load_run_config,
+        train_run,
+    )
 
     given = dict(model=model, epochs=epochs, batch_size=batch_size, lr=lr,
                  weight_decay=weight_decay, class_weights=class_weights, seed=seed, loss=loss,
@@ -217,7 +224,7 @@ def train(
                  augment=augment,
                  origin_shifts=origin_shifts, augment_per_image=augment_per_image,
                  crop_width=crop_width, model_kwargs=_model_args(model_arg),
-                 init_from=None if init_from is None else str(init_from))
+                 init_from=init_from)
     try:
         if channels is not None:
             given["channels"] = list(parse_channels(channels))
@@ -234,6 +241,9 @@ def train(
             base = load_run_config(config)
             run = {**base.model_dump(exclude={"training"}), **run}
             training = {**base.training.model_dump(), **training}
+        elif init_from is not None and not resume:
+            # a fine-tune's network and inputs are its checkpoint's unless given otherwise
+            training = {**init_from_architecture(init_from), **training}
         if resume:
             saved = load_run_config(out)
             diff = [k for k, v in run.items() if getattr(saved, k) != v and k != "mix"]

@@ -69,6 +69,7 @@ from dynmap.model.insert import InsertConfig, Insertion
 from dynmap.model.labels import pixel_labels
 from dynmap.model.object_bank import ObjectBank, build_object_bank, labelled_scan_from_frame
 from dynmap.model.predict import TorchPredictor, normalize_channels
+from dynmap.model.resolve import resolve_model
 from dynmap.model.samples import (
     SampleConfig,
     channel_sums,
@@ -133,8 +134,10 @@ class TrainConfig(Strict):
         "weighs the rare dynamic class by what it does to its IoU.")
     init_from: str | None = Field(
         None, description="A checkpoint whose weights and channel normalisation start this "
-        "run (fine-tuning, e.g. of a model pretrained on the synthetic world); its network, "
-        "network arguments and channels must be this run's.")
+        "run (fine-tuning: the shipped model on one's own labelled scans, or a model "
+        "pretrained on the synthetic world): a shipped model's name (light, light-noint), a "
+        "run folder (its best.pt) or a .pt file; its network, network arguments, channels "
+        "and normalisation must be this run's.")
 
     @field_validator("channels")
     @classmethod
@@ -756,8 +759,14 @@ class Trainer:
         if state is not None:
             self._load(state)
 
-    def _init_from(self, path: str) -> dict:
-        """Copy the weights of checkpoint ``path`` into the network; returns its meta."""
+    def _init_from(self, name_or_path: str) -> dict:
+        """Copy the weights of checkpoint ``name_or_path`` (a shipped model's name, a run
+        folder or a ``.pt`` file; :func:`~dynmap.model.resolve.resolve_model`) into the
+        network; returns its meta."""
+        path = resolve_model(name_or_path)
+        if path.suffix == ".onnx":
+            raise ValueError(f"init_from {name_or_path}: an ONNX export holds no trainable "
+                             "weights; give its .pt checkpoint")
         net, meta = load_checkpoint(path)
         mine = {k: v for k, v in self.net.model_kwargs.items() if k != "seed"}
         theirs = {k: v for k, v in net.model_kwargs.items() if k != "seed"}

@@ -306,6 +306,30 @@ def load_run_config(out: str | Path) -> TrainRunConfig:
         raise DataError(path, f"invalid run configuration: {e}") from None
 
 
+def init_from_architecture(name_or_path: str) -> dict:
+    """What a fine-tuning run must share with the checkpoint it starts from: the
+    :class:`~dynmap.model.training.TrainConfig` fields ``model``, ``model_kwargs`` (without
+    the seed), ``channels`` and ``normalize`` of ``name_or_path`` (a shipped model's name, a
+    run folder or a ``.pt`` file).
+
+    Raises:
+        DataError: no such model, or not a readable dynmap checkpoint.
+    """
+    from dynmap.model.checkpoint import load_checkpoint
+    from dynmap.model.resolve import resolve_model
+
+    path = resolve_model(name_or_path)
+    if path.suffix == ".onnx":
+        raise DataError(path, "an ONNX export holds no trainable weights; start from its .pt "
+                              "checkpoint")
+    net, meta = load_checkpoint(path)
+    kwargs = {k: v for k, v in net.model_kwargs.items()
+              if k not in ("seed", "in_channels", "num_classes")}
+    return {"model": net.model_name, "model_kwargs": kwargs,
+            "channels": list(meta["channels"]),
+            "normalize": "mean" if meta.get("stds") is None else "mean-std"}
+
+
 def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
               device: str | None = None, workers: int | None = None,
               threads: int | None = None, progress: bool = True,
