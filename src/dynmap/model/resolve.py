@@ -27,8 +27,8 @@ from dynmap.resources import data_path
 from dynmap.sensors import SENSORS, SensorModel, get_sensor
 
 __all__ = ["BACKENDS", "SHIPPED", "WITHOUT_INTENSITY", "Backend", "LoadedModel",
-           "model_without_intensity", "open_model", "resolve_model", "sensor_from_meta",
-           "shipped_models_without"]
+           "model_without_intensity", "open_model", "resolve_checkpoint", "resolve_model",
+           "sensor_from_meta", "shipped_models_without"]
 
 #: Model names and the file each one means in ``dynmap/data``.
 SHIPPED = {"light": "light.pt", "adapnet": "adapnet.pt", "light-noint": "light-noint.pt"}
@@ -73,6 +73,19 @@ def resolve_model(name_or_path: str | Path) -> Path:
             if (path / cand).exists():
                 return path / cand
         raise DataError(path, "is a folder without best.pt or last.pt")
+    return path
+
+
+def resolve_checkpoint(name_or_path: str | Path) -> Path:
+    """As :func:`resolve_model`, for a trainable ``.pt`` checkpoint (to fine-tune from).
+
+    Raises:
+        DataError: the file does not exist, or is an ONNX export (no trainable weights).
+    """
+    path = resolve_model(name_or_path)
+    if path.suffix == ".onnx":
+        raise DataError(path, "an ONNX export holds no trainable weights; start from its .pt "
+                              "checkpoint")
     return path
 
 

@@ -69,7 +69,7 @@ from dynmap.model.insert import InsertConfig, Insertion
 from dynmap.model.labels import pixel_labels
 from dynmap.model.object_bank import ObjectBank, build_object_bank, labelled_scan_from_frame
 from dynmap.model.predict import TorchPredictor, normalize_channels
-from dynmap.model.resolve import resolve_model
+from dynmap.model.resolve import resolve_checkpoint
 from dynmap.model.samples import (
     SampleConfig,
     channel_sums,
@@ -761,12 +761,9 @@ class Trainer:
 
     def _init_from(self, name_or_path: str) -> dict:
         """Copy the weights of checkpoint ``name_or_path`` (a shipped model's name, a run
-        folder or a ``.pt`` file; :func:`~dynmap.model.resolve.resolve_model`) into the
+        folder or a ``.pt`` file; :func:`~dynmap.model.resolve.resolve_checkpoint`) into the
         network; returns its meta."""
-        path = resolve_model(name_or_path)
-        if path.suffix == ".onnx":
-            raise ValueError(f"init_from {name_or_path}: an ONNX export holds no trainable "
-                             "weights; give its .pt checkpoint")
+        path = resolve_checkpoint(name_or_path)
         net, meta = load_checkpoint(path)
         mine = {k: v for k, v in self.net.model_kwargs.items() if k != "seed"}
         theirs = {k: v for k, v in net.model_kwargs.items() if k != "seed"}

@@ -316,13 +316,9 @@ def init_from_architecture(name_or_path: str) -> dict:
         DataError: no such model, or not a readable dynmap checkpoint.
     """
     from dynmap.model.checkpoint import load_checkpoint
-    from dynmap.model.resolve import resolve_model
+    from dynmap.model.resolve import resolve_checkpoint
 
-    path = resolve_model(name_or_path)
-    if path.suffix == ".onnx":
-        raise DataError(path, "an ONNX export holds no trainable weights; start from its .pt "
-                              "checkpoint")
-    net, meta = load_checkpoint(path)
+    net, meta = load_checkpoint(resolve_checkpoint(name_or_path))
     kwargs = {k: v for k, v in net.model_kwargs.items()
               if k not in ("seed", "in_channels", "num_classes")}
     return {"model": net.model_name, "model_kwargs": kwargs,
