@@ -9,7 +9,8 @@ killed run continues where it stopped when started again with the same arguments
 
 1. ``OUT/sim/street`` (street, 90 scans, seed 2) and ``OUT/sim/park`` (parking lot, 90
    scans, seed 0), every second scan of both linked into ``OUT/sim/train`` (90 scans); and
-   ``OUT/sim/val`` (street, 24 scans, seed 1), never trained on.
+   ``OUT/sim/val`` (street, 24 scans, seed 1), never trained on (``--sim DIR``: there
+   instead, so that several runs share one world).
 2. ``OUT/NAME``: ``dynmap train`` on the real KITTI object frames (``--kitti``, all of them:
    no frame is held out, the model is measured on other data) plus ``--fovcrop``, with the
    synthetic world mixed in at 0.4 × as many scans per epoch, box labels over the image's
@@ -133,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--sensor", default="hdl64e", help="sensor of the scans (and simulation)")
+    p.add_argument("--sim", type=Path, default=None,
+                   help="folder of the synthetic world (default OUT/sim; several runs can "
+                   "share one)")
     p.add_argument("--sim-scans", type=int, default=None,
                    help="scans per simulated training world (default: the recipe's 90)")
     p.add_argument("--val-scans", type=int, default=None,
@@ -154,8 +158,8 @@ def main(argv: list[str] | None = None) -> int:
 
     start = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
-    sim_train, sim_val = synthetic_world(args.out / "sim", args.sensor, args.sim_scans,
-                                         args.val_scans)
+    sim_train, sim_val = synthetic_world(args.sim or args.out / "sim", args.sensor,
+                                         args.sim_scans, args.val_scans)
     run = args.out / args.name
     cfg = recipe(args.kitti, args.fovcrop, sim_train, list(parse_channels(args.channels)),
                  args.epochs, args.loss, args.seed, args.model, args.sensor,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -226,7 +227,6 @@ def test_evaluate_breakdowns_match_plain_computation(tiny_model, tiny_seq, tmp_p
 
 def test_evaluate_kitti_camera_figure_and_objects(tiny_model, tiny_kitti, tmp_path):
     """With image_2/ the Fig. 1 picture gets the camera rows; boxes give types and objects."""
-    import shutil
 
     import matplotlib.pyplot as plt
 
@@ -323,3 +323,82 @@ def test_dataset_names():
     assert dataset_name("x/semantickitti/sequences/00") == "semantickitti-00"
     assert dataset_name("x/scans") == "scans"
     assert list(_unique_names(["a/training", "b/a/training", "c/a"])) == ["a", "a-2", "a-3"]
+
+
+def test_evaluate_frame_list_takes_only_the_listed_frames(tiny_model, tiny_kitti, tmp_path):
+    from dynmap.pipeline.evaluate import evaluate_dataset
+
+    full = evaluate_dataset(tiny_model, tiny_kitti, tmp_path / "all", figures=0, threads=1,
+                            progress=False)
+    listed = tmp_path / "heldout.txt"
+    listed.write_text("000002\n0\n")  # any order; short ids are zero-padded
+    out = tmp_path / "two"
+    r = CliRunner().invoke(app, ["evaluate", "--model", str(tiny_model), "--data",
+                                 str(tiny_kitti), "--frames", str(listed), "--out", str(out),
+                                 "--no-progress", "--threads", "1", "--figures", "0"])
+    assert r.exit_code == 0, r.output
+    two = json.loads((out / "metrics.json").read_text())
+    assert two["scans"] == 2 and two["frames"] == str(listed)
+    assert [s["frame_id"] for s in two["per_scan"]] == ["000000", "000002"]
+    by_id = {s.frame_id: s for s in full.per_scan}
+    assert two["per_scan"] == [by_id[f].model_dump(mode="json") for f in ("000000", "000002")]
+    cm = np.sum([[[s.tn, s.fp], [s.fn, s.tp]] for s in (by_id["000000"], by_id["000002"])], 0)
+    assert two["confusion_matrix"] == cm.tolist()
+
+
+def test_evaluate_frame_list_errors(tiny_model, tiny_kitti, tiny_seq, tmp_path):
+    from dynmap.errors import DataError
+    from dynmap.pipeline.evaluate import evaluate_dataset
+
+    missing = tmp_path / "missing.txt"
+    missing.write_text("000001\n000099\n")
+    with pytest.raises(DataError, match=r"missing\.txt.*not in"):
+        evaluate_dataset(tiny_model, tiny_kitti, tmp_path / "a", frames=missing, progress=False)
+    unlabelled = tmp_path / "unlabelled"
+    shutil.copytree(tiny_kitti, unlabelled)
+    (unlabelled / "label_2" / "000001.txt").unlink()
+    listed = tmp_path / "listed.txt"
+    listed.write_text("000000\n000001\n")
+    with pytest.raises(DataError, match=r"listed\.txt.*1 listed frames have no labels"):
+        evaluate_dataset(tiny_model, unlabelled, tmp_path / "b", frames=listed,
+                         progress=False)
+    r = CliRunner().invoke(app, ["evaluate", "--model", str(tiny_model), "--data",
+                                 str(tiny_kitti), "--data", str(tiny_seq), "--frames",
+                                 str(listed), "--out", str(tmp_path / "c")])
+    assert r.exit_code == 1 and "one --data" in r.output
+    assert not (tmp_path / "c").exists()
+
+
+def test_evaluate_folds_pools_each_fold_model_on_its_frames(tiny_model, tiny_model_noint,
+                                                            tiny_kitti, tmp_path):
+    import yaml
+
+    from dynmap.pipeline.evaluate import (
+        PER_FOLD,
+        EvaluationSet,
+        evaluate_dataset,
+        evaluate_folds,
+    )
+
+    (tmp_path / "a.txt").write_text("000001\n")
+    (tmp_path / "b.txt").write_text("000000\n000002\n")
+    folds = {"fold-0": (tiny_model, tiny_kitti, tmp_path / "a.txt"),
+             "fold-1": (tiny_model_noint, tiny_kitti, tmp_path / "b.txt")}
+    res = evaluate_folds(folds, tmp_path / "cv", figures=0, threads=1, progress=False)
+    assert res.model == PER_FOLD
+    assert [e.scans for e in res.datasets.values()] == [1, 2]
+    assert res.datasets["fold-1"].channels == ["rangediff", "height"]  # its own model
+    for name, (model, data, frames) in folds.items():  # each fold = that model on its list
+        alone = evaluate_dataset(model, data, tmp_path / f"alone-{name}", frames=frames,
+                                 figures=0, threads=1, progress=False)
+        assert res.datasets[name].confusion_matrix == alone.confusion_matrix
+    total = np.sum([e.confusion_matrix for e in res.datasets.values()], axis=0)
+    p = res.pooled.pooled
+    assert [[p.tn, p.fp], [p.fn, p.tp]] == total.tolist()
+    saved = EvaluationSet.model_validate_json((tmp_path / "cv" / "metrics.json").read_text())
+    assert saved.model == PER_FOLD and list(saved.datasets) == ["fold-0", "fold-1"]
+    cfg = yaml.safe_load((tmp_path / "cv" / "config.yaml").read_text())
+    assert cfg["folds"]["fold-1"] == {"model": str(tiny_model_noint),
+                                      "frames": str(tmp_path / "b.txt")}
+    with pytest.raises(ValueError, match="no folds"):
+        evaluate_folds({}, tmp_path / "none")

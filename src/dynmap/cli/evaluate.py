@@ -42,6 +42,9 @@ def evaluate(
     sensor: str = OPT_SENSOR,
     ordered: str = OPT_ORDERED,
     max_scans: int = typer.Option(None, help="Evaluate at most this many scans per dataset."),
+    frames: Path = typer.Option(None, help="Text file of frame ids (one per line, e.g. 000042):"
+                                " evaluate only those frames, e.g. the ones a model was not "
+                                "trained on. One --data only."),
     figures: int = typer.Option(3, help="Fig. 1 pictures per dataset (camera image with p, "
                                 "range image with p, ground truth), frames evenly spread; "
                                 "0 = none."),
@@ -62,9 +65,11 @@ def evaluate(
                    ordered=ordered, max_scans=max_scans, threads=threads, figures=figures,
                    intensity_mean=parse_intensity_mean(intensity_mean), progress=progress,
                    missing_intensity=missing_intensity, overwrite=overwrite)
+    if frames is not None and len(data) > 1:
+        fail("--frames lists the frames of one dataset: give one --data with it")
     try:
         if len(data) == 1:
-            result = evaluate_dataset(model, data[0], out, **options)
+            result = evaluate_dataset(model, data[0], out, frames=frames, **options)
             typer.echo(f"{result.scans} scans, {result.points_evaluated} labelled points "
                        f"({result.view} view, {result.backend})")
         else:

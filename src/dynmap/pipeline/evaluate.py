@@ -33,6 +33,8 @@ Output of one dataset (``OUT``)::
 Several datasets (:func:`evaluate_datasets`): one such folder per dataset under ``OUT/NAME``,
 and in ``OUT`` a ``metrics.json`` (:class:`EvaluationSet`: every dataset's results and the
 counts of all of them pooled), ``report.md``/``.html`` and the pooled reliability diagram.
+A cross-validation (:func:`evaluate_folds`) has the same layout, one folder per fold: each
+fold's model on the frames it was not trained on (``frames``: a frame-id list), all pooled.
 """
 
 from __future__ import annotations
@@ -72,11 +74,13 @@ from dynmap.pipeline.outdir import EVALUATE_OUTPUTS, check_output_folder
 from dynmap.pipeline.predict import InferenceSetup, check_inference_options, open_inference
 from dynmap.pipeline.progress import SCANS_PER_S, progress_bar, short_label
 from dynmap.pipeline.report import Section, Table, write_report
-from dynmap.pipeline.train import FORMAT_KINDS, labelled_ids, make_labeler
+from dynmap.pipeline.train import FORMAT_KINDS, labelled_ids, make_labeler, select_frames
 
 COMPUTED_ON = ("points: every point gets its pixel's p(dynamic) by back-projection; "
                "dynamic where p > threshold; label 2 (ignore) left out; points without a "
                "pixel in the view count as static")
+#: ``EvaluationSet.model`` of a cross-validation (each fold has its own model)
+PER_FOLD = "one per fold"
 #: Fig. 1 pictures drawn per dataset by default (frames evenly spread over the evaluated).
 DEFAULT_FIGURES = 3
 
@@ -110,6 +114,8 @@ class Evaluation(Strict):
                                         "recovered from the point order (e.g. cropped to the "
                                         "camera's view) and took the unordered projection.")
     data: str
+    frames: str | None = Field(None, description="The frame-id list evaluated (all labelled "
+                               "frames when None).")
     per_scan: list[ScanIoU]
     false_positive_rate: float | None = Field(description="FP / (TN + FP).")
     per_class: list[ClassRecall]
@@ -123,9 +129,11 @@ class Evaluation(Strict):
 
 
 class EvaluationSet(Strict):
-    """One model on several datasets (``OUT/metrics.json`` of :func:`evaluate_datasets`)."""
+    """One model on several datasets (``OUT/metrics.json`` of :func:`evaluate_datasets`), or
+    one model per fold of a cross-validation (:func:`evaluate_folds`)."""
 
-    model: str
+    model: str = Field(description="The model; for a cross-validation the words 'one per "
+                       "fold' (each fold's entry in ``datasets`` names its own).")
     datasets: dict[str, Evaluation] = Field(description="Per dataset, by name.")
     pooled: Breakdown = Field(description="The counts of all datasets added up.")
     definitions: dict[str, str]
@@ -203,9 +211,22 @@ def _pick(ids: list[int], n: int) -> list[int]:
     return [ids[i] for i in np.unique(np.linspace(0, len(ids) - 1, n).round().astype(int))]
 
 
+def _listed(setup: InferenceSetup, ids: list[int], frames: str | Path) -> list[int]:
+    """The labelled ``ids`` listed in the frame-id file ``frames`` (DataError where a listed
+    frame is missing or has no labels: a held-out list must be evaluated whole)."""
+    listed = select_frames(setup.reader, list(range(len(setup.reader))), str(frames))
+    labelled = set(ids)
+    unlabelled = [setup.reader.frame_ids[i] for i in listed if i not in labelled]
+    if unlabelled:
+        raise DataError(Path(frames), f"{len(unlabelled)} listed frames have no labels in "
+                                      f"{setup.reader.root}, e.g. {unlabelled[:3]}")
+    return listed
+
+
 def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str,
               threshold: float, box_grow: float, max_scans: int | None, figures: int,
-              bins: int, progress: bool) -> tuple[Evaluation, EvaluationTally]:
+              bins: int, progress: bool, frames: str | Path | None = None
+              ) -> tuple[Evaluation, EvaluationTally]:
     if setup.format not in FORMAT_KINDS:
         raise DataError(data, f"format {setup.format!r} has no labels to evaluate "
                               f"against; use {' or '.join(FORMAT_KINDS)}")
@@ -217,6 +238,8 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
     ids = labelled_ids(setup.reader, setup.format)
     if not ids:
         raise DataError(data, "no labelled scans to evaluate")
+    if frames is not None:
+        ids = _listed(setup, ids, frames)
     ids = _pick(ids, max_scans)
     drawn = set(_pick(ids, figures))
     labeler = make_labeler(box_grow)
@@ -257,7 +280,8 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
         intensity_mean_override=lm.meta.get("intensity_mean_override"),
         sensor=setup.sensor.name, ordered=setup.ordered,
         ordered_fallback_scans=setup.beams.fallbacks, data=str(data),
-        per_scan=tally.per_scan(), false_positive_rate=b.false_positive_rate,
+        frames=None if frames is None else str(frames), per_scan=tally.per_scan(),
+        false_positive_rate=b.false_positive_rate,
         per_class=b.per_class, per_type=b.per_type, per_band=b.per_band,
         calibration=b.calibration, static_classes=b.static_classes, objects=b.objects,
         figures=figure_files, definitions=DEFINITIONS)
@@ -301,7 +325,8 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
                      intensity_mean: float | str | None = None,
                      figures: int = DEFAULT_FIGURES, bins: int = DEFAULT_BINS,
                      name: str | None = None, progress: bool = True,
-                     missing_intensity: str = "error", overwrite: bool = False) -> Evaluation:
+                     missing_intensity: str = "error", overwrite: bool = False,
+                     frames: str | Path | None = None) -> Evaluation:
     """Evaluate ``model`` on the labelled scans of ``data`` into ``out`` (module docstring).
 
     Args:
@@ -314,9 +339,12 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
         name: the dataset's name in reports (default :func:`dataset_name`).
         missing_intensity: see :func:`dynmap.pipeline.predict.open_inference`.
         overwrite: replace an earlier evaluation in ``out`` (else refused).
+        frames: a file of frame ids (one per line): evaluate only those (e.g. the frames a
+            model was not trained on); every listed frame must exist and have labels.
 
     Raises:
-        DataError: unreadable or unlabelled data, ``out`` unusable. ValueError: bad options.
+        DataError: unreadable or unlabelled data, a bad frame list, ``out`` unusable.
+        ValueError: bad options.
     """
     _check_options(view, threshold, max_scans, threads, ordered, figures, bins, box_grow)
     out = check_output_folder(out, EVALUATE_OUTPUTS, overwrite=overwrite)
@@ -324,11 +352,12 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
                            export_to=out / "model.onnx" if backend == "onnx" else None,
                            intensity_mean=intensity_mean, missing_intensity=missing_intensity)
     ev, _ = _evaluate(setup, Path(data), out, name or dataset_name(data), view, threshold,
-                      box_grow, max_scans, figures, bins, progress)
+                      box_grow, max_scans, figures, bins, progress, frames)
     save_config(out / "config.yaml", {
         **_options(model, setup.format, setup.model.backend, device, threshold,
                    setup.sensor.name, ordered, box_grow, max_scans, threads, intensity_mean,
-                   figures, bins), "data": str(data), "view": ev.view, "ordered": setup.ordered})
+                   figures, bins), "data": str(data), "view": ev.view, "ordered": setup.ordered,
+        "frames": ev.frames})
     return ev
 
 
@@ -376,35 +405,78 @@ def evaluate_datasets(model: str | Path,
     named = _unique_names(datasets)
     if not named:
         raise ValueError("no datasets to evaluate")
+    options = dict(format=format, view=view, backend=backend, device=device,
+                   threshold=threshold, sensor=sensor, ordered=ordered, box_grow=box_grow,
+                   max_scans=max_scans, threads=threads, intensity_mean=intensity_mean,
+                   figures=figures, bins=bins, progress=progress,
+                   missing_intensity=missing_intensity, overwrite=overwrite)
+    return _evaluate_set({k: (model, v, None) for k, v in named.items()}, out, False,
+                         **options)
+
+
+def evaluate_folds(folds: Mapping[str, tuple[str | Path, str | Path, str | Path]],
+                   out: str | Path, **options) -> EvaluationSet:
+    """A cross-validation's evaluation: every fold's model on the frames it was not trained
+    on, each fold on its own and all pooled (the pooled counts are the cross-validated
+    figure: every listed frame measured by a model that never saw it).
+
+    Args:
+        folds: name → (model, dataset folder, frame-id file of the fold's held-out frames).
+        options: as for :func:`evaluate_datasets` (``max_scans``, ``figures`` per fold).
+
+    Returns:
+        as :func:`evaluate_datasets` (``model`` is ``"one per fold"``).
+    """
+    if not folds:
+        raise ValueError("no folds to evaluate")
+    items = {str(name): (m, Path(d), f) for name, (m, d, f) in folds.items()}
+    return _evaluate_set(items, out, True, **options)
+
+
+def _evaluate_set(items: Mapping[str, tuple[str | Path, Path, str | Path | None]],
+                  out: str | Path, per_fold: bool, format: str = "auto", view: str = "auto",
+                  backend: str = "auto", device: str = "cpu", threshold: float = 0.5,
+                  sensor: str | None = None, ordered: str = "auto", box_grow: float = 0.4,
+                  max_scans: int | None = None, threads: int | None = None,
+                  intensity_mean: float | str | None = None, figures: int = DEFAULT_FIGURES,
+                  bins: int = DEFAULT_BINS, progress: bool = True,
+                  missing_intensity: str = "error", overwrite: bool = False) -> EvaluationSet:
+    """name → (model, data, frames or None) evaluated one by one into ``out/NAME``, pooled
+    in ``out``; ``per_fold``: the models differ (a cross-validation), else all are one."""
     _check_options(view, threshold, max_scans, threads, ordered, figures, bins, box_grow)
-    out = check_output_folder(out, EVALUATE_OUTPUTS + tuple(named), overwrite=overwrite)
+    out = check_output_folder(out, EVALUATE_OUTPUTS + tuple(items), overwrite=overwrite)
     results: dict[str, Evaluation] = {}
     pooled: EvaluationTally | None = None
-    model_path = str(model)
-    for name, data in named.items():
+    set_model = PER_FOLD if per_fold else ""
+    for name, (model, data, frames) in items.items():
         setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
                                export_to=out / name / "model.onnx" if backend == "onnx"
                                else None, intensity_mean=intensity_mean,
                                missing_intensity=missing_intensity)
-        model_path = str(setup.model.path)
+        if not per_fold:
+            set_model = str(setup.model.path)
         ev, tally = _evaluate(setup, data, out / name, name, view, threshold, box_grow,
-                              max_scans, figures, bins, progress)
+                              max_scans, figures, bins, progress, frames)
         results[name] = ev
         if pooled is None:
             pooled = tally
         else:
             pooled.merge(tally)
-    result = EvaluationSet(model=model_path, datasets=results, pooled=pooled.summary(),
+    result = EvaluationSet(model=set_model, datasets=results, pooled=pooled.summary(),
                            definitions=DEFINITIONS)
     atomic_write_text(out / "metrics.json", result.model_dump_json(indent=1))
     _reliability_png(out / "reliability.png", result.pooled.calibration,
-                     f"all datasets pooled: {Path(model_path).name}")
-    write_report(out, f"Evaluation of {Path(model_path).name} on {len(results)} datasets",
-                 _set_sections(result))
-    save_config(out / "config.yaml", {
-        **_options(model, format, backend, device, threshold, sensor, ordered, box_grow,
-                   max_scans, threads, intensity_mean, figures, bins),
-        "datasets": {k: str(v) for k, v in named.items()}, "view": view})
+                     f"all pooled: {Path(set_model).name}")
+    write_report(out, f"Evaluation of {Path(set_model).name} on {len(results)} "
+                      f"{'folds' if per_fold else 'datasets'}", _set_sections(result))
+    given_model = PER_FOLD if per_fold else next(iter(items.values()))[0]
+    config = {**_options(given_model, format, backend, device, threshold, sensor, ordered,
+                         box_grow, max_scans, threads, intensity_mean, figures, bins),
+              "datasets": {k: str(d) for k, (_, d, _) in items.items()}, "view": view}
+    if per_fold:
+        config["folds"] = {k: {"model": str(m), "frames": str(f)}
+                           for k, (m, _, f) in items.items()}
+    save_config(out / "config.yaml", config)
     return result
 
 

@@ -150,7 +150,13 @@ def read_id_list(path: str) -> list[str]:
     return ids
 
 
-def _select(reader: DatasetReader, indices: list[int], id_file: str | None) -> list[int]:
+def select_frames(reader: DatasetReader, indices: list[int], id_file: str | None) -> list[int]:
+    """The ``indices`` whose frame ids are listed in ``id_file`` (one id per line; all of
+    them when None), in frame-id order.
+
+    Raises:
+        DataError: the list is missing or empty, or names frames that ``reader`` lacks.
+    """
     if id_file is None:
         return indices
     wanted = {i.zfill(6) if i.isdigit() else i for i in read_id_list(id_file)}
@@ -208,16 +214,16 @@ def scan_sets(cfg: TrainRunConfig) -> tuple[TrainingScans, ScanSet | None]:
     val = None
     if cfg.val_data is not None:
         vreader = open_dataset(cfg.val_data, cfg.format, sensor=sensor)
-        vids = _select(vreader, labelled_ids(vreader, cfg.format), cfg.val_list)
-        train_ids = _select(reader, ids, cfg.train_list)
+        vids = select_frames(vreader, labelled_ids(vreader, cfg.format), cfg.val_list)
+        train_ids = select_frames(reader, ids, cfg.train_list)
         val = scan_set(vreader, _spread(vids, cfg.max_val_scans), str(cfg.val_data))
     elif cfg.val_list is not None:
-        vids = _select(reader, ids, cfg.val_list)
-        train_ids = _select(reader, ids, cfg.train_list) if cfg.train_list else \
+        vids = select_frames(reader, ids, cfg.val_list)
+        train_ids = select_frames(reader, ids, cfg.train_list) if cfg.train_list else \
             [i for i in ids if i not in set(vids)]
         val = scan_set(reader, _spread(vids, cfg.max_val_scans), str(cfg.data))
     else:
-        ids = _select(reader, ids, cfg.train_list)
+        ids = select_frames(reader, ids, cfg.train_list)
         n_val = int(math.floor(len(ids) * cfg.val_split))
         if cfg.val_split > 0 and n_val == 0 and len(ids) >= 2:
             n_val = 1
