@@ -211,3 +211,27 @@ def test_fine_tune_takes_the_network_and_inputs_of_its_checkpoint(tiny_kitti, ti
     r = _cli("--data", tiny_kitti, "--out", tmp_path / "bad", "--init-from", pre,
              "--channels", "range", "--sensor", "vlp16", "--no-progress")
     assert r.exit_code == 1 and "channels" in r.output, r.output
+
+
+def test_resume_with_the_configuration_takes_other_threads_and_devices(tiny_seq, tiny_config,
+                                                                       tmp_path):
+    """A run started with a thread override (saved in its config.yaml) resumes when given the
+    same configuration without it, as a script that rebuilds its configuration does; a change
+    to what it learns is still refused."""
+    from dynmap.pipeline.train import load_run_config, train_run
+
+    cfg = tiny_config(tiny_seq, epochs=2, threads=None)
+    out = tmp_path / "run"
+
+    def stop(trainer, rec):
+        raise KeyboardInterrupt  # killed after its first epoch's files are written
+
+    with pytest.raises(KeyboardInterrupt):
+        train_run(cfg, out, threads=1, progress=False, on_epoch_end=stop)
+    assert load_run_config(out).training.threads == 1
+    changed = cfg.model_copy(update={"training": cfg.training.model_copy(update={"lr": 1e-2})})
+    with pytest.raises(ValueError, match="configuration differs"):
+        train_run(changed, out, resume=True, threads=1, progress=False)
+    summary = train_run(cfg, out, resume=True, threads=1, device="cpu", progress=False)
+    assert summary["epochs"] == 2
+    assert [h["epoch"] for h in json.loads((out / "history.json").read_text())] == [1, 2]

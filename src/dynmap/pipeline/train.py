@@ -332,6 +332,17 @@ def init_from_architecture(name_or_path: str) -> dict:
             "normalize": "mean" if meta.get("stds") is None else "mean-std"}
 
 
+#: training settings a resumed run may change: where and how fast it runs, not what it learns
+#: (the saved config.yaml holds the values the run started with)
+RESUME_FREE = ("device", "workers", "threads")
+
+
+def _same_run(cfg: TrainRunConfig, saved: TrainRunConfig) -> bool:
+    """Whether ``cfg`` describes the saved run, up to the :data:`RESUME_FREE` settings."""
+    free = {k: getattr(saved.training, k) for k in RESUME_FREE}
+    return cfg.model_copy(update={"training": cfg.training.model_copy(update=free)}) == saved
+
+
 def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
               device: str | None = None, workers: int | None = None,
               threads: int | None = None, progress: bool = True,
@@ -359,7 +370,7 @@ def train_run(cfg: TrainRunConfig | None, out: str | Path, resume: bool = False,
         if not last.exists():
             raise DataError(last, "nothing to resume: the run folder has no last.pt")
         saved = load_run_config(out)
-        if cfg is not None and cfg != saved:
+        if cfg is not None and not _same_run(cfg, saved):
             raise ValueError("the configuration differs from the run's config.yaml; resume "
                              "with the saved one (only --device, --workers and --threads may "
                              "change)")
