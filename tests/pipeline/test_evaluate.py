@@ -15,12 +15,15 @@ from dynmap.cli.app import app
 from dynmap.io.kitti import read_bin, read_object_calib, read_object_labels, read_semantic_label
 from dynmap.model.checkpoint import load_checkpoint
 from dynmap.projection import project_scan, rings_from_scan_order
+from dynmap.segments import smooth_probabilities
 from dynmap.sensors import VLP16
 
 
-def _independent_iou(model_path, files, labels_of, camera: bool):
-    """Project, normalise, run the net and count TP/FP/FN with plain masks; also returns
-    every scan's points, labels, p and which points have a pixel."""
+def _independent_iou(model_path, files, labels_of, camera: bool, segments: bool = True):
+    """Project, normalise, run the net (its p averaged over the scan's segments with
+    ``segments``, as evaluate does by default; tests/test_segments.py checks that step) and
+    count TP/FP/FN with plain masks; also returns every scan's points, labels, p and which
+    points have a pixel."""
     net, meta = load_checkpoint(model_path)
     mean = np.array(meta["means"], dtype=np.float32)[:, None, None]
     std = np.array(meta["stds"], dtype=np.float32)[:, None, None]
@@ -36,6 +39,11 @@ def _independent_iou(model_path, files, labels_of, camera: bool):
         with torch.no_grad():
             logits = net(torch.from_numpy(np.ascontiguousarray(x[None], dtype=np.float32)))
             prob = torch.softmax(logits, 1)[0, 1].numpy()
+        if segments:  # the whole image is segmented; pixels outside the window do not vote
+            first, last = (384, 640) if camera else (0, 1024)
+            full = np.full(ri.shape, np.nan, dtype=np.float32)
+            full[:, first:last] = prob[:, : last - first]
+            prob = smooth_probabilities(full, ri, VLP16.mount_height)[:, first:last]
         row, col = np.divmod(ri.point_pixel, 1024)
         if camera:
             inside = (ri.point_pixel >= 0) & (col >= 384) & (col < 640)
@@ -63,6 +71,7 @@ def test_evaluate_semantickitti_full_view(tiny_model, tiny_seq, tmp_path):
     assert r.exit_code == 0, r.output
     m = json.loads((out / "metrics.json").read_text())
     assert m["view"] == "full" and m["scans"] == 4 and m["backend"] == "torch"
+    assert m["segments"] is True
     files = sorted((tiny_seq / "velodyne").glob("*.bin"))
 
     def labels_of(scan, pts):
@@ -79,6 +88,15 @@ def test_evaluate_semantickitti_full_view(tiny_model, tiny_seq, tmp_path):
     assert len(m["per_scan"]) == 4
     assert sum(s["tp"] for s in m["per_scan"]) == ref["cm"][1][1]
     assert (out / "config.yaml").exists()
+    # --no-segments: the network's p pixel by pixel
+    r = CliRunner().invoke(app, ["evaluate", "--model", str(tiny_model), "--data",
+                                 str(tiny_seq), "--out", str(tmp_path / "raw"), "--no-progress",
+                                 "--threads", "1", "--no-segments"])
+    assert r.exit_code == 0, r.output
+    raw = json.loads((tmp_path / "raw" / "metrics.json").read_text())
+    assert raw["segments"] is False
+    assert raw["confusion_matrix"] == _independent_iou(tiny_model, files, labels_of, camera=False,
+                                                       segments=False)["cm"]
 
 
 def test_evaluate_kitti_object_camera_view(tiny_model, tiny_kitti, tmp_path):

@@ -13,6 +13,7 @@ from dynmap.cli.predict import (
     OPT_MISSING_INTENSITY,
     OPT_ORDERED,
     OPT_OVERWRITE,
+    OPT_SEGMENTS,
     OPT_SENSOR,
     OPT_THREADS,
     interrupted_without_checkpoint,
@@ -51,11 +52,13 @@ def evaluate(
     threads: int = OPT_THREADS,
     intensity_mean: str = OPT_INTENSITY_MEAN,
     missing_intensity: str = OPT_MISSING_INTENSITY,
+    segments: bool = OPT_SEGMENTS,
     overwrite: bool = OPT_OVERWRITE,
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """IoU (static, dynamic, mean) of a model on labelled scans, counted on points (each point
-    gets its pixel's probability; ignore labels left out), per frame, per distance band, the
+    gets its pixel's probability, averaged over the scan's segments unless --no-segments;
+    ignore labels left out), per frame, per distance band, the
     share of each movable class found, and the calibration of p (ECE, reliability diagram),
     into metrics.json and report.md, with Fig. 1 pictures."""
     from dynmap.errors import DataError
@@ -64,7 +67,8 @@ def evaluate(
     options = dict(format=format, view=view, backend=backend, device=device, sensor=sensor,
                    ordered=ordered, max_scans=max_scans, threads=threads, figures=figures,
                    intensity_mean=parse_intensity_mean(intensity_mean), progress=progress,
-                   missing_intensity=missing_intensity, overwrite=overwrite)
+                   missing_intensity=missing_intensity, overwrite=overwrite,
+                   segments=segments)
     if frames is not None and len(data) > 1:
         fail("--frames lists the frames of one dataset: give one --data with it")
     try:

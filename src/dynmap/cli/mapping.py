@@ -45,6 +45,7 @@ CONFIG_OPTIONS: dict[str, tuple[Any, str, str]] = {
     "max_scans": (int, "max_scans", ""),
     "stride": (int, "stride", ""),
     "checkpoint_every": (int, "checkpoint_every", "For --resume."),
+    "segments": (bool, "segments", ""),
     "backend": (str, "backend", ""),
     "sensor": (str, "sensor", "hdl64e, hdl32e, vlp16, os1-128."),
     "ordered": (str, "ordered", ""),

@@ -22,6 +22,10 @@ OPT_MISSING_INTENSITY = typer.Option("error", help="Scans without intensity (PCD
                                      "field, the Dynamic Map Benchmark, bags) for a model that "
                                      "takes it: error (the default), or zeros to run anyway "
                                      "(with a warning: far too many points come out dynamic).")
+OPT_SEGMENTS = typer.Option(True, "--segments/--no-segments", help="Average p over each "
+                            "segment of a scan after the network (ground removed, split at "
+                            "depth jumps), so an object's points agree; --no-segments gives "
+                            "the network's p pixel by pixel.")
 OPT_OVERWRITE = typer.Option(False, "--overwrite", help="Replace earlier results in --out "
                              "(without it such a folder is refused, so that runs never mix).")
 OPT_INTENSITY_MEAN = typer.Option(None, help="Replace the model's intensity mean, since "
@@ -81,6 +85,7 @@ def predict(
     threads: int = OPT_THREADS,
     intensity_mean: str = OPT_INTENSITY_MEAN,
     missing_intensity: str = OPT_MISSING_INTENSITY,
+    segments: bool = OPT_SEGMENTS,
     overwrite: bool = OPT_OVERWRITE,
     ray: bool = typer.Option(False, "--ray", help="Batch inference on Ray: chunks of scans "
                              "as tasks on a local Ray with --workers CPUs, or on the cluster "
@@ -103,6 +108,7 @@ def predict(
                         view=view, sensor=sensor, ordered=ordered, max_scans=max_scans,
                         threads=threads, intensity_mean=parse_intensity_mean(intensity_mean),
                         missing_intensity=missing_intensity, overwrite=overwrite, labels=labels,
+                        segments=segments,
                         address=ray_address, workers=workers, chunk_size=chunk_size,
                         gpus_per_worker=gpus_per_worker, progress=progress)
         return
@@ -114,7 +120,8 @@ def predict(
                         dynamic_class=dynamic_class, static_class=static_class, sensor=sensor,
                         ordered=ordered, max_scans=max_scans, threads=threads,
                         intensity_mean=parse_intensity_mean(intensity_mean), progress=progress,
-                        missing_intensity=missing_intensity, overwrite=overwrite)
+                        missing_intensity=missing_intensity, overwrite=overwrite,
+                        segments=segments)
     except (DataError, ValueError) as exc:
         fail(str(exc))
     except KeyboardInterrupt:

@@ -25,6 +25,7 @@ from dynmap.projection import (
     project_scan,
     scan_rings,
 )
+from dynmap.segments import SegmentSmoothing, smooth_probabilities
 from dynmap.sensors import HDL64E, SensorModel, get_sensor
 from dynmap.timing import StageTimer, timed
 
@@ -84,6 +85,9 @@ class Predictor:
             (:class:`~dynmap.errors.MissingChannelError`, the default) or ``zeros`` (run
             with intensity 0, as a scan of black surfaces: p is off; the caller should say
             so).
+        segments: average p over each segment of the scan after the network
+            (:mod:`dynmap.segments`; by default with its default settings), or None for the
+            network's p pixel by pixel.
     """
 
     def __init__(self, model: str | Path = "light", *, backend: str = "auto",
@@ -91,7 +95,8 @@ class Predictor:
                  sensor: str | SensorModel | None = None,
                  intensity_mean: float | None = None,
                  export_to: str | Path | None = None,
-                 missing_intensity: str = "error") -> None:
+                 missing_intensity: str = "error",
+                 segments: SegmentSmoothing | None = SegmentSmoothing()) -> None:
         from dynmap.model.resolve import open_model
 
         if missing_intensity not in ("error", "zeros"):
@@ -100,6 +105,10 @@ class Predictor:
         self.model = open_model(model, backend, device, threads, export_to)
         self.channels = self.model.channels
         self.missing_intensity = missing_intensity
+        if segments is not None and not isinstance(segments, SegmentSmoothing):
+            raise TypeError(f"segments must be SegmentSmoothing settings or None, not "
+                            f"{type(segments).__name__}")
+        self.segments = segments
         if isinstance(sensor, str):
             sensor = get_sensor(sensor)
         self.sensor: SensorModel = sensor or self.model.sensor or HDL64E
@@ -183,9 +192,17 @@ class Predictor:
     # -- prediction
 
     def predict_image(self, image: RangeImage) -> np.ndarray:
-        """(H, W) float32 p(dynamic) for a full range image (the network is fully
-        convolutional, so the whole 360° image goes through at once)."""
+        """(H, W) float32 p(dynamic) of the network for a full range image (fully
+        convolutional, so the whole 360° image goes through at once), before any segment
+        averaging (:meth:`smooth`)."""
         return np.asarray(self.model.predictor(image.channels(self.channels)), np.float32)
+
+    def smooth(self, p_image: np.ndarray, image: RangeImage) -> np.ndarray:
+        """(H, W) float32 ``p_image`` averaged over the segments of ``image``
+        (:func:`dynmap.segments.smooth_probabilities`); unchanged without ``segments``."""
+        if self.segments is None:
+            return p_image
+        return smooth_probabilities(p_image, image, self.sensor.mount_height, self.segments)
 
     def predict(self, points: np.ndarray, intensity: np.ndarray | None = None,
                 ring: np.ndarray | None = None, ordered: bool | str = False,
@@ -199,13 +216,16 @@ class Predictor:
             ordered: the scan is in KITTI beam order (recover beams from it; ``"auto"``:
                 where the recovered beams pass the check, see :meth:`rings`).
             timer: optional :class:`~dynmap.timing.StageTimer` (stages ``projection``,
-                ``inference``, ``back-projection``).
+                ``inference``, ``segments``, ``back-projection``).
         """
         self.check_inputs(intensity)
         with timed(timer, "projection"):
             image = self.project(points, intensity, ring, ordered)
         with timed(timer, "inference"):
             p_image = self.predict_image(image)
+        if self.segments is not None:
+            with timed(timer, "segments"):
+                p_image = self.smooth(p_image, image)
         with timed(timer, "back-projection"):
             p = back_project_probability(p_image, image)
         return ScanResult(p, image, p_image)
@@ -215,8 +235,14 @@ class Predictor:
                      view: str = "full") -> tuple[ViewInput, np.ndarray]:
         """Probabilities in one view (``full`` or ``camera``) of the scan's image, as the
         network was validated: the view input and the (H', W') float32 p(dynamic) of its
-        padded window (:meth:`ViewInput.point_values` gives them per point, NaN outside)."""
+        padded window (:meth:`ViewInput.point_values` gives them per point, NaN outside).
+        With ``segments``, p is averaged over the segments of the whole image, the pixels
+        outside the window taking no part (padding gets 0)."""
         self.check_inputs(intensity)
         vi = view_input(points, intensity, self.sensor, self.channels, view,
                         self.rings(points, ring, ordered), self.crop_width)
-        return vi, np.asarray(self.model.predictor(vi.channels), dtype=np.float32)
+        p_win = np.asarray(self.model.predictor(vi.channels), dtype=np.float32)
+        if self.segments is not None:
+            full = self.smooth(vi.crop.invert(p_win, np.nan), vi.image)
+            p_win = vi.crop.apply(full, 0.0)
+        return vi, p_win

@@ -42,7 +42,8 @@ def held_out_points(model: str | Path, data: str | Path, frames: Sequence[str] |
     Returns:
         p: (M,) float32 (NaN: the point has no pixel in the view); labels: (M,) uint8 0/1/2.
     """
-    setup = open_inference(model, data, backend="torch", threads=threads)
+    # the temperature scales the network's logits: fit it on the network's own p
+    setup = open_inference(model, data, backend="torch", threads=threads, segments=False)
     if setup.format not in FORMAT_KINDS:
         raise DataError(Path(data), f"format {setup.format!r} has no labels to calibrate on")
     view = view_for(FORMAT_KINDS[setup.format], training=False)

@@ -1,7 +1,8 @@
 """``dynmap evaluate``: how well a trained model segments labelled scans (METHOD.md §5).
 
 IoU is computed on **points**, not pixels: each scan is projected, the network predicts a
-probability per pixel, and every point gets the probability of its pixel (back-projection,
+probability per pixel (averaged over the scan's segments unless ``segments=False``,
+:mod:`dynmap.segments`), and every point gets the probability of its pixel (back-projection,
 so several points sharing a pixel share its prediction). A point counts as dynamic when
 p > 0.5; points labelled 2 (ignore: unlabeled classes, KITTI points outside the camera
 image) are left out; points with no pixel in the view (beyond the vertical field of view, or
@@ -109,6 +110,8 @@ class Evaluation(Strict):
     means: list[float]
     intensity_mean_override: float | None
     sensor: str
+    segments: bool = Field(description="p averaged over each scan's segments after the "
+                           "network (dynmap.segments); False: the network's p per pixel.")
     ordered: bool
     ordered_fallback_scans: int = Field(0, description="Scans whose beams could not be "
                                         "recovered from the point order (e.g. cropped to the "
@@ -278,7 +281,7 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
         model=str(lm.path), backend=lm.backend, channels=list(lm.channels),
         means=list(map(float, lm.predictor.means or [])),
         intensity_mean_override=lm.meta.get("intensity_mean_override"),
-        sensor=setup.sensor.name, ordered=setup.ordered,
+        sensor=setup.sensor.name, segments=setup.segments, ordered=setup.ordered,
         ordered_fallback_scans=setup.beams.fallbacks, data=str(data),
         frames=None if frames is None else str(frames), per_scan=tally.per_scan(),
         false_positive_rate=b.false_positive_rate,
@@ -310,11 +313,11 @@ def dataset_name(data: str | Path) -> str:
 
 
 def _options(model, format, backend, device, threshold, sensor, ordered, box_grow, max_scans,
-             threads, intensity_mean, figures, bins) -> dict:
+             threads, intensity_mean, figures, bins, segments) -> dict:
     return {"model": str(model), "format": format, "backend": backend, "device": device,
             "threshold": threshold, "sensor": sensor, "ordered": ordered, "box_grow": box_grow,
             "max_scans": max_scans, "threads": threads, "intensity_mean": intensity_mean,
-            "figures": figures, "bins": bins}
+            "figures": figures, "bins": bins, "segments": segments}
 
 
 def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
@@ -326,7 +329,7 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
                      figures: int = DEFAULT_FIGURES, bins: int = DEFAULT_BINS,
                      name: str | None = None, progress: bool = True,
                      missing_intensity: str = "error", overwrite: bool = False,
-                     frames: str | Path | None = None) -> Evaluation:
+                     frames: str | Path | None = None, segments: bool = True) -> Evaluation:
     """Evaluate ``model`` on the labelled scans of ``data`` into ``out`` (module docstring).
 
     Args:
@@ -341,6 +344,8 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
         overwrite: replace an earlier evaluation in ``out`` (else refused).
         frames: a file of frame ids (one per line): evaluate only those (e.g. the frames a
             model was not trained on); every listed frame must exist and have labels.
+        segments: average p over each scan's segments after the network (the default, as
+            ``dynmap run`` does); False measures the network's p pixel by pixel.
 
     Raises:
         DataError: unreadable or unlabelled data, a bad frame list, ``out`` unusable.
@@ -350,14 +355,15 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
     out = check_output_folder(out, EVALUATE_OUTPUTS, overwrite=overwrite)
     setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
                            export_to=out / "model.onnx" if backend == "onnx" else None,
-                           intensity_mean=intensity_mean, missing_intensity=missing_intensity)
+                           intensity_mean=intensity_mean, missing_intensity=missing_intensity,
+                           segments=segments)
     ev, _ = _evaluate(setup, Path(data), out, name or dataset_name(data), view, threshold,
                       box_grow, max_scans, figures, bins, progress, frames)
     save_config(out / "config.yaml", {
         **_options(model, setup.format, setup.model.backend, device, threshold,
                    setup.sensor.name, ordered, box_grow, max_scans, threads, intensity_mean,
-                   figures, bins), "data": str(data), "view": ev.view, "ordered": setup.ordered,
-        "frames": ev.frames})
+                   figures, bins, segments), "data": str(data), "view": ev.view,
+        "ordered": setup.ordered, "frames": ev.frames})
     return ev
 
 
@@ -389,7 +395,7 @@ def evaluate_datasets(model: str | Path,
                       threads: int | None = None, intensity_mean: float | str | None = None,
                       figures: int = DEFAULT_FIGURES, bins: int = DEFAULT_BINS,
                       progress: bool = True, missing_intensity: str = "error",
-                      overwrite: bool = False) -> EvaluationSet:
+                      overwrite: bool = False, segments: bool = True) -> EvaluationSet:
     """Evaluate one model on several datasets in one call, each on its own and all pooled.
 
     Args:
@@ -409,7 +415,7 @@ def evaluate_datasets(model: str | Path,
                    threshold=threshold, sensor=sensor, ordered=ordered, box_grow=box_grow,
                    max_scans=max_scans, threads=threads, intensity_mean=intensity_mean,
                    figures=figures, bins=bins, progress=progress,
-                   missing_intensity=missing_intensity, overwrite=overwrite)
+                   missing_intensity=missing_intensity, overwrite=overwrite, segments=segments)
     return _evaluate_set({k: (model, v, None) for k, v in named.items()}, out, False,
                          **options)
 
@@ -440,7 +446,8 @@ def _evaluate_set(items: Mapping[str, tuple[str | Path, Path, str | Path | None]
                   max_scans: int | None = None, threads: int | None = None,
                   intensity_mean: float | str | None = None, figures: int = DEFAULT_FIGURES,
                   bins: int = DEFAULT_BINS, progress: bool = True,
-                  missing_intensity: str = "error", overwrite: bool = False) -> EvaluationSet:
+                  missing_intensity: str = "error", overwrite: bool = False,
+                  segments: bool = True) -> EvaluationSet:
     """name → (model, data, frames or None) evaluated one by one into ``out/NAME``, pooled
     in ``out``; ``per_fold``: the models differ (a cross-validation), else all are one."""
     _check_options(view, threshold, max_scans, threads, ordered, figures, bins, box_grow)
@@ -452,7 +459,7 @@ def _evaluate_set(items: Mapping[str, tuple[str | Path, Path, str | Path | None]
         setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
                                export_to=out / name / "model.onnx" if backend == "onnx"
                                else None, intensity_mean=intensity_mean,
-                               missing_intensity=missing_intensity)
+                               missing_intensity=missing_intensity, segments=segments)
         if not per_fold:
             set_model = str(setup.model.path)
         ev, tally = _evaluate(setup, data, out / name, name, view, threshold, box_grow,
@@ -471,7 +478,8 @@ def _evaluate_set(items: Mapping[str, tuple[str | Path, Path, str | Path | None]
                       f"{'folds' if per_fold else 'datasets'}", _set_sections(result))
     given_model = PER_FOLD if per_fold else next(iter(items.values()))[0]
     config = {**_options(given_model, format, backend, device, threshold, sensor, ordered,
-                         box_grow, max_scans, threads, intensity_mean, figures, bins),
+                         box_grow, max_scans, threads, intensity_mean, figures, bins,
+                         segments),
               "datasets": {k: str(d) for k, (_, d, _) in items.items()}, "view": view}
     if per_fold:
         config["folds"] = {k: {"model": str(m), "frames": str(f)}

@@ -39,6 +39,7 @@ from dynmap.model.window import ViewInput, view_input
 from dynmap.pipeline.beams import ORDERED_CHOICES, BeamOrder
 from dynmap.pipeline.outdir import PREDICT_OUTPUTS, check_output_folder
 from dynmap.pipeline.progress import SCANS_PER_S, progress_bar, short_label
+from dynmap.segments import SegmentSmoothing
 from dynmap.sensors import SensorModel
 from dynmap.timing import StageTimer
 
@@ -88,6 +89,11 @@ class InferenceSetup:
         return self.predictor.model
 
     @property
+    def segments(self) -> bool:
+        """p is averaged over each scan's segments (:mod:`dynmap.segments`)."""
+        return self.predictor.segments is not None
+
+    @property
     def sensor(self) -> SensorModel:
         return self.predictor.sensor
 
@@ -103,7 +109,7 @@ def open_inference(model: str | Path, data: str | Path, format: str = "auto",
                    ordered: str = "auto", threads: int | None = None,
                    export_to: Path | None = None,
                    intensity_mean: float | str | None = None,
-                   missing_intensity: str = "error") -> InferenceSetup:
+                   missing_intensity: str = "error", segments: bool = True) -> InferenceSetup:
     """Open ``model`` (name or path) and the dataset ``data`` for inference.
 
     The sensor is ``sensor`` if given, else the one the model was trained with, else the
@@ -111,13 +117,16 @@ def open_inference(model: str | Path, data: str | Path, format: str = "auto",
     ``intensity_mean`` replaces the model's stored intensity mean (METHOD.md §1: reflectance
     scales differ between sensors): a number, or ``"auto"`` to recompute it on ``data``
     (:func:`data_channel_mean`). ``missing_intensity``: ``error`` (default) or ``zeros`` for
-    scans without intensity (:class:`~dynmap.model.predictor.Predictor`).
+    scans without intensity (:class:`~dynmap.model.predictor.Predictor`). ``segments``:
+    average p over each segment of a scan after the network (:mod:`dynmap.segments`, the
+    default); False gives the network's p pixel by pixel.
     """
     if ordered not in ORDERED_CHOICES:
         raise ValueError(f"ordered must be auto, yes or no, not {ordered!r}")
     predictor = Predictor(model, backend=backend, device=device, threads=threads,
                           sensor=sensor or None, export_to=export_to,
-                          missing_intensity=missing_intensity)
+                          missing_intensity=missing_intensity,
+                          segments=SegmentSmoothing() if segments else None)
     fmt = detect_format(data) if format == "auto" else format
     reader = open_dataset(data, fmt, sensor=predictor.sensor)
     setup = InferenceSetup(predictor, reader, fmt,
@@ -192,10 +201,12 @@ def predict_run(model: str | Path, data: str | Path, out: str | Path, format: st
                 dynamic_class: int = 10, static_class: int = 0, sensor: str | None = None,
                 ordered: str = "auto", max_scans: int | None = None, threads: int | None = None,
                 intensity_mean: float | str | None = None, progress: bool = True,
-                missing_intensity: str = "error", overwrite: bool = False) -> dict:
+                missing_intensity: str = "error", overwrite: bool = False,
+                segments: bool = True) -> dict:
     """Predict every scan of ``data`` into ``out`` (module docstring); returns the summary.
 
-    ``intensity_mean``, ``missing_intensity``: see :func:`open_inference`. ``overwrite``:
+    ``intensity_mean``, ``missing_intensity``, ``segments``: see :func:`open_inference`.
+    ``overwrite``:
     replace the results of an earlier prediction in ``out`` (else refused).
 
     Raises:
@@ -209,7 +220,7 @@ def predict_run(model: str | Path, data: str | Path, out: str | Path, format: st
     out = check_output_folder(out, PREDICT_OUTPUTS, overwrite=overwrite)
     setup = open_inference(model, data, format, backend, device, sensor, ordered, threads,
                            export_to=out / "model.onnx", intensity_mean=intensity_mean,
-                           missing_intensity=missing_intensity)
+                           missing_intensity=missing_intensity, segments=segments)
     reader = setup.reader
     n = len(reader) if max_scans is None else min(len(reader), max_scans)
     timer = StageTimer()
@@ -275,7 +286,7 @@ def inference_summary(setup: InferenceSetup, view: str, scans: int, points: int,
         "onnx": None if setup.model.onnx_path is None else str(setup.model.onnx_path),
         "channels": list(setup.model.channels), "means": setup.model.predictor.means,
         "intensity_mean_override": setup.model.meta.get("intensity_mean_override"),
-        "sensor": setup.sensor.name,
+        "sensor": setup.sensor.name, "segments": setup.segments,
         "ordered": setup.ordered, "unordered_fallback_scans": setup.beams.fallbacks,
         "scans_without_intensity": setup.inputs.zero_filled,
         "format": setup.format, "view": view, "scans": scans,

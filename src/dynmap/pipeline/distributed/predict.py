@@ -44,6 +44,7 @@ class _PredictChunk:
     indices: tuple[int, ...]
     out: str
     missing_intensity: str = "error"
+    segments: bool = True
 
 
 def _predict_chunk(spec: _PredictChunk) -> dict[str, Any]:
@@ -52,12 +53,14 @@ def _predict_chunk(spec: _PredictChunk) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     key = ("predict", spec.model, spec.data, spec.format, spec.backend, spec.device,
-           spec.sensor, spec.ordered, spec.threads, spec.intensity_mean, spec.missing_intensity)
+           spec.sensor, spec.ordered, spec.threads, spec.intensity_mean, spec.missing_intensity,
+           spec.segments)
     if key not in _WORKER_CACHE:
         _WORKER_CACHE[key] = open_inference(spec.model, spec.data, spec.format, spec.backend,
                                             spec.device, spec.sensor, spec.ordered,
                                             spec.threads, intensity_mean=spec.intensity_mean,
-                                            missing_intensity=spec.missing_intensity)
+                                            missing_intensity=spec.missing_intensity,
+                                            segments=spec.segments)
     setup = _WORKER_CACHE[key]
     timer = StageTimer()
     points = nan_points = 0
@@ -77,7 +80,7 @@ def predict_ray(model: str | Path, data: str | Path, out: str | Path, format: st
                 intensity_mean: float | str | None = None,
                 options: RayOptions | None = None, progress: bool = True,
                 overwrite: bool = False, missing_intensity: str = "error",
-                **init_options: Any) -> dict[str, Any]:
+                segments: bool = True, **init_options: Any) -> dict[str, Any]:
     """Batch inference on Ray: ``out/probabilities/NNNNNN.npy`` for every scan, the same
     files :func:`~dynmap.pipeline.predict.predict_run` writes (float16, file order, NaN for
     dropped points and points outside the image), and ``summary.json`` (with a ``ray``
@@ -109,7 +112,8 @@ def predict_ray(model: str | Path, data: str | Path, out: str | Path, format: st
     setup = open_inference(model, data, format, backend,
                            "cpu" if opts.gpus_per_worker > 0 else device, sensor, ordered,
                            threads, export_to=out / "model.onnx",
-                           intensity_mean=intensity_mean, missing_intensity=missing_intensity)
+                           intensity_mean=intensity_mean, missing_intensity=missing_intensity,
+                           segments=segments)
     mean = setup.model.meta.get("intensity_mean_override")
     if setup.model.backend == "onnx":
         worker_model, worker_backend = str(setup.model.onnx_path), "onnx"
@@ -120,7 +124,8 @@ def predict_ray(model: str | Path, data: str | Path, out: str | Path, format: st
     wthreads = threads if threads is not None else max(1, int(opts.cpus_per_worker))
     specs = [_PredictChunk(c, worker_model, str(data), setup.format, worker_backend, device,
                            sensor, ordered, wthreads, mean, view,
-                           tuple(range(s, min(n, s + size))), str(out), missing_intensity)
+                           tuple(range(s, min(n, s + size))), str(out), missing_intensity,
+                           segments)
              for c, s in enumerate(range(0, n, size))]
     infos = []
     t0 = time.perf_counter()

@@ -22,6 +22,7 @@ from dynmap.model.predictor import Predictor
 from dynmap.pipeline.beams import BeamOrder
 from dynmap.pipeline.mapping.config import MapRunConfig
 from dynmap.pipeline.mapping.methods import REGISTRY
+from dynmap.segments import SegmentSmoothing
 from dynmap.sensors import SensorModel, get_sensor
 
 __all__ = ["PosedReader", "RunInputs", "choose_model", "frame_truth", "has_intensity",
@@ -143,7 +144,8 @@ def open_inputs(cfg: MapRunConfig, out: Path, *, network: bool | None = None,
             return Predictor(name, backend=cfg.backend,
                              device=cfg.device if device is None else device,
                              threads=cfg.threads if threads is None else threads,
-                             sensor=sensor, missing_intensity=cfg.missing_intensity)
+                             sensor=sensor, missing_intensity=cfg.missing_intensity,
+                             segments=SegmentSmoothing() if cfg.segments else None)
 
         predictor = open_predictor(cfg.model)
         if "intensity" in predictor.channels:

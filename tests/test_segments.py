@@ -1,0 +1,153 @@
+"""Segment averaging (dynmap.segments): the union-find kernel against a breadth-first search
+with β from atan2, the join rule against its geometry, the ground and the averaging on a
+ray-cast scene."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dynmap.projection import project_scan
+from dynmap.segments import (
+    SegmentSmoothing,
+    ground_pixels,
+    join_test,
+    pixel_segments,
+    pixel_segments_reference,
+    segment_mean,
+    smooth_probabilities,
+)
+from dynmap.sensors import HDL64E
+from tiny_lidar import CAR, GROUND, MOUNT, WALL, Box, cast_scan
+
+
+def _blocky_image(rng, h, w):
+    """(h, w, 3) points on beams of a small image: ranges constant over random blocks (so
+    there are surfaces and depth jumps), jittered; a random part of the pixels empty."""
+    az = np.linspace(-0.4, 0.4, w)
+    el = np.linspace(0.1, -0.2, h)
+    blocks = rng.uniform(3.0, 30.0, (h // 2 + 1, w // 3 + 1))
+    rng_img = np.kron(blocks, np.ones((2, 3)))[:h, :w] * rng.uniform(0.97, 1.03, (h, w))
+    d = np.stack([np.cos(el)[:, None] * np.cos(az)[None], np.cos(el)[:, None] * np.sin(az)[None],
+                  np.broadcast_to(np.sin(el)[:, None], (h, w))], -1)
+    node = rng.random((h, w)) > 0.15
+    return d * rng_img[..., None], node
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("wrap", [True, False])
+def test_segments_equal_the_breadth_first_reference(seed, wrap):
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(1, 9)), int(rng.integers(1, 14))
+    xyz, node = _blocky_image(rng, h, w)
+    for angle in (2.0, 5.0, 10.0, 40.0):
+        got = pixel_segments(xyz, node, angle, wrap)
+        want = pixel_segments_reference(xyz, node, angle, wrap)
+        np.testing.assert_array_equal(got, want)
+
+
+def test_segment_edge_cases():
+    xyz = np.zeros((0, 0, 3))
+    assert pixel_segments(xyz, np.zeros((0, 0), bool), 5.0).shape == (0, 0)
+    one = np.array([[[5.0, 0.0, 0.0]]])
+    np.testing.assert_array_equal(pixel_segments(one, np.ones((1, 1), bool), 5.0), [[0]])
+    np.testing.assert_array_equal(pixel_segments(one, np.zeros((1, 1), bool), 5.0), [[-1]])
+    # two pixels of one wall seen head on: one segment; the seam joins only with wrap
+    row = np.array([[[10.0, -0.2, 0.0], [10.0, 0.0, 0.0], [10.0, 0.2, 0.0]]])
+    node = np.array([[True, False, True]])
+    np.testing.assert_array_equal(pixel_segments(row, node, 5.0, wrap=True), [[0, -1, 0]])
+    np.testing.assert_array_equal(pixel_segments(row, node, 5.0, wrap=False), [[0, -1, 1]])
+    with pytest.raises(ValueError, match="non-finite"):
+        pixel_segments(np.full((1, 1, 3), np.nan), np.ones((1, 1), bool), 5.0)
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        pixel_segments(np.zeros((2, 2)), np.ones((2, 2), bool), 5.0)
+    with pytest.raises(ValueError, match="angle"):
+        SegmentSmoothing(angle_deg=0.0)
+    with pytest.raises(ValueError, match="ground"):
+        SegmentSmoothing(ground_m=-0.1)
+
+
+def test_join_rule_is_the_angle_beta():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        a = rng.normal(size=3) * rng.uniform(1, 40)
+        b = a / np.linalg.norm(a) * rng.uniform(1, 40) + rng.normal(size=3) * 0.3
+        da, db = np.linalg.norm(a), np.linalg.norm(b)
+        alpha = math.acos(np.clip(a @ b / (da * db), -1, 1))
+        d1, d2 = max(da, db), min(da, db)
+        beta = math.degrees(math.atan2(d2 * math.sin(alpha), d1 - d2 * math.cos(alpha)))
+        angle = rng.uniform(1, 30)
+        if abs(beta - angle) > 1e-6:
+            assert join_test(a, b, angle) == (beta > angle)
+    # a wall 10 m ahead, neighbouring beams 0.2° apart: joined; a point 5 m behind: not
+    step = math.radians(0.2)
+    a = np.array([10.0, 0.0, 0.0])
+    b = np.array([10.0, 10.0 * math.tan(step), 0.0])
+    assert join_test(a, b, 10.0)
+    assert not join_test(a, b * 1.5, 10.0)
+
+
+def test_segment_mean_against_a_loop():
+    rng = np.random.default_rng(0)
+    labels = rng.integers(-1, 6, (7, 9))
+    p = rng.random((7, 9)).astype(np.float32)
+    p[rng.random((7, 9)) < 0.2] = np.nan
+    labels[0, 0], p[0, 0] = 6, np.nan  # a segment without any finite p keeps its NaN
+    got = segment_mean(p, labels)
+    want = p.copy()
+    for s in range(labels.max() + 1):
+        m = (labels == s) & np.isfinite(p)
+        if m.any():
+            want[m] = p[m].mean()
+    np.testing.assert_allclose(got, want, rtol=1e-6, equal_nan=True)
+    assert got.dtype == np.float32
+    with pytest.raises(ValueError, match="shape"):
+        segment_mean(p, labels[:, :3])
+
+
+def _scene():
+    """A room, its ground, one car 8 m ahead (HDL-64E): points, classes, image."""
+    car = Box(8.0, 0.0, 0.3, 4.2, 1.8, 1.5, CAR)
+    pts, inten, cls = cast_scan([car], HDL64E, room=20.0, seed=1)
+    image = project_scan(pts, inten, HDL64E)
+    pixel_cls = np.full(image.shape, -1)
+    pixel_cls[image.valid] = cls[image.pixel_point[image.valid]]
+    return image, pixel_cls
+
+
+def test_ground_car_and_wall_come_apart():
+    image, pixel_cls = _scene()
+    ground = ground_pixels(image, MOUNT, 0.1)
+    on_ground = pixel_cls == GROUND
+    assert ground[on_ground].mean() > 0.95
+    above = image.xyz[..., 2] + MOUNT > 0.3
+    assert not ground[(pixel_cls == WALL) & above].any()  # only a wall's foot
+    assert ground[pixel_cls == CAR].mean() < 0.05
+    labels = pixel_segments(image.xyz, image.valid & ~ground, 5.0)
+    car = labels[(pixel_cls == CAR) & ~ground]
+    main = np.bincount(car).argmax()
+    # the car is one segment but for a few pixels of its roof, seen at a grazing angle …
+    assert (car == main).mean() > 0.95
+    assert not (labels[pixel_cls == WALL] == main).any()  # … that holds no wall
+
+
+def test_smoothing_gives_the_car_one_p_and_keeps_ground_and_nan():
+    image, pixel_cls = _scene()
+    rng = np.random.default_rng(0)
+    p = np.where(pixel_cls == CAR, rng.choice([0.2, 0.95], image.shape), 0.05)
+    p = p.astype(np.float32)
+    p[:, :100] = np.nan  # outside a window: no vote, stays NaN
+    out = smooth_probabilities(p, image, MOUNT, SegmentSmoothing(5.0, 0.1))
+    ground = ground_pixels(image, MOUNT, 0.1)
+    labels = pixel_segments(image.xyz, image.valid & ~ground, 5.0)
+    car_labels = labels[(pixel_cls == CAR) & ~ground]
+    car = labels == np.bincount(car_labels).argmax()
+    assert np.ptp(out[car]) < 1e-6 and 0.4 < out[car][0] < 0.8
+    np.testing.assert_allclose(out[car][0], np.nanmean(p[car]), rtol=1e-5)
+    np.testing.assert_array_equal(out[ground], p[ground])
+    assert np.isnan(out[:, :100]).all()
+    assert np.nanmax(np.abs(out[pixel_cls == WALL] - 0.05)) < 1e-6
+    with pytest.raises(ValueError, match="does not match"):
+        smooth_probabilities(p[:, :10], image, MOUNT)
