@@ -13,8 +13,11 @@ import dynmap.cli.predict  # noqa: F401
 from dynmap.cli.app import app
 from dynmap.errors import DataError
 from dynmap.io.kitti import read_semantic_label
+from dynmap.io.readers import open_dataset
 from dynmap.model import resolve
 from dynmap.model.checkpoint import load_checkpoint
+from dynmap.model.predictor import Predictor
+from dynmap.segments import ground_pixels, pixel_segments
 
 
 def _run(*args):
@@ -141,3 +144,34 @@ def test_intensity_mean_override(tiny_model, tiny_seq, tmp_path):
     r = _run("predict", "--model", tiny_model, "--data", tiny_seq, "--out", tmp_path / "x",
              "--intensity-mean", "bright")
     assert r.exit_code == 1 and "number or auto" in r.output
+
+
+def test_segments_average_the_network_p_and_no_segments_gives_it_raw(torch_prediction, tiny_model,
+                                                                      tiny_seq, tmp_path):
+    raw_out = tmp_path / "raw"
+    r = _run("predict", "--model", tiny_model, "--data", tiny_seq, "--out", raw_out,
+             "--backend", "torch", "--threads", "1", "--no-progress", "--no-png",
+             "--no-segments")
+    assert r.exit_code == 0, r.output
+    assert json.loads((torch_prediction / "summary.json").read_text())["segments"] is True
+    assert json.loads((raw_out / "summary.json").read_text())["segments"] is False
+    frame = open_dataset(tiny_seq, "semantickitti")[0]
+    plain = Predictor(str(tiny_model), backend="torch", segments=None)
+    averaged = Predictor(str(tiny_model), backend="torch")
+    got = averaged.predict(frame.points, frame.intensity, ordered=True)
+    net = plain.predict(frame.points, frame.intensity, ordered=True)
+    written = np.load(raw_out / "probabilities" / "000000.npy").astype(np.float32)
+    np.testing.assert_allclose(written[np.isfinite(written)], net.p, atol=1e-3)  # float16
+    # within every segment one p, the mean of the network's; elsewhere the network's own
+    settings = averaged.segments
+    ground = ground_pixels(got.image, averaged.sensor.mount_height, settings.ground_m)
+    labels = pixel_segments(got.image.xyz, got.image.valid & ~ground, settings.angle_deg)
+    for s in np.unique(labels[labels >= 0]):
+        m = labels == s
+        np.testing.assert_allclose(got.p_image[m], net.p_image[m].mean(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(got.p_image[labels < 0], net.p_image[labels < 0])
+    assert not np.array_equal(got.p, net.p)
+    vi, p_window = averaged.predict_view(frame.points, frame.intensity, ordered=True)
+    np.testing.assert_allclose(vi.point_values(p_window), got.p, atol=1e-6)  # the full view
+    with pytest.raises(TypeError, match="SegmentSmoothing"):
+        Predictor(str(tiny_model), backend="torch", segments=True)

@@ -193,3 +193,14 @@ def test_config_yaml_says_what_ran(tiny_seq, tmp_path):
     assert not load_map(tmp_path / "b" / "maps" / "oracle.npz").config.track_probability
     assert yaml.safe_load((tmp_path / "b" / "config.yaml").read_text())[
         "mean_probability_maps"] is False
+
+
+@pytest.mark.parametrize("segments", [True, False])
+def test_the_map_runs_predictor_averages_over_segments_unless_told_not_to(
+        segments, tiny_seq, tiny_model, tmp_path):
+    from dynmap.pipeline.mapping.inputs import open_inputs
+
+    cfg = MapRunConfig(data=str(tiny_seq), model=str(tiny_model), sensor="vlp16",
+                       backend="torch", segments=segments)
+    inputs = open_inputs(cfg, tmp_path)
+    assert (inputs.predictor.segments is not None) is segments
