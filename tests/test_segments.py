@@ -13,6 +13,7 @@ from dynmap.projection import project_scan
 from dynmap.segments import (
     SegmentSmoothing,
     ground_pixels,
+    ground_pixels_reference,
     join_test,
     pixel_segments,
     pixel_segments_reference,
@@ -20,7 +21,7 @@ from dynmap.segments import (
     smooth_probabilities,
 )
 from dynmap.sensors import HDL64E
-from tiny_lidar import CAR, GROUND, MOUNT, WALL, Box, cast_scan
+from tiny_lidar import CAR, GROUND, MOUNT, WALL, Box, cast_scan, random_boxes
 
 
 def _blocky_image(rng, h, w):
@@ -151,3 +152,19 @@ def test_smoothing_gives_the_car_one_p_and_keeps_ground_and_nan():
     assert np.nanmax(np.abs(out[pixel_cls == WALL] - 0.05)) < 1e-6
     with pytest.raises(ValueError, match="does not match"):
         smooth_probabilities(p[:, :10], image, MOUNT)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_ground_kernel_equals_the_numpy_reference(seed):
+    rng = np.random.default_rng(seed)
+    pts, inten, _ = cast_scan(random_boxes(rng), HDL64E, room=rng.uniform(8, 40), seed=seed)
+    pts = pts + rng.normal(0, 0.02, pts.shape).astype(np.float32)  # an uneven ground
+    image = project_scan(pts, inten, HDL64E)
+    for margin in (0.0, 0.1, 0.3):
+        got = ground_pixels(image, MOUNT, margin)
+        want = ground_pixels_reference(image, MOUNT, margin)
+        # numpy's and the C library's atan2 / hypot may differ in the last bit, which moves
+        # a pixel lying exactly on a grid cell's border into the next cell
+        assert (got != want).sum() <= max(1, image.valid.sum() // 10_000)
+    empty = project_scan(np.zeros((0, 3), np.float32), None, HDL64E)
+    assert not ground_pixels(empty, MOUNT, 0.1).any()

@@ -35,8 +35,9 @@ import numpy as np
 
 from dynmap.projection import RangeImage
 
-__all__ = ["SegmentSmoothing", "ground_pixels", "join_test", "pixel_segments",
-           "pixel_segments_reference", "segment_mean", "smooth_probabilities"]
+__all__ = ["SegmentSmoothing", "ground_pixels", "ground_pixels_reference", "join_test",
+           "pixel_segments", "pixel_segments_reference", "segment_mean",
+           "smooth_probabilities"]
 
 
 @dataclass(frozen=True)
@@ -195,10 +196,62 @@ def pixel_segments_reference(xyz: np.ndarray, node: np.ndarray, angle_deg: float
     return labels
 
 
+@numba.njit(cache=True)
+def _valid_points_kernel(xyz, valid):
+    n = 0
+    for r in range(valid.shape[0]):
+        for c in range(valid.shape[1]):
+            n += valid[r, c]
+    out = np.empty((n, 3), dtype=np.float32)
+    k = 0
+    for r in range(valid.shape[0]):
+        for c in range(valid.shape[1]):
+            if valid[r, c]:
+                out[k, 0], out[k, 1], out[k, 2] = xyz[r, c, 0], xyz[r, c, 1], xyz[r, c, 2]
+                k += 1
+    return out
+
+
+@numba.njit(cache=True)
+def _ground_mask_kernel(xyz, valid, height, bin_m, ground_m):
+    n_sectors, n_bins = height.shape
+    out = np.zeros(valid.shape, dtype=np.bool_)
+    for r in range(valid.shape[0]):
+        for c in range(valid.shape[1]):
+            if not valid[r, c]:
+                continue
+            x, y = float(xyz[r, c, 0]), float(xyz[r, c, 1])
+            # GroundGrid.cells: the sector of the azimuth, the bin of the horizontal range
+            s = int(math.floor((math.atan2(y, x) + math.pi) / (2 * math.pi) * n_sectors))
+            s %= n_sectors
+            b = int(math.floor(math.hypot(x, y) / bin_m))
+            if b >= n_bins:
+                continue
+            h = height[s, b]
+            if math.isfinite(h) and xyz[r, c, 2] - h <= ground_m:
+                out[r, c] = True
+    return out
+
+
 def ground_pixels(image: RangeImage, mount_height: float, ground_m: float) -> np.ndarray:
     """(H, W) bool: pixels with a point at most ``ground_m`` above the scan's ground
     estimate (:class:`~dynmap.model.insert_geometry.GroundGrid` of the image's points, the
     sensor ``mount_height`` [m] above the ground); False where the ground is unknown."""
+    from dynmap.model.insert_geometry import GroundGrid
+
+    valid = np.ascontiguousarray(image.valid, dtype=np.bool_)
+    xyz = np.ascontiguousarray(image.xyz, dtype=np.float32)
+    pts = _valid_points_kernel(xyz, valid)
+    if len(pts) == 0:
+        return np.zeros(valid.shape, dtype=bool)
+    grid = GroundGrid.build(pts, mount_height)
+    return _ground_mask_kernel(xyz, valid, np.ascontiguousarray(grid.height), grid.bin_m,
+                               float(ground_m))
+
+
+def ground_pixels_reference(image: RangeImage, mount_height: float,
+                            ground_m: float) -> np.ndarray:
+    """:func:`ground_pixels` with numpy and :meth:`GroundGrid.height_at` (for tests)."""
     from dynmap.model.insert_geometry import GroundGrid
 
     valid = image.valid
