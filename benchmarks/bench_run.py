@@ -17,6 +17,8 @@ a simulated street of 200 labelled scans (``dynmap simulate --scene street --sca
    whole command's wall time per scan (opening the model, writing maps, pictures, report).
    ``--splits INFxINS,…`` adds runs with other thread splits (inference threads x insertion
    threads; the default is 1x1 on two cores, 2 insertion threads from four).
+   ``--without-segments`` adds runs with ``--no-segments`` (the network's p as it is, no
+   segment averaging), to show what that step costs.
 2. Map insertion alone, on the same scans read up front, with the same p, normals and
    no-return beams `run` inserts: the ``dynmap`` preset with 1 and 2 threads, DUFOMap with
    1 and 2 threads, OctoMap (1 thread, it has no other), each timed around its insert call
@@ -54,13 +56,16 @@ def street(folder: Path | None, tmp: Path) -> Path:
     return tmp / "street" / "sequences" / "00"
 
 
-def dynmap_run(data: Path, out: Path, split: tuple[int, int] | None) -> dict:
+def dynmap_run(data: Path, out: Path, split: tuple[int, int] | None,
+               segments: bool = True) -> dict:
     """One `dynmap run` in this process; its metrics plus the wall time."""
     from dynmap.cli import app
 
     args = ["run", "--data", str(data), "--out", str(out), "--no-progress"]
     if split is not None:
         args += ["--threads", str(split[0]), "--insert-threads", str(split[1])]
+    if not segments:
+        args.append("--no-segments")
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
         code = app(args, standalone_mode=False)
@@ -135,9 +140,14 @@ def main() -> int:
     ap.add_argument("--splits", default="", help="extra thread splits INFxINS, e.g. 2x1,1x1")
     ap.add_argument("--no-peers", action="store_true", help="skip the insertion comparison")
     ap.add_argument("--only", choices=["real", "street"], default=None)
+    ap.add_argument("--without-segments", action="store_true",
+                    help="also time `dynmap run --no-segments`")
     args = ap.parse_args()
-    splits = [None] + [tuple(int(x) for x in s.split("x")) for s in args.splits.split(",")
-                       if s]
+    # (thread split, segment averaging) of each timed variant; None: the default split
+    variants = [(None, True)] + [(tuple(int(x) for x in s.split("x")), True)
+                                 for s in args.splits.split(",") if s]
+    if args.without_segments:
+        variants.append((None, False))
     load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="dynmap-bench-run-") as tmp_name:
         tmp = Path(tmp_name)
@@ -146,7 +156,7 @@ def main() -> int:
             datasets["SemanticKITTI 00 (real)"] = SEQ
         if args.only != "real":
             datasets["simulated street"] = street(args.street, tmp)
-        runs: dict = {(d, s): [] for d in datasets for s in splits}
+        runs: dict = {(d, v): [] for d in datasets for v in variants}
         inserts: dict = {(d, m): [] for d in datasets for m in INSERT_METHODS}
         inputs = {}
         for i, (name, data) in enumerate(datasets.items()):
@@ -156,9 +166,9 @@ def main() -> int:
                 time_insertion("dynmap2", *inputs[name])  # kernels compiled
         for rep in range(args.repeats):
             for i, (name, data) in enumerate(datasets.items()):
-                for j, split in enumerate(splits):
+                for j, (split, segments) in enumerate(variants):
                     out = tmp / f"run-{i}-{j}-{rep}"
-                    runs[name, split].append(dynmap_run(data, out, split))
+                    runs[name, (split, segments)].append(dynmap_run(data, out, split, segments))
                 for method in [] if args.no_peers else INSERT_METHODS:
                     inserts[name, method].extend(time_insertion(method, *inputs[name]))
     load1 = os.getloadavg()[0]
@@ -167,11 +177,13 @@ def main() -> int:
     print("| data | scans | threads (inference x insertion) | `dynmap run` stream Hz | "
           "whole command ms/scan |")
     print("| --- | ---: | --- | ---: | ---: |")
-    for (name, split), rs in runs.items():
+    for (name, (split, segments)), rs in runs.items():
         n = rs[0]["scans"]
         stream = float(np.median([r["stream_scans_per_second"] for r in rs]))
         whole = float(np.median([r["wall"] for r in rs])) / n * 1e3
         label = "default" if split is None else f"{split[0]} x {split[1]}"
+        if not segments:
+            label += ", --no-segments"
         print(f"| {name} | {n} | {label} | {stream:.1f} | {whole:.0f} |")
     if args.no_peers:
         return 0
