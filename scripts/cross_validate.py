@@ -20,6 +20,7 @@ Layout of ``OUT`` (every step resumable; a rerun redoes nothing finished)::
     fold-K/NAME/              its train_shipped_model.py run (NAME.pt, NAME.onnx, summary.json)
     heldout/                  dynmap evaluate of every fold on its held-out frames, pooled
                               (metrics.json, report.md, fold-K/ per fold)
+    heldout-network/          the same with --no-segments: the network's p as it is
     summary.json, table.md    per fold and pooled: IoU, ECE, share of each class found
 
 ``--fold K`` trains fold K only (run several such calls side by side, then one without
@@ -113,9 +114,14 @@ def table(summary: dict) -> str:
     for name, r in summary["folds"].items():
         lines.append(row(name, " ".join(r["frames"]), r["heldout"]))
     lines.append(row("**pooled**", f"{summary['pooled']['scans']} frames", summary["pooled"]))
+    if "pooled_network" in summary:
+        lines.append(row("pooled, the network alone (`--no-segments`)",
+                         f"{summary['pooled_network']['scans']} frames",
+                         summary["pooled_network"]))
     lines += ["", "IoU on points (dynamic where p > 0.5) of each fold's model on the frames it "
-              "was not trained on; 'found': share of the class's labelled points predicted "
-              "dynamic.", ""]
+              "was not trained on, p averaged over each scan's segments as `dynmap evaluate` "
+              "does (the last row: without that step); 'found': share of the class's "
+              "labelled points predicted dynamic.", ""]
     return "\n".join(lines)
 
 
@@ -184,11 +190,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     res = evaluate_folds(folds, args.out / "heldout", threads=args.threads, figures=1,
                          progress=False, overwrite=True)
-    summary = {"folds": {}, "pooled": _record(len(ids), res.pooled.pooled, res.pooled)}
+    # the network alone as well: what a recipe change does to the network itself
+    net = evaluate_folds(folds, args.out / "heldout-network", threads=args.threads,
+                         figures=0, progress=False, overwrite=True, segments=False)
+    summary = {"folds": {}, "pooled": _record(len(ids), res.pooled.pooled, res.pooled),
+               "pooled_network": _record(len(ids), net.pooled.pooled, net.pooled)}
     for k, (name, ev) in enumerate(res.datasets.items()):
         run = json.loads((args.out / f"fold-{k}" / args.name / "summary.json").read_text())
+        ev_net = net.datasets[name]
         summary["folds"][name] = {"frames": held[k], "model": ev.model,
                                   "heldout": _record(ev.scans, ev, ev),
+                                  "heldout_network": _record(ev_net.scans, ev_net, ev_net),
                                   "synthetic_heldout": run["synthetic_heldout"],
                                   "datasets": run.get("datasets", {})}
     atomic_write_text(args.out / "summary.json", json.dumps(summary, indent=1))

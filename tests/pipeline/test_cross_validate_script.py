@@ -59,6 +59,11 @@ def test_cross_validation_runs_end_to_end_and_resumes(tiny_kitti, tmp_path):
     assert summary["pooled"]["scans"] == 3
     assert summary["pooled"]["iou_static"] == ev["pooled"]["pooled"]["iou_static"]
     assert "**pooled**" in (out / "table.md").read_text()
+    raw = json.loads((out / "heldout-network" / "metrics.json").read_text())
+    assert all(d["segments"] is False for d in raw["datasets"].values())
+    assert all(d["segments"] is True for d in ev["datasets"].values())
+    assert summary["pooled_network"]["iou_dynamic"] == raw["pooled"]["pooled"]["iou_dynamic"]
+    assert "network alone" in (out / "table.md").read_text()
     # a rerun trains nothing again
     weights = [(out / f"fold-{k}" / "tiny" / "tiny.pt").read_bytes() for k in (0, 1)]
     assert script.main(argv) == 0
