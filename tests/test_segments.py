@@ -39,10 +39,12 @@ def _blocky_image(rng, h, w):
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("wrap", [True, False])
-def test_segments_equal_the_breadth_first_reference(seed, wrap):
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_segments_equal_the_breadth_first_reference(seed, wrap, dtype):
     rng = np.random.default_rng(seed)
     h, w = int(rng.integers(1, 9)), int(rng.integers(1, 14))
     xyz, node = _blocky_image(rng, h, w)
+    xyz = xyz.astype(dtype)  # a range image's are float32: computed in float64 all the same
     for angle in (2.0, 5.0, 10.0, 40.0):
         got = pixel_segments(xyz, node, angle, wrap)
         want = pixel_segments_reference(xyz, node, angle, wrap)
@@ -62,6 +64,10 @@ def test_segment_edge_cases():
     np.testing.assert_array_equal(pixel_segments(row, node, 5.0, wrap=False), [[0, -1, 1]])
     with pytest.raises(ValueError, match="non-finite"):
         pixel_segments(np.full((1, 1, 3), np.nan), np.ones((1, 1), bool), 5.0)
+    # a non-finite pixel outside the mask is no concern
+    nan_out = np.array([[[5.0, 0.0, 0.0], [np.nan, np.nan, np.nan]]])
+    np.testing.assert_array_equal(pixel_segments(nan_out, np.array([[True, False]]), 5.0),
+                                  [[0, -1]])
     with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
         pixel_segments(np.zeros((2, 2)), np.ones((2, 2), bool), 5.0)
     with pytest.raises(ValueError, match="angle"):

@@ -86,6 +86,12 @@ def _find(parent, i):
 @numba.njit(cache=True)
 def _segments_kernel(xyz, node, tan_angle, wrap):
     h, w = node.shape
+    labels = np.full((h, w), -1, dtype=np.int64)
+    for r in range(h):
+        for c in range(w):
+            if node[r, c] and not (math.isfinite(xyz[r, c, 0]) and math.isfinite(xyz[r, c, 1])
+                                   and math.isfinite(xyz[r, c, 2])):
+                return labels, False
     parent = np.arange(h * w)
     for r in range(h):
         for c in range(w):
@@ -100,12 +106,12 @@ def _segments_kernel(xyz, node, tan_angle, wrap):
                     cc = 0
                 if rr == h or not node[rr, cc]:
                     continue
-                if _joined(xyz[r, c, 0], xyz[r, c, 1], xyz[r, c, 2], xyz[rr, cc, 0],
-                           xyz[rr, cc, 1], xyz[rr, cc, 2], tan_angle):
+                if _joined(np.float64(xyz[r, c, 0]), np.float64(xyz[r, c, 1]),
+                           np.float64(xyz[r, c, 2]), np.float64(xyz[rr, cc, 0]),
+                           np.float64(xyz[rr, cc, 1]), np.float64(xyz[rr, cc, 2]), tan_angle):
                     ra, rb = _find(parent, a), _find(parent, rr * w + cc)
                     if ra != rb:
                         parent[max(ra, rb)] = min(ra, rb)
-    labels = np.full((h, w), -1, dtype=np.int64)
     index = np.full(h * w, -1, dtype=np.int64)
     n = 0
     for r in range(h):
@@ -116,7 +122,7 @@ def _segments_kernel(xyz, node, tan_angle, wrap):
                     index[root] = n
                     n += 1
                 labels[r, c] = index[root]
-    return labels
+    return labels, True
 
 
 def join_test(a: np.ndarray, b: np.ndarray, angle_deg: float) -> bool:
@@ -125,14 +131,18 @@ def join_test(a: np.ndarray, b: np.ndarray, angle_deg: float) -> bool:
     return bool(_joined(*map(float, a), *map(float, b), math.tan(math.radians(angle_deg))))
 
 
+NON_FINITE = "non-finite coordinates in pixels to segment"
+
+
 def _check_image(xyz: np.ndarray, node: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+    xyz = np.asarray(xyz)
+    if xyz.dtype not in (np.float32, np.float64):
+        xyz = xyz.astype(np.float64)
+    xyz = np.ascontiguousarray(xyz)  # float32 as it comes: the kernel computes in float64
     node = np.ascontiguousarray(node, dtype=np.bool_)
     if xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.shape[:2] != node.shape:
         raise ValueError(f"need (H, W, 3) points and an (H, W) mask, got {xyz.shape} and "
                          f"{node.shape}")
-    if not np.isfinite(xyz[node]).all():
-        raise ValueError("non-finite coordinates in pixels to segment")
     return xyz, node
 
 
@@ -151,13 +161,19 @@ def pixel_segments(xyz: np.ndarray, node: np.ndarray, angle_deg: float,
         first pixel; −1 outside ``node``.
     """
     xyz, node = _check_image(xyz, node)
-    return _segments_kernel(xyz, node, math.tan(math.radians(angle_deg)), bool(wrap))
+    labels, finite = _segments_kernel(xyz, node, math.tan(math.radians(angle_deg)), bool(wrap))
+    if not finite:
+        raise ValueError(NON_FINITE)
+    return labels
 
 
 def pixel_segments_reference(xyz: np.ndarray, node: np.ndarray, angle_deg: float,
                              wrap: bool = True) -> np.ndarray:
     """:func:`pixel_segments` by breadth-first search, with β from ``atan2`` (for tests)."""
     xyz, node = _check_image(xyz, node)
+    if not np.isfinite(xyz[node]).all():
+        raise ValueError(NON_FINITE)
+    xyz = xyz.astype(np.float64)
     h, w = node.shape
     labels = np.full((h, w), -1, dtype=np.int64)
 
@@ -212,27 +228,6 @@ def _valid_points_kernel(xyz, valid):
     return out
 
 
-@numba.njit(cache=True)
-def _ground_mask_kernel(xyz, valid, height, bin_m, ground_m):
-    n_sectors, n_bins = height.shape
-    out = np.zeros(valid.shape, dtype=np.bool_)
-    for r in range(valid.shape[0]):
-        for c in range(valid.shape[1]):
-            if not valid[r, c]:
-                continue
-            x, y = float(xyz[r, c, 0]), float(xyz[r, c, 1])
-            # GroundGrid.cells: the sector of the azimuth, the bin of the horizontal range
-            s = int(math.floor((math.atan2(y, x) + math.pi) / (2 * math.pi) * n_sectors))
-            s %= n_sectors
-            b = int(math.floor(math.hypot(x, y) / bin_m))
-            if b >= n_bins:
-                continue
-            h = height[s, b]
-            if math.isfinite(h) and xyz[r, c, 2] - h <= ground_m:
-                out[r, c] = True
-    return out
-
-
 def ground_pixels(image: RangeImage, mount_height: float, ground_m: float) -> np.ndarray:
     """(H, W) bool: pixels with a point at most ``ground_m`` above the scan's ground
     estimate (:class:`~dynmap.model.insert_geometry.GroundGrid` of the image's points, the
@@ -240,13 +235,16 @@ def ground_pixels(image: RangeImage, mount_height: float, ground_m: float) -> np
     from dynmap.model.insert_geometry import GroundGrid
 
     valid = np.ascontiguousarray(image.valid, dtype=np.bool_)
-    xyz = np.ascontiguousarray(image.xyz, dtype=np.float32)
-    pts = _valid_points_kernel(xyz, valid)
+    pts = _valid_points_kernel(np.ascontiguousarray(image.xyz, dtype=np.float32), valid)
+    ground = np.zeros(valid.shape, dtype=bool)
     if len(pts) == 0:
-        return np.zeros(valid.shape, dtype=bool)
-    grid = GroundGrid.build(pts, mount_height)
-    return _ground_mask_kernel(xyz, valid, np.ascontiguousarray(grid.height), grid.bin_m,
-                               float(ground_m))
+        return ground
+    cells = np.empty(len(pts), dtype=np.int64)  # each point's grid cell, from the build
+    grid = GroundGrid.build(pts, mount_height, cells_out=cells)
+    height = np.where(cells >= 0, grid.height.reshape(-1)[np.maximum(cells, 0)], np.nan)
+    with np.errstate(invalid="ignore"):
+        ground[valid] = np.isfinite(height) & (pts[:, 2] - height <= ground_m)
+    return ground
 
 
 def ground_pixels_reference(image: RangeImage, mount_height: float,

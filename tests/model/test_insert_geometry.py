@@ -276,11 +276,18 @@ def test_ground_grid_kernel_matches_reference():
     z[::211] -= 1.0  # stray points below it
     pts = np.column_stack([xy, z]).astype(np.float32)
     args = (36, 20, 2.0, -1.73, math.tan(math.radians(6.0)), 0.15, 0.5)
-    zl, gr = _ground_grid_kernel(pts, *args)
+    cells = np.empty(len(pts), np.int64)
+    zl, gr = _ground_grid_kernel(pts, *args, cells)
     zl_ref, gr_ref = ground_grid_reference(pts, *args)
     np.testing.assert_array_equal(zl, zl_ref)
     np.testing.assert_array_equal(gr, gr_ref)
     assert np.isfinite(gr).mean() > 0.5
+    # every point's cell, as GroundGrid.cells gives it (−1 beyond the grid)
+    grid = GroundGrid(zl, gr, gr, 2.0)
+    s, b, inside = grid.cells(pts[:, :2])
+    np.testing.assert_array_equal(cells, np.where(inside, s * 20 + b, -1))
+    zl2, _ = _ground_grid_kernel(pts, *args, np.empty(0, np.int64))  # cells not wanted
+    np.testing.assert_array_equal(zl2, zl)
 
 
 def test_ground_fill_matches_reference():

@@ -509,18 +509,24 @@ def row_medians(values: np.ndarray, rows: np.ndarray, n_rows: int) -> np.ndarray
 
 @nb.njit(cache=True, nogil=True)
 def _ground_grid_kernel(points, n_sectors, n_bins, bin_m, ground0, tan_slope, min_step,
-                        max_step):
+                        max_step, cells):
     # the cell's lowest return; its second lowest where it has three or more (one stray
-    # point below the ground, as multipath returns are, does not decide)
+    # point below the ground, as multipath returns are, does not decide). ``cells`` (N,)
+    # gets each point's flat cell index (−1 beyond the grid), or is empty: not wanted
     low1 = np.full((n_sectors, n_bins), np.inf)
     low2 = np.full((n_sectors, n_bins), np.inf)
     count = np.zeros((n_sectors, n_bins), np.int64)
+    keep_cells = cells.shape[0] > 0
     for i in range(points.shape[0]):
         x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
         b = int(math.sqrt(x * x + y * y) / bin_m)
         if b >= n_bins:
+            if keep_cells:
+                cells[i] = -1
             continue
         s = int((math.atan2(y, x) + math.pi) / (2.0 * math.pi) * n_sectors) % n_sectors
+        if keep_cells:
+            cells[i] = s * n_bins + b
         count[s, b] += 1
         if z < low1[s, b]:
             low2[s, b] = low1[s, b]
@@ -639,14 +645,22 @@ class GroundGrid:
     def build(cls, points: np.ndarray, mount_height: float, n_sectors: int = 360,
               max_range: float = 100.0, bin_m: float = 1.0, max_slope_deg: float = 6.0,
               min_step: float = 0.15, max_step: float = 0.5, max_gap_m: float = 20.0,
-              extend_m: float = 5.0) -> GroundGrid:
-        """The ground grid of (N, 3) float32 points [m] (class docstring)."""
+              extend_m: float = 5.0, cells_out: np.ndarray | None = None) -> GroundGrid:
+        """The ground grid of (N, 3) float32 points [m] (class docstring).
+
+        ``cells_out``: an (N,) int64 array to receive every point's flat cell index
+        (``sector * n_bins + bin``; −1 beyond the grid), the cells :meth:`cells` gives."""
         pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
         n_bins = int(math.ceil(max_range / bin_m))
+        if cells_out is None:
+            cells_out = np.empty(0, dtype=np.int64)
+        elif (cells_out.shape != (len(pts),) or cells_out.dtype != np.int64
+              or not cells_out.flags.c_contiguous):
+            raise ValueError(f"cells_out must be a contiguous ({len(pts)},) int64 array")
         zmin, obs = _ground_grid_kernel(pts, int(n_sectors), n_bins, float(bin_m),
                                         -float(mount_height),
                                         math.tan(math.radians(max_slope_deg)), float(min_step),
-                                        float(max_step))
+                                        float(max_step), cells_out)
         height = _ground_fill_kernel(obs, max_gap_m / bin_m, extend_m / bin_m)
         return cls(zmin, obs, height, float(bin_m))
 
