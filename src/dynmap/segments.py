@@ -75,7 +75,7 @@ def _joined(ax, ay, az, bx, by, bz, tan_angle):
     return d2 * sin_a > tan_angle * (d1 - d2 * cos_a)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _find(parent, i):
     while parent[i] != i:
         parent[i] = parent[parent[i]]  # path halving keeps the trees flat
@@ -83,7 +83,7 @@ def _find(parent, i):
     return i
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _segments_kernel(xyz, node, tan_angle, wrap):
     h, w = node.shape
     labels = np.full((h, w), -1, dtype=np.int64)
@@ -212,7 +212,7 @@ def pixel_segments_reference(xyz: np.ndarray, node: np.ndarray, angle_deg: float
     return labels
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _valid_points_kernel(xyz, valid):
     n = 0
     for r in range(valid.shape[0]):
