@@ -114,10 +114,8 @@ def table(summary: dict) -> str:
     for name, r in summary["folds"].items():
         lines.append(row(name, " ".join(r["frames"]), r["heldout"]))
     lines.append(row("**pooled**", f"{summary['pooled']['scans']} frames", summary["pooled"]))
-    if "pooled_network" in summary:
-        lines.append(row("pooled, the network alone (`--no-segments`)",
-                         f"{summary['pooled_network']['scans']} frames",
-                         summary["pooled_network"]))
+    lines.append(row("pooled, the network alone (`--no-segments`)",
+                     f"{summary['pooled_network']['scans']} frames", summary["pooled_network"]))
     lines += ["", "IoU on points (dynamic where p > 0.5) of each fold's model on the frames it "
               "was not trained on, p averaged over each scan's segments as `dynmap evaluate` "
               "does (the last row: without that step); 'found': share of the class's "

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from dynmap.projection import RangeImage
+from dynmap.projection import RangeImage, _gather_rows_kernel
 
 __all__ = ["SegmentSmoothing", "ground_pixels", "ground_pixels_reference", "join_test",
            "pixel_segments", "pixel_segments_reference", "segment_mean",
@@ -212,30 +212,16 @@ def pixel_segments_reference(xyz: np.ndarray, node: np.ndarray, angle_deg: float
     return labels
 
 
-@numba.njit(cache=True, nogil=True)
-def _valid_points_kernel(xyz, valid):
-    n = 0
-    for r in range(valid.shape[0]):
-        for c in range(valid.shape[1]):
-            n += valid[r, c]
-    out = np.empty((n, 3), dtype=np.float32)
-    k = 0
-    for r in range(valid.shape[0]):
-        for c in range(valid.shape[1]):
-            if valid[r, c]:
-                out[k, 0], out[k, 1], out[k, 2] = xyz[r, c, 0], xyz[r, c, 1], xyz[r, c, 2]
-                k += 1
-    return out
-
-
 def ground_pixels(image: RangeImage, mount_height: float, ground_m: float) -> np.ndarray:
     """(H, W) bool: pixels with a point at most ``ground_m`` above the scan's ground
     estimate (:class:`~dynmap.model.insert_geometry.GroundGrid` of the image's points, the
     sensor ``mount_height`` [m] above the ground); False where the ground is unknown."""
     from dynmap.model.insert_geometry import GroundGrid
 
-    valid = np.ascontiguousarray(image.valid, dtype=np.bool_)
-    pts = _valid_points_kernel(np.ascontiguousarray(image.xyz, dtype=np.float32), valid)
+    valid = image.valid
+    # the projection's row gather: boolean indexing of the (H, W, 3) image is ten times slower
+    pts = _gather_rows_kernel(np.ascontiguousarray(image.xyz, dtype=np.float32).reshape(-1, 3),
+                              np.flatnonzero(valid))
     ground = np.zeros(valid.shape, dtype=bool)
     if len(pts) == 0:
         return ground

@@ -206,8 +206,7 @@ def predict_run(model: str | Path, data: str | Path, out: str | Path, format: st
     """Predict every scan of ``data`` into ``out`` (module docstring); returns the summary.
 
     ``intensity_mean``, ``missing_intensity``, ``segments``: see :func:`open_inference`.
-    ``overwrite``:
-    replace the results of an earlier prediction in ``out`` (else refused).
+    ``overwrite``: replace the results of an earlier prediction in ``out`` (else refused).
 
     Raises:
         DataError: unreadable model or data, ``out`` unusable. ValueError: bad options.
