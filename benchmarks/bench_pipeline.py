@@ -1,10 +1,10 @@
 """Stream real-size scans through the whole online pipeline and print per-stage medians.
 
-read → projection (+ modalities) → network → back-projection → normals + no-return beams →
-map insertion (the `dynmap` preset, 0.25 m). Uses the real SemanticKITTI sequence in
-../shared/data where present, else a simulated parking-lot drive. The `light` model runs
-with ONNX Runtime on the CPU; `--model adapnet` (or a checkpoint) and `--device cuda` where
-a GPU is available.
+read → projection (+ modalities) → network → segment averaging → kNN back-projection →
+normals + no-return beams → map insertion (the `dynmap` preset, 0.25 m). Uses the real
+SemanticKITTI sequence in ../shared/data where present, else a simulated parking-lot drive.
+The `light` model runs with ONNX Runtime on the CPU; `--model adapnet` (or a checkpoint) and
+`--device cuda` where a GPU is available.
 
     python benchmarks/bench_pipeline.py [--scans 16] [--model light] [--backend auto]
 """
@@ -20,7 +20,7 @@ import numpy as np
 
 from dynmap.io.readers import open_dataset
 from dynmap.mapping.grid import CountingGrid, map_config
-from dynmap.model.predictor import Predictor, ScanResult, back_project_probability
+from dynmap.model.predictor import Predictor, ScanResult
 from dynmap.projection import (
     no_return_directions,
     point_normals,
@@ -30,7 +30,8 @@ from dynmap.projection import (
 from dynmap.timing import StageTimer
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = ["read", "projection", "inference", "back-projection", "normals", "map insertion"]
+STAGES = ["read", "projection", "inference", "segments", "back-projection", "normals",
+          "map insertion"]
 
 
 def dataset(scans: int):
@@ -73,7 +74,10 @@ def main() -> None:
         p_image = predictor.predict_image(image)
         t["inference"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        result = ScanResult(back_project_probability(p_image, image), image, p_image)
+        p_image = predictor.smooth(p_image, image)
+        t["segments"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        result = ScanResult(predictor.point_values(p_image, image, frame.points), image, p_image)
         t["back-projection"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         normals = point_normals(image)
@@ -121,7 +125,8 @@ def overlapped_rate(reader, predictor, n: int) -> float:
         for frame in frames:
             ring = rings_from_scan_order(frame.points, predictor.sensor)
             image = project_scan(frame.points, frame.intensity, predictor.sensor, ring=ring)
-            p = back_project_probability(predictor.predict_image(image), image)
+            p_image = predictor.smooth(predictor.predict_image(image), image)
+            p = predictor.point_values(p_image, image, frame.points)
             pending.append(pool.submit(insert, frame, p, image))
             while len(pending) > 2:
                 pending.pop(0).result()

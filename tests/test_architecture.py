@@ -11,8 +11,8 @@ import dynmap
 
 SRC = Path(dynmap.__file__).resolve().parent
 #: the algorithm modules: pure, arrays in and arrays out
-ALGORITHMS = ("dynmap.projection", "dynmap.segments", "dynmap.model", "dynmap.mapping",
-              "dynmap.evaluation", "dynmap.sim", "dynmap.geometry")
+ALGORITHMS = ("dynmap.projection", "dynmap.segments", "dynmap.backprojection", "dynmap.model",
+              "dynmap.mapping", "dynmap.evaluation", "dynmap.sim", "dynmap.geometry")
 #: the io records (and atomic saves) the algorithm modules may use
 IO_RECORDS = {"dynmap.io.frame", "dynmap.io.kitti", "dynmap.io.atomic"}
 

@@ -11,6 +11,7 @@ import torch
 from typer.testing import CliRunner
 
 import dynmap.cli.evaluate  # noqa: F401  (registers the command)
+from dynmap.backprojection import knn_back_project_reference
 from dynmap.cli.app import app
 from dynmap.io.kitti import read_bin, read_object_calib, read_object_labels, read_semantic_label
 from dynmap.model.checkpoint import load_checkpoint
@@ -20,8 +21,9 @@ from dynmap.sensors import VLP16
 
 
 def _independent_iou(model_path, files, labels_of, camera: bool, segments: bool = True):
-    """Project, normalise, run the net (its p averaged over the scan's segments with
-    ``segments``, as evaluate does by default; tests/test_segments.py checks that step) and
+    """Project, normalise, run the net (its p averaged over the scan's segments and
+    back-projected by kNN with ``segments``, as evaluate does by default;
+    tests/test_segments.py and tests/test_backprojection.py check those steps) and
     count TP/FP/FN with plain masks; also returns every scan's points, labels, p and which
     points have a pixel."""
     net, meta = load_checkpoint(model_path)
@@ -39,11 +41,6 @@ def _independent_iou(model_path, files, labels_of, camera: bool, segments: bool 
         with torch.no_grad():
             logits = net(torch.from_numpy(np.ascontiguousarray(x[None], dtype=np.float32)))
             prob = torch.softmax(logits, 1)[0, 1].numpy()
-        if segments:  # the whole image is segmented; pixels outside the window do not vote
-            first, last = (384, 640) if camera else (0, 1024)
-            full = np.full(ri.shape, np.nan, dtype=np.float32)
-            full[:, first:last] = prob[:, : last - first]
-            prob = smooth_probabilities(full, ri, VLP16.mount_height)[:, first:last]
         row, col = np.divmod(ri.point_pixel, 1024)
         if camera:
             inside = (ri.point_pixel >= 0) & (col >= 384) & (col < 640)
@@ -51,7 +48,15 @@ def _independent_iou(model_path, files, labels_of, camera: bool, segments: bool 
         else:
             inside = ri.point_pixel >= 0
         p = np.zeros(len(pts))
-        p[inside] = prob[row[inside], col[inside]]
+        if segments:  # the whole image is segmented; pixels outside the window do not vote
+            first, last = (384, 640) if camera else (0, 1024)
+            full = np.full(ri.shape, np.nan, dtype=np.float32)
+            full[:, first:last] = prob[:, : last - first]
+            # then every point the mean of its nearest pixels (tests/test_backprojection.py)
+            p[inside] = knn_back_project_reference(
+                smooth_probabilities(full, ri, VLP16.mount_height), ri, pts)[inside]
+        else:
+            p[inside] = prob[row[inside], col[inside]]
         dyn = p > 0.5
         keep = lab != 2
         tp += int((dyn & (lab == 1) & keep).sum())

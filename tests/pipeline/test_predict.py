@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 import dynmap.cli.export  # noqa: F401  (registers the commands)
 import dynmap.cli.predict  # noqa: F401
+from dynmap.backprojection import knn_back_project
 from dynmap.cli.app import app
 from dynmap.errors import DataError
 from dynmap.io.kitti import read_semantic_label
@@ -17,6 +18,7 @@ from dynmap.io.readers import open_dataset
 from dynmap.model import resolve
 from dynmap.model.checkpoint import load_checkpoint
 from dynmap.model.predictor import Predictor
+from dynmap.projection import back_project
 from dynmap.segments import ground_pixels, pixel_segments
 
 
@@ -156,7 +158,7 @@ def test_segments_average_the_network_p_and_no_segments_gives_it_raw(torch_predi
     assert json.loads((torch_prediction / "summary.json").read_text())["segments"] is True
     assert json.loads((raw_out / "summary.json").read_text())["segments"] is False
     frame = open_dataset(tiny_seq, "semantickitti")[0]
-    plain = Predictor(str(tiny_model), backend="torch", segments=None)
+    plain = Predictor(str(tiny_model), backend="torch", segments=None, knn=None)
     averaged = Predictor(str(tiny_model), backend="torch")
     got = averaged.predict(frame.points, frame.intensity, ordered=True)
     net = plain.predict(frame.points, frame.intensity, ordered=True)
@@ -171,7 +173,18 @@ def test_segments_average_the_network_p_and_no_segments_gives_it_raw(torch_predi
         np.testing.assert_allclose(got.p_image[m], net.p_image[m].mean(), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(got.p_image[labels < 0], net.p_image[labels < 0])
     assert not np.array_equal(got.p, net.p)
+    # points take the mean of their nearest pixels (kNN), not their own pixel's p
+    np.testing.assert_array_equal(got.p, knn_back_project(got.p_image, got.image, frame.points))
+    pixel_only = Predictor(str(tiny_model), backend="torch", knn=None)
+    np.testing.assert_array_equal(
+        pixel_only.predict(frame.points, frame.intensity, ordered=True).p,
+        back_project(got.p_image, got.image.point_pixel, fill=0.0))
     vi, p_window = averaged.predict_view(frame.points, frame.intensity, ordered=True)
-    np.testing.assert_allclose(vi.point_values(p_window), got.p, atol=1e-6)  # the full view
+    np.testing.assert_allclose(averaged.view_point_values(vi, p_window, frame.points), got.p,
+                               atol=1e-6)  # the full view
+    np.testing.assert_allclose(pixel_only.view_point_values(vi, p_window, frame.points),
+                               vi.point_values(p_window))
     with pytest.raises(TypeError, match="SegmentSmoothing"):
         Predictor(str(tiny_model), backend="torch", segments=True)
+    with pytest.raises(TypeError, match="KnnBackProjection"):
+        Predictor(str(tiny_model), backend="torch", knn=True)

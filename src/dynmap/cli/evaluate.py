@@ -57,7 +57,8 @@ def evaluate(
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ) -> None:
     """IoU (static, dynamic, mean) of a model on labelled scans, counted on points (each point
-    gets its pixel's probability, averaged over the scan's segments unless --no-segments;
+    gets the probability of its nearest pixels, averaged over the scan's segments, unless
+    --no-segments: then its own pixel's;
     ignore labels left out), per frame, per distance band, the
     share of each movable class found, and the calibration of p (ECE, reliability diagram),
     into metrics.json and report.md, with Fig. 1 pictures."""

@@ -24,8 +24,9 @@ OPT_MISSING_INTENSITY = typer.Option("error", help="Scans without intensity (PCD
                                      "(with a warning: far too many points come out dynamic).")
 OPT_SEGMENTS = typer.Option(True, "--segments/--no-segments", help="Average p over each "
                             "segment of a scan after the network (ground removed, split at "
-                            "depth jumps), so an object's points agree; --no-segments gives "
-                            "the network's p pixel by pixel.")
+                            "depth jumps), so an object's points agree, and give every point "
+                            "the mean p of its nearest pixels in range (kNN); --no-segments "
+                            "gives the network's p pixel by pixel.")
 OPT_OVERWRITE = typer.Option(False, "--overwrite", help="Replace earlier results in --out "
                              "(without it such a folder is refused, so that runs never mix).")
 OPT_INTENSITY_MEAN = typer.Option(None, help="Replace the model's intensity mean, since "

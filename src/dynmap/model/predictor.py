@@ -6,7 +6,9 @@ scans, for every caller: the mapping pipeline and the Python API on whole 360° 
 (:meth:`Predictor.predict`, points outside the image get p = 0), ``dynmap predict`` /
 ``evaluate`` in a view of the image (:meth:`Predictor.predict_view`, points outside the
 window get NaN). Beams are recovered in one place (:func:`dynmap.projection.scan_rings`).
-No file is written here; the model file is read once.
+After the network, p is averaged over each segment of the scan (:mod:`dynmap.segments`) and
+every point takes the mean p of its nearest pixels in range (:mod:`dynmap.backprojection`);
+both can be switched off. No file is written here; the model file is read once.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dynmap.backprojection import KnnBackProjection, knn_back_project
 from dynmap.model.window import ViewInput, view_input
 from dynmap.projection import (
     RangeImage,
@@ -88,6 +91,9 @@ class Predictor:
         segments: average p over each segment of the scan after the network
             (:mod:`dynmap.segments`; by default with its default settings), or None for the
             network's p pixel by pixel.
+        knn: how points take their p from the pixels (:mod:`dynmap.backprojection`: the mean
+            of the nearest pixels in range, by default RangeNet++'s settings), or None for
+            each point its own pixel's p.
     """
 
     def __init__(self, model: str | Path = "light", *, backend: str = "auto",
@@ -96,7 +102,8 @@ class Predictor:
                  intensity_mean: float | None = None,
                  export_to: str | Path | None = None,
                  missing_intensity: str = "error",
-                 segments: SegmentSmoothing | None = SegmentSmoothing()) -> None:
+                 segments: SegmentSmoothing | None = SegmentSmoothing(),
+                 knn: KnnBackProjection | None = KnnBackProjection()) -> None:
         from dynmap.model.resolve import open_model
 
         if missing_intensity not in ("error", "zeros"):
@@ -109,6 +116,10 @@ class Predictor:
             raise TypeError(f"segments must be SegmentSmoothing settings or None, not "
                             f"{type(segments).__name__}")
         self.segments = segments
+        if knn is not None and not isinstance(knn, KnnBackProjection):
+            raise TypeError(f"knn must be KnnBackProjection settings or None, not "
+                            f"{type(knn).__name__}")
+        self.knn = knn
         if isinstance(sensor, str):
             sensor = get_sensor(sensor)
         self.sensor: SensorModel = sensor or self.model.sensor or HDL64E
@@ -227,8 +238,30 @@ class Predictor:
             with timed(timer, "segments"):
                 p_image = self.smooth(p_image, image)
         with timed(timer, "back-projection"):
-            p = back_project_probability(p_image, image)
+            p = self.point_values(p_image, image, points)
         return ScanResult(p, image, p_image)
+
+    def point_values(self, p_image: np.ndarray, image: RangeImage, points: np.ndarray,
+                     fill: float = 0.0) -> np.ndarray:
+        """(N,) float32 p of every point of ``image`` from the (H, W) ``p_image``: the kNN
+        back-projection (:func:`dynmap.backprojection.knn_back_project`), or each point its
+        own pixel's p without ``knn``; ``fill`` outside the image."""
+        if self.knn is None:
+            return back_project(p_image.astype(np.float32, copy=False), image.point_pixel,
+                                fill=fill)
+        return knn_back_project(p_image, image, points, self.knn, fill=fill)
+
+    def view_point_values(self, vi: ViewInput, p_win: np.ndarray,
+                          points: np.ndarray) -> np.ndarray:
+        """(N,) float32 p of every point from the (H', W') ``p_win`` of
+        :meth:`predict_view` (NaN outside the window): :meth:`point_values` on the whole
+        image, the pixels outside the window taking no part."""
+        if self.knn is None:
+            return vi.point_values(p_win)
+        full = vi.crop.invert(np.asarray(p_win, np.float32), np.nan)
+        p = knn_back_project(full, vi.image, points, self.knn, fill=np.nan)
+        p[vi.point_pixel < 0] = np.nan
+        return p
 
     def predict_view(self, points: np.ndarray, intensity: np.ndarray | None = None,
                      ring: np.ndarray | None = None, ordered: bool | str = False,

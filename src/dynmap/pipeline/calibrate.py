@@ -58,7 +58,7 @@ def held_out_points(model: str | Path, data: str | Path, frames: Sequence[str] |
     for i in ids:
         frame = setup.reader[i]
         vi, p_win = setup.run(frame, view)
-        ps.append(vi.point_values(p_win))
+        ps.append(setup.point_values(frame, vi, p_win))
         ys.append(labeler(frame))
     return np.concatenate(ps), np.concatenate(ys)
 

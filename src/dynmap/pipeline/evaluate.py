@@ -1,9 +1,11 @@
 """``dynmap evaluate``: how well a trained model segments labelled scans (METHOD.md §5).
 
 IoU is computed on **points**, not pixels: each scan is projected, the network predicts a
-probability per pixel (averaged over the scan's segments unless ``segments=False``,
-:mod:`dynmap.segments`), and every point gets the probability of its pixel (back-projection,
-so several points sharing a pixel share its prediction). A point counts as dynamic when
+probability per pixel, and every point gets a probability from the pixels: by default the
+pixels are averaged over the scan's segments (:mod:`dynmap.segments`) and each point takes
+the mean of its nearest pixels in range (:mod:`dynmap.backprojection`); with
+``segments=False`` each point takes its own pixel's (so several points sharing a pixel share
+its prediction). A point counts as dynamic when
 p > 0.5; points labelled 2 (ignore: unlabeled classes, KITTI points outside the camera
 image) are left out; points with no pixel in the view (beyond the vertical field of view, or
 outside the camera window) count as predicted static and are reported.
@@ -111,7 +113,9 @@ class Evaluation(Strict):
     intensity_mean_override: float | None
     sensor: str
     segments: bool = Field(description="p averaged over each scan's segments after the "
-                           "network (dynmap.segments); False: the network's p per pixel.")
+                           "network (dynmap.segments), points given the mean p of their "
+                           "nearest pixels (dynmap.backprojection); False: the network's p "
+                           "per pixel.")
     ordered: bool
     ordered_fallback_scans: int = Field(0, description="Scans whose beams could not be "
                                         "recovered from the point order (e.g. cropped to the "
@@ -257,7 +261,7 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
             frame = setup.reader[i]
             labels = labeler(frame)
             vi, p_win = setup.run(frame, view)
-            p = vi.point_values(p_win)
+            p = setup.point_values(frame, vi, p_win)
             ignored += int((labels == 2).sum())
             tally.add_scan(frame.frame_id, labels, p, np.linalg.norm(frame.points, axis=1),
                            **_frame_classes(frame, labels, box_grow))
@@ -344,8 +348,9 @@ def evaluate_dataset(model: str | Path, data: str | Path, out: str | Path,
         overwrite: replace an earlier evaluation in ``out`` (else refused).
         frames: a file of frame ids (one per line): evaluate only those (e.g. the frames a
             model was not trained on); every listed frame must exist and have labels.
-        segments: average p over each scan's segments after the network (the default, as
-            ``dynmap run`` does); False measures the network's p pixel by pixel.
+        segments: average p over each scan's segments after the network and back-project
+            it by kNN (the default, as ``dynmap run`` does); False measures the network's p
+            pixel by pixel.
 
     Raises:
         DataError: unreadable or unlabelled data, a bad frame list, ``out`` unusable.

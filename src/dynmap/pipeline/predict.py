@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dynmap.backprojection import KnnBackProjection
 from dynmap.io.atomic import atomic_write_bytes, atomic_write_text
 from dynmap.io.frame import Frame
 from dynmap.io.kitti import write_semantic_label
@@ -90,7 +91,8 @@ class InferenceSetup:
 
     @property
     def segments(self) -> bool:
-        """p is averaged over each scan's segments (:mod:`dynmap.segments`)."""
+        """p is averaged over each scan's segments (:mod:`dynmap.segments`) and points take
+        the mean p of their nearest pixels (:mod:`dynmap.backprojection`)."""
         return self.predictor.segments is not None
 
     @property
@@ -102,6 +104,11 @@ class InferenceSetup:
         self.inputs.check(frame)
         return self.predictor.predict_view(frame.points, frame.intensity,
                                            self.beams.rings(frame), view=view)
+
+    def point_values(self, frame: Frame, vi: ViewInput, p_win: np.ndarray) -> np.ndarray:
+        """(N,) float32 p of every point of ``frame`` (NaN outside the window) from
+        :meth:`run`'s output (:meth:`Predictor.view_point_values`)."""
+        return self.predictor.view_point_values(vi, p_win, frame.points)
 
 
 def open_inference(model: str | Path, data: str | Path, format: str = "auto",
@@ -118,15 +125,17 @@ def open_inference(model: str | Path, data: str | Path, format: str = "auto",
     scales differ between sensors): a number, or ``"auto"`` to recompute it on ``data``
     (:func:`data_channel_mean`). ``missing_intensity``: ``error`` (default) or ``zeros`` for
     scans without intensity (:class:`~dynmap.model.predictor.Predictor`). ``segments``:
-    average p over each segment of a scan after the network (:mod:`dynmap.segments`, the
-    default); False gives the network's p pixel by pixel.
+    average p over each segment of a scan after the network (:mod:`dynmap.segments`) and give
+    every point the mean p of its nearest pixels in range (:mod:`dynmap.backprojection`), the
+    default; False gives the network's p pixel by pixel.
     """
     if ordered not in ORDERED_CHOICES:
         raise ValueError(f"ordered must be auto, yes or no, not {ordered!r}")
     predictor = Predictor(model, backend=backend, device=device, threads=threads,
                           sensor=sensor or None, export_to=export_to,
                           missing_intensity=missing_intensity,
-                          segments=SegmentSmoothing() if segments else None)
+                          segments=SegmentSmoothing() if segments else None,
+                          knn=KnnBackProjection() if segments else None)
     fmt = detect_format(data) if format == "auto" else format
     reader = open_dataset(data, fmt, sensor=predictor.sensor)
     setup = InferenceSetup(predictor, reader, fmt,
@@ -269,7 +278,7 @@ def predict_to_file(setup: InferenceSetup, index: int, view: str, out: Path,
         frame = setup.reader[index]
     with timer("predict"):
         vi, p_win = setup.run(frame, view)
-    p = to_file_order(vi.point_values(p_win), frame)
+    p = to_file_order(setup.point_values(frame, vi, p_win), frame)
     with timer("write"):
         save_npy(out / "probabilities" / f"{frame.frame_id}.npy", p.astype(np.float16))
         if also_write is not None:

@@ -49,7 +49,9 @@ class MapRunConfig(Strict):
         "dynmap predict writes them) to use instead of the network.")
     segments: bool = Field(True, description="Average the network's p over each segment of "
                            "a scan (ground removed, split at depth jumps; dynmap.segments) "
-                           "before it goes into the maps; off: p pixel by pixel.")
+                           "and give every point the mean p of its nearest pixels in range "
+                           "(dynmap.backprojection) before it goes into the maps; off: each "
+                           "point its pixel's p.")
     backend: Backend = Field("auto", description="Inference backend: auto, onnx, torch.")
     device: str = Field("cpu", description="Torch device for the torch backend.")
     threads: int | None = Field(None, ge=1, description="Inference threads (None: default).")

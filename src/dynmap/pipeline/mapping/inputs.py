@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from dynmap.backprojection import KnnBackProjection
 from dynmap.classes import semantickitti_to_moving
 from dynmap.errors import DataError
 from dynmap.io.dataset import DatasetReader
@@ -145,7 +146,8 @@ def open_inputs(cfg: MapRunConfig, out: Path, *, network: bool | None = None,
                              device=cfg.device if device is None else device,
                              threads=cfg.threads if threads is None else threads,
                              sensor=sensor, missing_intensity=cfg.missing_intensity,
-                             segments=SegmentSmoothing() if cfg.segments else None)
+                             segments=SegmentSmoothing() if cfg.segments else None,
+                             knn=KnnBackProjection() if cfg.segments else None)
 
         predictor = open_predictor(cfg.model)
         if "intensity" in predictor.channels:
