@@ -14,9 +14,9 @@ point gets their mean p. A point without such a neighbour keeps its own pixel's 
 Where a point's pixel cannot mislead it, it keeps its pixel's p (``everywhere=False``, the
 default): the point gives its pixel its range (it is not hidden behind a nearer one) and no
 neighbour of the pixel (of its 8) lies more than ``cutoff_m`` nearer or farther (the pixel is
-not at a depth jump). That leaves about a third of a real scan's points to search and, on
-the cross-validated real training frames, the same IoU as searching for all (README); it
-keeps the step's cost within what ``dynmap run`` can spend at 10 Hz.
+not at a depth jump). That leaves a quarter to a third of a real scan's points to search
+and, on the cross-validated real training frames, the same IoU as searching for all
+(README); it keeps the step's cost within what ``dynmap run`` can spend at 10 Hz.
 
 Differences from RangeNet++: the cutoff applies to the plain range difference (RangeNet++
 applies it to the weighted one, so its centre pixel always counts, however far behind the
@@ -42,8 +42,8 @@ __all__ = ["KnnBackProjection", "depth_jump_pixels", "depth_jump_pixels_referenc
 
 @dataclass(frozen=True)
 class KnnBackProjection:
-    """Settings of the kNN back-projection (module docstring); the defaults are
-    RangeNet++'s.
+    """Settings of the kNN back-projection (module docstring); ``k``, ``window``, ``sigma``
+    and ``cutoff_m`` default to RangeNet++'s values.
 
     Attributes:
         k: neighbours a point averages over.
