@@ -144,6 +144,10 @@ def test_edge_cases():
         knn_back_project(ones, image, pts[:-1])
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         knn_back_project(ones, image, pts[:, :2])
+    bad = pts.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="1 non-finite rows"):
+        knn_back_project(ones, image, bad)
     for bad in (dict(k=0), dict(window=4), dict(window=0), dict(sigma=0.0),
                 dict(cutoff_m=-1.0)):
         with pytest.raises(ValueError):

@@ -223,6 +223,9 @@ def _checked(values: np.ndarray, image: RangeImage, points: np.ndarray
                          f"{len(point_pixel)}")
     if points.dtype not in (np.float32, np.float64):
         points = points.astype(np.float64)
+    if not np.isfinite(points).all():  # the projection refuses them too
+        raise ValueError(f"points contain {int((~np.isfinite(points)).any(1).sum())} "
+                         "non-finite rows")
     return values, point_pixel, np.ascontiguousarray(points)
 
 
