@@ -241,15 +241,14 @@ class Predictor:
             p = self.point_values(p_image, image, points)
         return ScanResult(p, image, p_image)
 
-    def point_values(self, p_image: np.ndarray, image: RangeImage, points: np.ndarray,
-                     fill: float = 0.0) -> np.ndarray:
+    def point_values(self, p_image: np.ndarray, image: RangeImage,
+                     points: np.ndarray) -> np.ndarray:
         """(N,) float32 p of every point of ``image`` from the (H, W) ``p_image``: the kNN
         back-projection (:func:`dynmap.backprojection.knn_back_project`), or each point its
-        own pixel's p without ``knn``; ``fill`` outside the image."""
+        own pixel's p without ``knn``; 0 outside the image."""
         if self.knn is None:
-            return back_project(p_image.astype(np.float32, copy=False), image.point_pixel,
-                                fill=fill)
-        return knn_back_project(p_image, image, points, self.knn, fill=fill)
+            return back_project_probability(p_image, image)
+        return knn_back_project(p_image, image, points, self.knn, fill=0.0)
 
     def view_point_values(self, vi: ViewInput, p_win: np.ndarray,
                           points: np.ndarray) -> np.ndarray:
