@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -11,12 +12,12 @@ import torch
 from typer.testing import CliRunner
 
 import dynmap.cli.evaluate  # noqa: F401  (registers the command)
-from dynmap.backprojection import knn_back_project_reference
+from dynmap.backprojection import KnnBackProjection, knn_back_project_reference
 from dynmap.cli.app import app
 from dynmap.io.kitti import read_bin, read_object_calib, read_object_labels, read_semantic_label
 from dynmap.model.checkpoint import load_checkpoint
 from dynmap.projection import project_scan, rings_from_scan_order
-from dynmap.segments import smooth_probabilities
+from dynmap.segments import SegmentSmoothing, smooth_probabilities
 from dynmap.sensors import VLP16
 
 
@@ -77,6 +78,9 @@ def test_evaluate_semantickitti_full_view(tiny_model, tiny_seq, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["view"] == "full" and m["scans"] == 4 and m["backend"] == "torch"
     assert m["segments"] is True
+    assert m["post_processing"] == {
+        "segments": dataclasses.asdict(SegmentSmoothing()),
+        "knn": dataclasses.asdict(KnnBackProjection())}
     files = sorted((tiny_seq / "velodyne").glob("*.bin"))
 
     def labels_of(scan, pts):
@@ -100,6 +104,7 @@ def test_evaluate_semantickitti_full_view(tiny_model, tiny_seq, tmp_path):
     assert r.exit_code == 0, r.output
     raw = json.loads((tmp_path / "raw" / "metrics.json").read_text())
     assert raw["segments"] is False
+    assert raw["post_processing"] == {"segments": None, "knn": None}
     assert raw["confusion_matrix"] == _independent_iou(tiny_model, files, labels_of, camera=False,
                                                        segments=False)["cm"]
 

@@ -116,6 +116,10 @@ class Evaluation(Strict):
                            "network (dynmap.segments), points given the mean p of their "
                            "nearest pixels (dynmap.backprojection); False: the network's p "
                            "per pixel.")
+    post_processing: dict | None = Field(None, description="The settings of those two "
+                                         "steps: {segments: {angle_deg, ground_m}, knn: {k, "
+                                         "window, sigma, cutoff_m, everywhere}}, null for a "
+                                         "step that is off.")
     ordered: bool
     ordered_fallback_scans: int = Field(0, description="Scans whose beams could not be "
                                         "recovered from the point order (e.g. cropped to the "
@@ -285,7 +289,8 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
         model=str(lm.path), backend=lm.backend, channels=list(lm.channels),
         means=list(map(float, lm.predictor.means or [])),
         intensity_mean_override=lm.meta.get("intensity_mean_override"),
-        sensor=setup.sensor.name, segments=setup.segments, ordered=setup.ordered,
+        sensor=setup.sensor.name, segments=setup.segments,
+        post_processing=setup.post_processing, ordered=setup.ordered,
         ordered_fallback_scans=setup.beams.fallbacks, data=str(data),
         frames=None if frames is None else str(frames), per_scan=tally.per_scan(),
         false_positive_rate=b.false_positive_rate,

@@ -24,7 +24,7 @@ import io
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +67,13 @@ class MissingInputs:
         self.zero_filled += 1
 
 
+def post_processing_record(predictor: Predictor) -> dict:
+    """``{"segments": ..., "knn": ...}``: the predictor's segment averaging and kNN
+    back-projection settings as plain dicts, None for a step that is off."""
+    return {"segments": None if predictor.segments is None else asdict(predictor.segments),
+            "knn": None if predictor.knn is None else asdict(predictor.knn)}
+
+
 @dataclass
 class InferenceSetup:
     """A predictor and a dataset opened together, agreeing on sensor and projection path."""
@@ -94,6 +101,13 @@ class InferenceSetup:
         """p is averaged over each scan's segments (:mod:`dynmap.segments`) and points take
         the mean p of their nearest pixels (:mod:`dynmap.backprojection`)."""
         return self.predictor.segments is not None
+
+    @property
+    def post_processing(self) -> dict:
+        """The settings of the two steps after the network, as written next to results:
+        ``{"segments": {angle_deg, ground_m} | None, "knn": {k, window, sigma, cutoff_m,
+        everywhere} | None}`` (None: the step is off)."""
+        return post_processing_record(self.predictor)
 
     @property
     def sensor(self) -> SensorModel:
@@ -295,7 +309,8 @@ def inference_summary(setup: InferenceSetup, view: str, scans: int, points: int,
         "channels": list(setup.model.channels), "means": setup.model.predictor.means,
         "intensity_mean_override": setup.model.meta.get("intensity_mean_override"),
         "sensor": setup.sensor.name, "segments": setup.segments,
-        "ordered": setup.ordered, "unordered_fallback_scans": setup.beams.fallbacks,
+        "post_processing": setup.post_processing, "ordered": setup.ordered,
+        "unordered_fallback_scans": setup.beams.fallbacks,
         "scans_without_intensity": setup.inputs.zero_filled,
         "format": setup.format, "view": view, "scans": scans,
         "points": points, "points_without_probability": nan_points, **extra,
