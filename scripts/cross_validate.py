@@ -92,7 +92,22 @@ def _record(scans: int, iou, b) -> dict:
             "recall": {c.name: c.recall for c in b.per_class if c.points},
             "points": {c.name: c.points for c in b.per_class if c.points},
             "objects_found": {c.name: f"{c.objects_detected}/{c.objects}"
-                              for c in b.per_class if c.points}}
+                              for c in b.per_class if c.points},
+            "thresholds": _thresholds(b.thresholds)}
+
+
+#: thresholds on p whose pooled IoU the summary lists (the evaluation has every 0.01)
+SUMMARY_THRESHOLDS = (0.2, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6)
+
+
+def _thresholds(sweep) -> dict | None:
+    """Dynamic IoU at a few thresholds and the best threshold of these frames."""
+    if sweep is None:
+        return None
+    return {"iou_dynamic": {f"{t:g}": sweep.at(t)[1] for t in SUMMARY_THRESHOLDS},
+            "best_threshold": sweep.best_threshold,
+            "best_iou_dynamic": sweep.best_iou_dynamic,
+            "best_iou_static": sweep.best_iou_static}
 
 
 def _fmt(x: float | None) -> str:
@@ -120,6 +135,17 @@ def table(summary: dict) -> str:
               "was not trained on, p averaged over each scan's segments as `dynmap evaluate` "
               "does (the last row: without that step); 'found': share of the class's "
               "labelled points predicted dynamic.", ""]
+    sweeps = [(k, summary[k].get("thresholds")) for k in ("pooled", "pooled_network")]
+    if all(s for _, s in sweeps):
+        lines += ["| pooled dynamic IoU, dynamic where p > | "
+                  + " | ".join(sweeps[0][1]["iou_dynamic"]) + " | best threshold |",
+                  "|" + " --- |" * (len(sweeps[0][1]["iou_dynamic"]) + 2)]
+        for name, sw in sweeps:
+            label = "segments" if name == "pooled" else "the network alone"
+            lines.append(f"| {label} | " + " | ".join(_fmt(v) for v in sw["iou_dynamic"].values())
+                         + f" | {sw['best_threshold']} ({_fmt(sw['best_iou_dynamic'])}) |")
+        lines += ["", "(the best threshold is chosen on these same frames: optimistic for "
+                  "them)", ""]
     return "\n".join(lines)
 
 

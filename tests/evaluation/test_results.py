@@ -108,6 +108,21 @@ def test_summary_matches_point_loops(seed):
     assert b.calibration.count == ref.count.tolist()
     assert b.calibration.ece == pytest.approx(ref.ece())
     assert b.points_without_prediction == int(((lab != 2) & ~has).sum())
+    # IoU by threshold: points without a pixel count as static at every threshold
+    sweep = b.thresholds
+    assert len(sweep.thresholds) == 99 and sweep.at(0.4) == (b.pooled.iou_static,
+                                                            b.pooled.iou_dynamic)
+    for t in (0.05, 0.5, 0.93):
+        pred = np.where(has, p, 0) > np.float32(t)
+        keep = lab != 2
+        tp = int((pred & (lab == 1))[keep].sum())
+        fp = int((pred & (lab == 0))[keep].sum())
+        fn = int((~pred & (lab == 1))[keep].sum())
+        assert sweep.at(t)[1] == pytest.approx(tp / (tp + fp + fn))
+    k = sweep.thresholds.index(sweep.best_threshold)
+    assert sweep.best_iou_dynamic == max(v for v in sweep.iou_dynamic if v is not None)
+    assert sweep.iou_dynamic.index(sweep.best_iou_dynamic) == k
+    assert sweep.best_iou_static == sweep.iou_static[k]
 
 
 def test_merge_equals_one_tally_and_json_round_trip():
@@ -127,12 +142,19 @@ def test_merge_equals_one_tally_and_json_round_trip():
         Breakdown.model_validate({**b.model_dump(), "unknown": 1})
     with pytest.raises(ValueError, match="merged"):
         first.merge(EvaluationTally(threshold=0.3))
+    with pytest.raises(ValueError, match="merged"):
+        first.merge(EvaluationTally(threshold_steps=20))
+    # results written before the sweep existed still load
+    old = b.model_dump()
+    del old["thresholds"]
+    assert Breakdown.model_validate(old).thresholds is None
 
 
 def test_empty_and_unknown_parts():
     t = EvaluationTally()
     b = t.summary()
     assert b.pooled.iou_static is None and b.calibration.ece is None
+    assert b.thresholds.best_threshold is None and set(b.thresholds.iou_dynamic) == {None}
     assert b.static_classes is None and b.objects == [] and b.per_type == []
     assert [r.points for r in b.per_class] == [0] * len(GROUPS)
     # a scan with every p NaN: everything predicted static, nothing calibrated

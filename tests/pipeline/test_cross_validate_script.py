@@ -64,6 +64,13 @@ def test_cross_validation_runs_end_to_end_and_resumes(tiny_kitti, tmp_path):
     assert all(d["segments"] is True for d in ev["datasets"].values())
     assert summary["pooled_network"]["iou_dynamic"] == raw["pooled"]["pooled"]["iou_dynamic"]
     assert "network alone" in (out / "table.md").read_text()
+    sweep = ev["pooled"]["thresholds"]
+    at = dict(zip(sweep["thresholds"], sweep["iou_dynamic"], strict=True))
+    assert summary["pooled"]["thresholds"]["iou_dynamic"]["0.3"] == at[0.3]
+    assert summary["pooled"]["thresholds"]["iou_dynamic"]["0.5"] == \
+        summary["pooled"]["iou_dynamic"]
+    assert summary["pooled"]["thresholds"]["best_threshold"] == sweep["best_threshold"]
+    assert "best threshold" in (out / "table.md").read_text()
     # a rerun trains nothing again
     weights = [(out / f"fold-{k}" / "tiny" / "tiny.pt").read_bytes() for k in (0, 1)]
     assert script.main(argv) == 0

@@ -248,8 +248,11 @@ def test_evaluate_breakdowns_match_plain_computation(tiny_model, tiny_seq, tmp_p
     assert m["definitions"]["calibration"].startswith("over labelled points")
     assert len(ev.figures) == 3 and all((out / f).exists() for f in ev.figures)
     assert png_size(out / "reliability.png")[0] > 600
+    assert png_size(out / "thresholds.png")[0] > 600
+    assert ev.thresholds.at(0.5) == (ev.iou_static, ev.iou_dynamic)
     report = (out / "report.md").read_text()
-    for heading in ("Per frame", "Per class", "Per distance band", "Calibration", "ECE"):
+    for heading in ("Per frame", "Per class", "Per distance band", "Calibration", "ECE",
+                    "IoU by decision threshold"):
         assert heading in report
 
 
@@ -312,6 +315,8 @@ def test_evaluate_several_datasets(tiny_model, tiny_seq, tiny_kitti, tmp_path):
                                                 for m in one.values())
     assert sum(b.points for b in res.pooled.per_band) == total.sum()
     assert (out / "report.md").exists() and (out / "reliability.png").exists()
+    assert (out / "thresholds.png").exists()
+    assert res.pooled.thresholds.at(0.5) == (p.iou_static, p.iou_dynamic)
     assert all(m["figures"] == [] for m in one.values())
 
 

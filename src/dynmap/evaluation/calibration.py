@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dynmap.classes import IGNORE
-from dynmap.evaluation.iou import check_labels
+from dynmap.evaluation.iou import check_labels, check_probabilities
 
 #: Bins of the reliability diagram and the ECE (equal width over p(dynamic)).
 DEFAULT_BINS = 15
@@ -116,14 +116,7 @@ def reliability_counts(labels: np.ndarray, p: np.ndarray,
     if np.shape(labels) != np.shape(p):
         raise ValueError(f"labels {np.shape(labels)} and p {np.shape(p)} differ in shape")
     lab = check_labels(labels)
-    prob = np.asarray(p).ravel()
-    if not np.issubdtype(prob.dtype, np.floating):
-        raise ValueError(f"p must be floating point probabilities, got {prob.dtype}")
-    prob = prob.astype(np.float64)
-    if np.isnan(prob).any():
-        raise ValueError("p contains NaN (leave points without a prediction out)")
-    if prob.size and (prob.min() < 0 or prob.max() > 1):
-        raise ValueError(f"p must lie in [0, 1], found [{prob.min()}, {prob.max()}]")
+    prob = check_probabilities(p, " (leave points without a prediction out)").astype(np.float64)
     keep = lab != IGNORE
     truth = lab[keep]
     prob = prob[keep]

@@ -27,6 +27,19 @@ def check_labels(labels: np.ndarray) -> np.ndarray:
     return lab
 
 
+def check_probabilities(p: np.ndarray, nan_hint: str = "") -> np.ndarray:
+    """Flattened floating-point p(dynamic); ValueError for another dtype, NaN or values
+    outside [0, 1] (``nan_hint`` is added to the NaN message)."""
+    prob = np.asarray(p).ravel()
+    if not np.issubdtype(prob.dtype, np.floating):
+        raise ValueError(f"p must be floating point probabilities, got {prob.dtype}")
+    if np.isnan(prob).any():
+        raise ValueError(f"p contains NaN{nan_hint}")
+    if prob.size and (prob.min() < 0 or prob.max() > 1):
+        raise ValueError(f"p must lie in [0, 1], found [{prob.min()}, {prob.max()}]")
+    return prob
+
+
 def predicted_dynamic(prediction: np.ndarray, threshold: float = 0.5) -> np.ndarray:
     """Flattened bool "predicted dynamic" from probabilities (``p > threshold``) or classes.
 

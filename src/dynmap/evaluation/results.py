@@ -32,6 +32,7 @@ from dynmap.evaluation.breakdown import (
 from dynmap.evaluation.calibration import DEFAULT_BINS, ReliabilityCounts, reliability_counts
 from dynmap.evaluation.iou import confusion_matrix, iou_dynamic, iou_mean, iou_static
 from dynmap.evaluation.objects import GROUPS, MOVABLE_TYPES, SEMANTICKITTI_STATIC_NAMES
+from dynmap.evaluation.thresholds import DEFAULT_STEPS, iou_by_threshold, threshold_counts
 
 #: A KITTI-style object counts as detected when at least this share of its labelled points
 #: is predicted dynamic.
@@ -63,6 +64,10 @@ DEFINITIONS: dict[str, str] = {
                    "by the points per bin; Brier = mean of (p - y)^2",
     "static_classes": "SemanticKITTI only: per static class, the share of its labelled "
                       "points predicted dynamic (where the false positives are)",
+    "thresholds": "the pooled IoU had points been called dynamic where p > t, for t = 0.01, "
+                  "0.02, ..., 0.99 (points without a pixel count as p = 0); best_threshold: "
+                  "the t of the highest dynamic IoU on these frames themselves, so "
+                  "optimistic for them: choose a threshold on other frames",
     "objects": "one row per object with labelled points: KITTI box (grown as the labels "
                "are; a point in two boxes goes to the nearer centre) or SemanticKITTI "
                "instance; range_m = median range of its labelled points",
@@ -164,6 +169,39 @@ class Calibration(Strict):
                    observed_dynamic=[_num(v) for v in rc.observed()])
 
 
+class ThresholdSweep(Strict):
+    """The pooled IoU at every decision threshold (definition: DEFINITIONS['thresholds'])."""
+
+    thresholds: list[float] = Field(description="t = 1/steps, 2/steps, ...; dynamic where "
+                                    "p > t.")
+    iou_static: list[float | None]
+    iou_dynamic: list[float | None]
+    iou_mean: list[float | None]
+    best_threshold: float | None = Field(description="t of the highest dynamic IoU (the "
+                                         "lowest such t on a tie); None: never defined.")
+    best_iou_dynamic: float | None
+    best_iou_static: float | None = Field(description="The static IoU at best_threshold.")
+
+    @classmethod
+    def from_counts(cls, counts: np.ndarray) -> ThresholdSweep:
+        curve = iou_by_threshold(counts)
+        dyn = curve["iou_dynamic"]
+        best = None if np.isnan(dyn).all() else int(np.nanargmax(dyn))
+        return cls(thresholds=curve["thresholds"].tolist(),
+                   iou_static=[_num(v) for v in curve["iou_static"]],
+                   iou_dynamic=[_num(v) for v in dyn],
+                   iou_mean=[_num(v) for v in curve["iou_mean"]],
+                   best_threshold=None if best is None else float(curve["thresholds"][best]),
+                   best_iou_dynamic=None if best is None else _num(dyn[best]),
+                   best_iou_static=None if best is None
+                   else _num(curve["iou_static"][best]))
+
+    def at(self, threshold: float) -> tuple[float | None, float | None]:
+        """(static, dynamic) IoU at the sweep's threshold nearest ``threshold``."""
+        k = int(np.argmin(np.abs(np.asarray(self.thresholds) - threshold)))
+        return self.iou_static[k], self.iou_dynamic[k]
+
+
 class Breakdown(Strict):
     """Everything counted over a set of scans (see DEFINITIONS)."""
 
@@ -175,6 +213,8 @@ class Breakdown(Strict):
     per_type: list[ClassRecall] = Field(description="Types with labelled points.")
     per_band: list[BandIoU]
     calibration: Calibration
+    thresholds: ThresholdSweep | None = Field(None, description="IoU by decision threshold "
+                                              "(None in results written before it existed).")
     static_classes: list[StaticClassFP] | None = Field(
         description="SemanticKITTI static classes with labelled points; None for boxes.")
     objects: list[ObjectFound]
@@ -193,7 +233,8 @@ class EvaluationTally:
     """Counts of one evaluation, added scan by scan (module docstring)."""
 
     def __init__(self, threshold: float = 0.5, bins: int = DEFAULT_BINS,
-                 band_edges: tuple[float, ...] = RANGE_BAND_EDGES) -> None:
+                 band_edges: tuple[float, ...] = RANGE_BAND_EDGES,
+                 threshold_steps: int = DEFAULT_STEPS) -> None:
         self.threshold = threshold
         self.band_edges = tuple(float(e) for e in band_edges)
         self.confusion = np.zeros((2, 2), np.int64)
@@ -202,6 +243,7 @@ class EvaluationTally:
         self.static_classes = np.zeros((len(SEMANTICKITTI_STATIC_NAMES), 2, 2), np.int64)
         self.has_static_classes = False
         self.reliability = ReliabilityCounts.empty(bins)
+        self.by_threshold = np.zeros((threshold_steps, 2), np.int64)
         self.scans: list[tuple[str, np.ndarray]] = []
         self.objects: list[_Object] = []
         self.without_prediction = 0
@@ -235,6 +277,7 @@ class EvaluationTally:
                                         len(self.bands), self.threshold)
         self.reliability = self.reliability + reliability_counts(labels[~lost], p[~lost],
                                                                  self.reliability.bins)
+        self.by_threshold += threshold_counts(labels, pred, len(self.by_threshold))
         if point_type is not None:
             self.types += grouped_confusion(labels, pred, np.asarray(point_type),
                                             len(self.types), self.threshold)
@@ -257,7 +300,8 @@ class EvaluationTally:
 
     def merge(self, other: EvaluationTally) -> None:
         """Add another tally's counts (another dataset, or a parallel worker)."""
-        if other.band_edges != self.band_edges or other.threshold != self.threshold:
+        if (other.band_edges != self.band_edges or other.threshold != self.threshold
+                or other.by_threshold.shape != self.by_threshold.shape):
             raise ValueError("tallies with different bands or thresholds cannot be merged")
         self.confusion += other.confusion
         self.bands += other.bands
@@ -265,6 +309,7 @@ class EvaluationTally:
         self.static_classes += other.static_classes
         self.has_static_classes |= other.has_static_classes
         self.reliability = self.reliability + other.reliability
+        self.by_threshold += other.by_threshold
         self.scans += other.scans
         self.objects += other.objects
         self.without_prediction += other.without_prediction
@@ -330,5 +375,6 @@ class EvaluationTally:
             points_without_prediction=self.without_prediction,
             false_positive_rate=_num(float(recall(fp, tn))), per_class=per_class,
             per_type=per_type, per_band=bands,
-            calibration=Calibration.from_counts(self.reliability), static_classes=static,
+            calibration=Calibration.from_counts(self.reliability),
+            thresholds=ThresholdSweep.from_counts(self.by_threshold), static_classes=static,
             objects=objects)

@@ -29,6 +29,7 @@ Output of one dataset (``OUT``)::
                         true class), per scan, per class/type/band, calibration, objects
     report.md/.html     the tables and pictures
     reliability.png     the reliability diagram
+    thresholds.png      the pooled IoU against the decision threshold on p
     figures/NNNNNN.png  the paper's Fig. 1 for a few frames: camera image (where present)
                         with the points' p and their ground truth, range image, p, truth
     config.yaml         what was evaluated, with which settings
@@ -68,6 +69,7 @@ from dynmap.evaluation.results import (
     ObjectFound,
     ScanIoU,
     StaticClassFP,
+    ThresholdSweep,
 )
 from dynmap.io.atomic import atomic_write_text
 from dynmap.io.frame import Frame
@@ -133,6 +135,9 @@ class Evaluation(Strict):
     per_type: list[ClassRecall]
     per_band: list[BandIoU]
     calibration: Calibration
+    thresholds: ThresholdSweep | None = Field(None, description="The pooled IoU at every "
+                                              "decision threshold (None in results written "
+                                              "before it existed).")
     static_classes: list[StaticClassFP] | None
     objects: list[ObjectFound]
     figures: list[str] = Field(description="Fig. 1 pictures, relative to the folder.")
@@ -295,10 +300,11 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
         frames=None if frames is None else str(frames), per_scan=tally.per_scan(),
         false_positive_rate=b.false_positive_rate,
         per_class=b.per_class, per_type=b.per_type, per_band=b.per_band,
-        calibration=b.calibration, static_classes=b.static_classes, objects=b.objects,
-        figures=figure_files, definitions=DEFINITIONS)
+        calibration=b.calibration, thresholds=b.thresholds, static_classes=b.static_classes,
+        objects=b.objects, figures=figure_files, definitions=DEFINITIONS)
     atomic_write_text(out / "metrics.json", ev.model_dump_json(indent=1))
     _reliability_png(out / "reliability.png", b.calibration, f"{name}: {lm.path.name}")
+    _thresholds_png(out / "thresholds.png", b.thresholds, threshold, f"{name}: {lm.path.name}")
     write_report(out, f"Evaluation of {lm.path.name} on {name}", _dataset_sections(ev))
     return ev, tally
 
@@ -308,6 +314,15 @@ def _reliability_png(path: Path, cal: Calibration, title: str) -> None:
 
     save_reliability_diagram(path, np.array(cal.bin_edges), np.array(cal.count), cal.mean_p,
                              cal.observed_dynamic, cal.ece, title)
+
+
+def _thresholds_png(path: Path, sweep: ThresholdSweep, used: float, title: str) -> None:
+    from dynmap.viz.evaluation import save_threshold_curve
+
+    save_threshold_curve(path, np.array(sweep.thresholds),
+                         {k: getattr(sweep, k) for k in ("iou_static", "iou_dynamic",
+                                                         "iou_mean")},
+                         used, sweep.best_threshold, title)
 
 
 def dataset_name(data: str | Path) -> str:
@@ -484,6 +499,8 @@ def _evaluate_set(items: Mapping[str, tuple[str | Path, Path, str | Path | None]
     atomic_write_text(out / "metrics.json", result.model_dump_json(indent=1))
     _reliability_png(out / "reliability.png", result.pooled.calibration,
                      f"all pooled: {Path(set_model).name}")
+    _thresholds_png(out / "thresholds.png", result.pooled.thresholds, threshold,
+                    f"all pooled: {Path(set_model).name}")
     write_report(out, f"Evaluation of {Path(set_model).name} on {len(results)} "
                       f"{'folds' if per_fold else 'datasets'}", _set_sections(result))
     given_model = PER_FOLD if per_fold else next(iter(items.values()))[0]
@@ -572,11 +589,34 @@ def _calibration_text(cal: Calibration) -> str:
             f"prediction, {cal.bins} equal-width bins over p(dynamic), count-weighted.")
 
 
+#: the thresholds the report's table shows (all of them are in metrics.json)
+_REPORTED_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+def threshold_table(sweep: ThresholdSweep) -> Table:
+    """The pooled IoU at a few thresholds and at the best one of these frames."""
+    rows = []
+    for t in _REPORTED_THRESHOLDS:
+        k = int(np.argmin(np.abs(np.asarray(sweep.thresholds) - t)))
+        rows.append([f"{sweep.thresholds[k]:.2f}", sweep.iou_static[k], sweep.iou_dynamic[k],
+                     sweep.iou_mean[k]])
+    if sweep.best_threshold is not None:
+        k = sweep.thresholds.index(sweep.best_threshold)
+        rows.append([f"best here: {sweep.best_threshold:.2f}", sweep.iou_static[k],
+                     sweep.iou_dynamic[k], sweep.iou_mean[k]])
+    return Table(["threshold", "IoU static", "IoU dynamic", "IoU mean"], rows,
+                 {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
+
+
 def _breakdown_sections(r: Breakdown | Evaluation, prefix: str = "") -> list[Section]:
     out = [Section(f"{prefix}Per class", [DEFINITIONS["per_class"]],
                    [class_table(r.per_class), class_table(r.per_type, "Per type.")]),
            Section(f"{prefix}Per distance band", [DEFINITIONS["per_band"]],
                    [band_table(r.per_band)])]
+    if r.thresholds is not None:
+        out.append(Section(f"{prefix}IoU by decision threshold", [DEFINITIONS["thresholds"]],
+                           [threshold_table(r.thresholds)],
+                           figures=[("thresholds.png", "IoU against the threshold on p")]))
     if r.static_classes:
         out.append(Section(f"{prefix}False positives per static class",
                            [DEFINITIONS["static_classes"]], [_static_table(r.static_classes)]))

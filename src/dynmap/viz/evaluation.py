@@ -1,5 +1,5 @@
-"""Pictures of an evaluation (matplotlib, Agg): the paper's Fig. 1 for a real frame, and the
-reliability diagram of the predicted probabilities.
+"""Pictures of an evaluation (matplotlib, Agg): the paper's Fig. 1 for a real frame, the
+reliability diagram of the predicted probabilities, and the IoU against the decision threshold.
 
 Colours: p(dynamic) uses one sequential map everywhere (``plasma``: 0 dark blue → 1 yellow);
 the ground truth uses the same map's two ends (static = p 0, dynamic = p 1), so prediction and
@@ -177,5 +177,39 @@ def save_reliability_diagram(path: str | Path, edges: np.ndarray, count: np.ndar
     bottom.set_xlabel("predicted p(dynamic)", fontsize=FONT)
     bottom.set_ylabel("points", fontsize=FONT)
     bottom.tick_params(labelsize=FONT - 1)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def save_threshold_curve(path: str | Path, thresholds: np.ndarray,
+                         curves: dict[str, list], used: float,
+                         best: float | None, title: str = "") -> None:
+    """The pooled IoU against the decision threshold on p(dynamic).
+
+    Args:
+        thresholds: (T,) thresholds in (0, 1). curves: name → (T,) IoU (None or NaN where
+            undefined), e.g. ``iou_static``, ``iou_dynamic``, ``iou_mean``.
+        used: the threshold of the reported IoU (a vertical line). best: the threshold of the
+            highest dynamic IoU (a marker; None: none).
+    """
+    plt = _plt()
+    t = np.asarray(thresholds, dtype=np.float64)
+    fig, ax = plt.subplots(figsize=(7.0, 4.6), layout="constrained")
+    colours = {"iou_static": "#6a8fd0", "iou_dynamic": "#d1495b", "iou_mean": "0.35"}
+    for name, values in curves.items():
+        v = np.array([np.nan if x is None else x for x in values], dtype=np.float64)
+        ax.plot(t, v, lw=1.6, color=colours.get(name), label=name.replace("iou_", "IoU "))
+    ax.axvline(used, color="0.5", ls="--", lw=1.0, label=f"threshold used ({used:g})")
+    if best is not None and "iou_dynamic" in curves:
+        k = int(np.argmin(np.abs(t - best)))
+        ax.plot([t[k]], [curves["iou_dynamic"][k]], "o", color="#d1495b", ms=6,
+                label=f"best dynamic here ({best:.2f}, optimistic)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("threshold on p(dynamic): dynamic where p > threshold", fontsize=FONT)
+    ax.set_ylabel("pooled IoU", fontsize=FONT)
+    ax.tick_params(labelsize=FONT - 1)
+    ax.legend(loc="lower center", fontsize=FONT - 1)
+    ax.set_title(title, fontsize=FONT + 1, loc="left")
     fig.savefig(path, dpi=110)
     plt.close(fig)
