@@ -61,6 +61,7 @@ def test_invalid_methods(tiny_seq, tmp_path):
     (["predict", "--ordered", "maybe"], "ordered must be"),
     (["evaluate", "--max-scans", "0"], "max scans must be at least 1"),
     (["evaluate", "--figures", "-1"], "figures must be 0 or more"),
+    (["evaluate", "--threshold", "-0.1"], "threshold -0.1 is not a probability"),
 ])
 def test_nonsense_values_are_refused_before_any_work(args, says, tiny_seq, tmp_path,
                                                      no_work):

@@ -301,7 +301,8 @@ def test_evaluate_several_datasets(tiny_model, tiny_seq, tiny_kitti, tmp_path):
     out = tmp_path / "ev"
     r = CliRunner().invoke(app, ["evaluate", "--model", str(tiny_model), "--data",
                                  str(tiny_seq), "--data", str(tiny_kitti), "--out", str(out),
-                                 "--no-progress", "--threads", "1", "--figures", "0"])
+                                 "--no-progress", "--threads", "1", "--figures", "0",
+                                 "--threshold", "0.3"])
     assert r.exit_code == 0, r.output
     assert "all (pooled)" in r.output and "per distance band" in r.output
     res = EvaluationSet.model_validate_json((out / "metrics.json").read_text())
@@ -316,7 +317,8 @@ def test_evaluate_several_datasets(tiny_model, tiny_seq, tiny_kitti, tmp_path):
     assert sum(b.points for b in res.pooled.per_band) == total.sum()
     assert (out / "report.md").exists() and (out / "reliability.png").exists()
     assert (out / "thresholds.png").exists()
-    assert res.pooled.thresholds.at(0.5) == (p.iou_static, p.iou_dynamic)
+    assert all(e.threshold == 0.3 for e in res.datasets.values())
+    assert res.pooled.thresholds.at(0.3) == (p.iou_static, p.iou_dynamic)
     assert all(m["figures"] == [] for m in one.values())
 
 

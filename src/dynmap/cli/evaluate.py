@@ -49,6 +49,9 @@ def evaluate(
     figures: int = typer.Option(3, help="Fig. 1 pictures per dataset (camera image with p, "
                                 "range image with p, ground truth), frames evenly spread; "
                                 "0 = none."),
+    threshold: float = typer.Option(0.5, help="A point counts as predicted dynamic where "
+                                    "p > threshold (0.5: the argmax of the two classes). "
+                                    "metrics.json has the IoU at every threshold besides."),
     threads: int = OPT_THREADS,
     intensity_mean: str = OPT_INTENSITY_MEAN,
     missing_intensity: str = OPT_MISSING_INTENSITY,
@@ -69,7 +72,7 @@ def evaluate(
                    ordered=ordered, max_scans=max_scans, threads=threads, figures=figures,
                    intensity_mean=parse_intensity_mean(intensity_mean), progress=progress,
                    missing_intensity=missing_intensity, overwrite=overwrite,
-                   segments=segments)
+                   segments=segments, threshold=threshold)
     if frames is not None and len(data) > 1:
         fail("--frames lists the frames of one dataset: give one --data with it")
     try:
