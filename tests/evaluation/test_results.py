@@ -43,7 +43,8 @@ def _tally(scans, first=0, **kw):
 @pytest.mark.parametrize("seed", range(3))
 def test_summary_matches_point_loops(seed):
     scans = _scans(seed)
-    b = _tally(scans, threshold=0.4).summary()
+    tally = _tally(scans, threshold=0.4)
+    b = tally.summary()
     cm = np.zeros((2, 2), int)
     bands = np.zeros((4, 2, 2), int)
     found = np.zeros(T, int)
@@ -123,6 +124,12 @@ def test_summary_matches_point_loops(seed):
     assert sweep.best_iou_dynamic == max(v for v in sweep.iou_dynamic if v is not None)
     assert sweep.iou_dynamic.index(sweep.best_iou_dynamic) == k
     assert sweep.best_iou_static == sweep.iou_static[k]
+    # the bootstrap interval resamples the scans' own confusion matrices
+    from dynmap.evaluation.bootstrap import bootstrap_iou
+
+    ci = bootstrap_iou(np.array([[[s.tn, s.fp], [s.fn, s.tp]] for s in tally.per_scan()]))
+    assert b.interval.scans == len(scans)
+    assert b.interval.iou_dynamic == pytest.approx(list(ci["iou_dynamic"]))
 
 
 def test_merge_equals_one_tally_and_json_round_trip():
@@ -155,6 +162,7 @@ def test_empty_and_unknown_parts():
     b = t.summary()
     assert b.pooled.iou_static is None and b.calibration.ece is None
     assert b.thresholds.best_threshold is None and set(b.thresholds.iou_dynamic) == {None}
+    assert b.interval is None  # no scans to resample
     assert b.static_classes is None and b.objects == [] and b.per_type == []
     assert [r.points for r in b.per_class] == [0] * len(GROUPS)
     # a scan with every p NaN: everything predicted static, nothing calibrated

@@ -251,8 +251,10 @@ def test_evaluate_breakdowns_match_plain_computation(tiny_model, tiny_seq, tmp_p
     assert png_size(out / "thresholds.png")[0] > 600
     assert ev.thresholds.at(0.5) == (ev.iou_static, ev.iou_dynamic)
     report = (out / "report.md").read_text()
+    assert ev.interval.scans == ev.scans
+    assert ev.interval.iou_dynamic[0] <= ev.iou_dynamic <= ev.interval.iou_dynamic[1]
     for heading in ("Per frame", "Per class", "Per distance band", "Calibration", "ECE",
-                    "IoU by decision threshold"):
+                    "IoU by decision threshold", "dynamic 95 % (scans)"):
         assert heading in report
 
 

@@ -22,6 +22,7 @@ from pydantic import Field
 
 from dynmap.classes import DYNAMIC, IGNORE
 from dynmap.config import Strict
+from dynmap.evaluation.bootstrap import DEFAULT_CONFIDENCE, DEFAULT_RESAMPLES, bootstrap_iou
 from dynmap.evaluation.breakdown import (
     RANGE_BAND_EDGES,
     band_names,
@@ -68,6 +69,11 @@ DEFINITIONS: dict[str, str] = {
                   "0.02, ..., 0.99 (points without a pixel count as p = 0); best_threshold: "
                   "the t of the highest dynamic IoU on these frames themselves, so "
                   "optimistic for them: choose a threshold on other frames",
+    "interval": "percentile bootstrap over scans: the measured scans drawn with replacement "
+                f"({DEFAULT_RESAMPLES} times), their confusion matrices added up, the "
+                f"{DEFAULT_CONFIDENCE:.0%} interval of the resulting pooled IoUs; how much "
+                "the figure depends on which scans were measured (rough, and narrow, with "
+                "few scans; one scan gives a point)",
     "objects": "one row per object with labelled points: KITTI box (grown as the labels "
                "are; a point in two boxes goes to the nearer centre) or SemanticKITTI "
                "instance; range_m = median range of its labelled points",
@@ -169,6 +175,24 @@ class Calibration(Strict):
                    observed_dynamic=[_num(v) for v in rc.observed()])
 
 
+class IoUInterval(Strict):
+    """Bootstrap interval of the pooled IoUs (definition: DEFINITIONS['interval'])."""
+
+    confidence: float = Field(description="e.g. 0.95.")
+    resamples: int
+    scans: int = Field(description="Scans resampled.")
+    iou_static: list[float | None] = Field(description="[low, high].")
+    iou_dynamic: list[float | None] = Field(description="[low, high].")
+    iou_mean: list[float | None] = Field(description="[low, high].")
+
+    @classmethod
+    def from_scans(cls, confusions: np.ndarray) -> IoUInterval:
+        ci = bootstrap_iou(confusions)
+        return cls(confidence=DEFAULT_CONFIDENCE, resamples=DEFAULT_RESAMPLES,
+                   scans=len(confusions),
+                   **{k: [_num(lo), _num(hi)] for k, (lo, hi) in ci.items()})
+
+
 class ThresholdSweep(Strict):
     """The pooled IoU at every decision threshold (definition: DEFINITIONS['thresholds'])."""
 
@@ -215,6 +239,9 @@ class Breakdown(Strict):
     calibration: Calibration
     thresholds: ThresholdSweep | None = Field(None, description="IoU by decision threshold "
                                               "(None in results written before it existed).")
+    interval: IoUInterval | None = Field(None, description="Bootstrap interval of the pooled "
+                                         "IoUs over scans (None: no scans, or results "
+                                         "written before it existed).")
     static_classes: list[StaticClassFP] | None = Field(
         description="SemanticKITTI static classes with labelled points; None for boxes.")
     objects: list[ObjectFound]
@@ -376,5 +403,7 @@ class EvaluationTally:
             false_positive_rate=_num(float(recall(fp, tn))), per_class=per_class,
             per_type=per_type, per_band=bands,
             calibration=Calibration.from_counts(self.reliability),
-            thresholds=ThresholdSweep.from_counts(self.by_threshold), static_classes=static,
+            thresholds=ThresholdSweep.from_counts(self.by_threshold),
+            interval=IoUInterval.from_scans(np.array([cm for _, cm in self.scans]))
+            if self.scans else None, static_classes=static,
             objects=objects)

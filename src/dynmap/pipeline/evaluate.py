@@ -66,6 +66,7 @@ from dynmap.evaluation.results import (
     Calibration,
     ClassRecall,
     EvaluationTally,
+    IoUInterval,
     ObjectFound,
     ScanIoU,
     StaticClassFP,
@@ -138,6 +139,8 @@ class Evaluation(Strict):
     thresholds: ThresholdSweep | None = Field(None, description="The pooled IoU at every "
                                               "decision threshold (None in results written "
                                               "before it existed).")
+    interval: IoUInterval | None = Field(None, description="Bootstrap interval of the "
+                                         "pooled IoUs over the scans.")
     static_classes: list[StaticClassFP] | None
     objects: list[ObjectFound]
     figures: list[str] = Field(description="Fig. 1 pictures, relative to the folder.")
@@ -300,7 +303,8 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
         frames=None if frames is None else str(frames), per_scan=tally.per_scan(),
         false_positive_rate=b.false_positive_rate,
         per_class=b.per_class, per_type=b.per_type, per_band=b.per_band,
-        calibration=b.calibration, thresholds=b.thresholds, static_classes=b.static_classes,
+        calibration=b.calibration, thresholds=b.thresholds, interval=b.interval,
+        static_classes=b.static_classes,
         objects=b.objects, figures=figure_files, definitions=DEFINITIONS)
     atomic_write_text(out / "metrics.json", ev.model_dump_json(indent=1))
     _reliability_png(out / "reliability.png", b.calibration, f"{name}: {lm.path.name}")
@@ -524,6 +528,14 @@ def _share(x: float | None) -> float | None:
     return None if x is None else 100 * x
 
 
+def _interval_text(interval: IoUInterval | None) -> str | None:
+    """'low–high' of the dynamic IoU's bootstrap interval; None: none."""
+    if interval is None or None in interval.iou_dynamic:
+        return None
+    lo, hi = interval.iou_dynamic
+    return f"{lo:.3f}–{hi:.3f}"
+
+
 def pooled_table(rows: list[tuple[str, int | None, Breakdown | Evaluation]]) -> Table:
     """One row per (name, scans, results): pooled IoU, false-positive rate, ECE."""
     out = []
@@ -531,9 +543,10 @@ def pooled_table(rows: list[tuple[str, int | None, Breakdown | Evaluation]]) -> 
         pooled = r.pooled if isinstance(r, Breakdown) else r
         cal = r.calibration
         out.append([name, scans, r.points_evaluated, pooled.iou_static, pooled.iou_dynamic,
-                    pooled.iou_mean, _share(r.false_positive_rate), cal.ece, cal.brier])
-    return Table(["data", "scans", "points", "IoU static", "IoU dynamic", "IoU mean",
-                  "FP rate %", "ECE", "Brier"], out,
+                    _interval_text(r.interval), pooled.iou_mean,
+                    _share(r.false_positive_rate), cal.ece, cal.brier])
+    return Table(["data", "scans", "points", "IoU static", "IoU dynamic",
+                  "dynamic 95 % (scans)", "IoU mean", "FP rate %", "ECE", "Brier"], out,
                  {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU,
                   "FP rate %": "{:.2f}", "ECE": _IOU, "Brier": _IOU})
 
@@ -628,7 +641,8 @@ def _dataset_sections(ev: Evaluation) -> list[Section]:
         f"`{ev.model}` ({ev.backend}, channels {', '.join(ev.channels)}) on `{ev.data}` "
         f"({ev.format}, {ev.view} view, labels from {ev.label_source}); "
         f"{ev.points_ignored:,} points ignored, {ev.points_without_pixel:,} labelled points "
-        "without a pixel (counted static).", DEFINITIONS["pooled"]],
+        "without a pixel (counted static).", DEFINITIONS["pooled"],
+        f"Dynamic 95 % (scans): {DEFINITIONS['interval']}."],
         [pooled_table([(ev.name, ev.scans, ev)])]),
         Section("Per frame", [], [scan_table(ev.per_scan)])]
     secs += _breakdown_sections(ev)
@@ -648,7 +662,9 @@ def _set_sections(res: EvaluationSet) -> list[Section]:
     rows = [(n, e.scans, e) for n, e in res.datasets.items()]
     rows.append(("all (pooled)", sum(e.scans for e in res.datasets.values()), res.pooled))
     secs = [Section("Pooled", [f"`{res.model}`; every dataset's own report is in its folder.",
-                               DEFINITIONS["pooled"]], [pooled_table(rows)])]
+                               DEFINITIONS["pooled"],
+                               f"Dynamic 95 % (scans): {DEFINITIONS['interval']}."],
+                    [pooled_table(rows)])]
     for name, ev in res.datasets.items():
         secs.append(Section(f"{name}: per class and band", [],
                             [class_table(ev.per_class), band_table(ev.per_band)]))
