@@ -194,7 +194,7 @@ def save_threshold_curve(path: str | Path, thresholds: np.ndarray,
     """
     plt = _plt()
     t = np.asarray(thresholds, dtype=np.float64)
-    fig, ax = plt.subplots(figsize=(7.0, 4.6), layout="constrained")
+    fig, ax = plt.subplots(figsize=(9.5, 4.6), layout="constrained")
     colours = {"iou_static": "#6a8fd0", "iou_dynamic": "#d1495b", "iou_mean": "0.35"}
     for name, values in curves.items():
         v = np.array([np.nan if x is None else x for x in values], dtype=np.float64)
@@ -209,7 +209,8 @@ def save_threshold_curve(path: str | Path, thresholds: np.ndarray,
     ax.set_xlabel("threshold on p(dynamic): dynamic where p > threshold", fontsize=FONT)
     ax.set_ylabel("pooled IoU", fontsize=FONT)
     ax.tick_params(labelsize=FONT - 1)
-    ax.legend(loc="lower center", fontsize=FONT - 1)
+    # outside the axes: the curves use the whole of [0, 1]
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=FONT - 1, frameon=False)
     ax.set_title(title, fontsize=FONT + 1, loc="left")
     fig.savefig(path, dpi=110)
     plt.close(fig)
