@@ -93,7 +93,9 @@ def _record(scans: int, iou, b) -> dict:
             "points": {c.name: c.points for c in b.per_class if c.points},
             "objects_found": {c.name: f"{c.objects_detected}/{c.objects}"
                               for c in b.per_class if c.points},
-            "thresholds": _thresholds(b.thresholds)}
+            "thresholds": _thresholds(b.thresholds),
+            # 95 % bootstrap interval over the scans (dynmap.evaluation.bootstrap)
+            "interval_dynamic": None if b.interval is None else b.interval.iou_dynamic}
 
 
 #: thresholds on p whose pooled IoU the summary lists (the evaluation has every 0.01)
@@ -123,7 +125,11 @@ def table(summary: dict) -> str:
 
     def row(name: str, frames: str, r: dict) -> str:
         found = [_fmt(r["recall"].get(c)) for c in classes]
-        return (f"| {name} | {frames} | {_fmt(r['iou_static'])} | {_fmt(r['iou_dynamic'])} | "
+        dynamic = _fmt(r["iou_dynamic"])
+        lo, hi = r.get("interval_dynamic") or (None, None)
+        if lo is not None and hi is not None:
+            dynamic += f" ({lo:.3f}–{hi:.3f})"
+        return (f"| {name} | {frames} | {_fmt(r['iou_static'])} | {dynamic} | "
                 f"{_fmt(r['ece'])} | " + " | ".join(found) + " |")
 
     for name, r in summary["folds"].items():
@@ -133,8 +139,9 @@ def table(summary: dict) -> str:
                      f"{summary['pooled_network']['scans']} frames", summary["pooled_network"]))
     lines += ["", "IoU on points (dynamic where p > 0.5) of each fold's model on the frames it "
               "was not trained on, p averaged over each scan's segments as `dynmap evaluate` "
-              "does (the last row: without that step); 'found': share of the class's "
-              "labelled points predicted dynamic.", ""]
+              "does (the last row: without that step); in brackets the 95 % bootstrap "
+              "interval over the frames; 'found': share of the class's labelled points "
+              "predicted dynamic.", ""]
     sweeps = [(k, summary[k].get("thresholds")) for k in ("pooled", "pooled_network")]
     if all(s for _, s in sweeps):
         lines += ["| pooled dynamic IoU, dynamic where p > | "

@@ -71,6 +71,7 @@ def test_cross_validation_runs_end_to_end_and_resumes(tiny_kitti, tmp_path):
         summary["pooled"]["iou_dynamic"]
     assert summary["pooled"]["thresholds"]["best_threshold"] == sweep["best_threshold"]
     assert "best threshold" in (out / "table.md").read_text()
+    assert summary["pooled"]["interval_dynamic"] == ev["pooled"]["interval"]["iou_dynamic"]
     # a rerun trains nothing again
     weights = [(out / f"fold-{k}" / "tiny" / "tiny.pt").read_bytes() for k in (0, 1)]
     assert script.main(argv) == 0
