@@ -74,6 +74,10 @@ def test_used_out_is_refused_unless_overwrite(name, tiny_seq, tiny_model, tmp_pa
     out = tmp_path / name
     first = _run(*_args(name, tiny_seq, tiny_model, out))
     assert first.exit_code == 0, first.output
+    if name == "evaluate":  # everything it writes is what --overwrite replaces
+        from dynmap.pipeline.outdir import EVALUATE_OUTPUTS
+
+        assert {p.name for p in out.iterdir()} <= set(EVALUATE_OUTPUTS)
     # a file of an earlier, longer run
     stale = out / ("figures" if name == "evaluate" else "probabilities") / "999999.npy"
     stale.parent.mkdir(exist_ok=True)

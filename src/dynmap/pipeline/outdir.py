@@ -29,8 +29,8 @@ MAP_RUN_OUTPUTS = ("config.yaml", "metrics.json", "comparison.md", "comparison.c
 #: what ``dynmap predict`` writes
 PREDICT_OUTPUTS = ("probabilities", "labels", "pictures", "summary.json", "model.onnx")
 #: what ``dynmap evaluate`` writes (with several datasets also one folder per dataset)
-EVALUATE_OUTPUTS = ("metrics.json", "report.md", "report.html", "reliability.png", "figures",
-                    "config.yaml", "model.onnx")
+EVALUATE_OUTPUTS = ("metrics.json", "report.md", "report.html", "reliability.png",
+                    "thresholds.png", "figures", "config.yaml", "model.onnx")
 
 
 def _check_writable(folder: Path, what: str) -> None:
