@@ -78,3 +78,20 @@ def test_input_errors():
         confusion_matrix(np.array([0.0]), np.array([0.2]))
     with pytest.raises(ValueError, match=r"\(2, 2\)"):
         iou_static(np.zeros((3, 3)))
+
+
+def test_iou_arrays_match_the_scalar_functions():
+    from dynmap.evaluation.iou import iou_arrays
+
+    rng = np.random.default_rng(0)
+    cms = rng.integers(0, 20, (3, 5, 2, 2))
+    cms[0, 0] = 0                      # nothing at all: every IoU undefined
+    cms[0, 1] = [[7, 0], [0, 0]]       # no dynamic point, none predicted: dynamic undefined
+    got = iou_arrays(cms)
+    for name, f in (("iou_static", iou_static), ("iou_dynamic", iou_dynamic),
+                    ("iou_mean", iou_mean)):
+        assert got[name].shape == (3, 5)
+        ref = np.array([[f(cm) for cm in row] for row in cms])
+        np.testing.assert_allclose(got[name], ref, rtol=1e-12, equal_nan=True)
+    with pytest.raises(ValueError, match="2, 2"):
+        iou_arrays(np.zeros((3, 4)))

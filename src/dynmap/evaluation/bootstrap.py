@@ -16,21 +16,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from dynmap.evaluation.iou import iou_arrays
+
 #: Defaults of :func:`bootstrap_iou`.
 DEFAULT_RESAMPLES = 2000
 DEFAULT_CONFIDENCE = 0.95
-
-
-def _iou_columns(sums: np.ndarray) -> dict[str, np.ndarray]:
-    """IoUs of (R, 4) summed [TN, FP, FN, TP] rows (NaN where undefined)."""
-    tn, fp, fn, tp = (sums[:, i].astype(np.float64) for i in range(4))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        stat = np.where(tn + fp + fn > 0, tn / (tn + fp + fn), np.nan)
-        dyn = np.where(tp + fp + fn > 0, tp / (tp + fp + fn), np.nan)
-    both = np.stack([stat, dyn])
-    defined = (~np.isnan(both)).sum(0)
-    mean = np.where(defined > 0, np.nansum(both, 0) / np.maximum(defined, 1), np.nan)
-    return {"iou_static": stat, "iou_dynamic": dyn, "iou_mean": mean}
 
 
 def resampled_ious(confusions: np.ndarray, draws: np.ndarray) -> dict[str, np.ndarray]:
@@ -49,7 +39,7 @@ def resampled_ious(confusions: np.ndarray, draws: np.ndarray) -> dict[str, np.nd
     w = np.asarray(draws, np.int64)
     if w.ndim != 2 or w.shape[1] != len(cms):
         raise ValueError(f"draws must be (R, {len(cms)}), got {w.shape}")
-    return _iou_columns(w @ cms.reshape(len(cms), 4))
+    return iou_arrays((w @ cms.reshape(len(cms), 4)).reshape(len(w), 2, 2))
 
 
 def bootstrap_iou(confusions: np.ndarray, resamples: int = DEFAULT_RESAMPLES,

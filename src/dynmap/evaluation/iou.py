@@ -111,6 +111,29 @@ def iou_mean(cm: np.ndarray) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def iou_arrays(confusions: np.ndarray) -> dict[str, np.ndarray]:
+    """The IoUs of a stack of confusion matrices at once.
+
+    Args:
+        confusions: (..., 2, 2) counts [[TN, FP], [FN, TP]].
+
+    Returns:
+        ``iou_static``, ``iou_dynamic``, ``iou_mean``: (...) float64, NaN where undefined
+        (the mean over the defined ones, as :func:`iou_mean`).
+    """
+    cm = np.asarray(confusions, np.float64)
+    if cm.shape[-2:] != (2, 2):
+        raise ValueError(f"confusion matrices must be (..., 2, 2), got {cm.shape}")
+    tn, fp, fn, tp = cm[..., 0, 0], cm[..., 0, 1], cm[..., 1, 0], cm[..., 1, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        stat = np.where(tn + fp + fn > 0, tn / (tn + fp + fn), np.nan)
+        dyn = np.where(tp + fp + fn > 0, tp / (tp + fp + fn), np.nan)
+    both = np.stack([stat, dyn])
+    defined = (~np.isnan(both)).sum(0)
+    mean = np.where(defined > 0, np.nansum(both, 0) / np.maximum(defined, 1), np.nan)
+    return {"iou_static": stat, "iou_dynamic": dyn, "iou_mean": mean}
+
+
 class IoUAccumulator:
     """Sums confusion matrices over scans: ``acc.add(labels, p)`` per scan, then read IoUs."""
 

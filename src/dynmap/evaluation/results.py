@@ -220,9 +220,13 @@ class ThresholdSweep(Strict):
                    best_iou_static=None if best is None
                    else _num(curve["iou_static"][best]))
 
+    def index(self, threshold: float) -> int:
+        """Index of the sweep's threshold nearest ``threshold``."""
+        return int(np.argmin(np.abs(np.asarray(self.thresholds) - threshold)))
+
     def at(self, threshold: float) -> tuple[float | None, float | None]:
         """(static, dynamic) IoU at the sweep's threshold nearest ``threshold``."""
-        k = int(np.argmin(np.abs(np.asarray(self.thresholds) - threshold)))
+        k = self.index(threshold)
         return self.iou_static[k], self.iou_dynamic[k]
 
 

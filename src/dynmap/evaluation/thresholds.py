@@ -19,13 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from dynmap.classes import IGNORE
-from dynmap.evaluation.iou import (
-    check_labels,
-    check_probabilities,
-    iou_dynamic,
-    iou_mean,
-    iou_static,
-)
+from dynmap.evaluation.iou import check_labels, check_probabilities, iou_arrays
 
 #: Bins of p for the threshold sweep: thresholds 0.01, 0.02, …, 0.99.
 DEFAULT_STEPS = 100
@@ -88,9 +82,5 @@ def iou_by_threshold(counts: np.ndarray) -> dict[str, np.ndarray]:
         ``thresholds`` (steps − 1,) float64 and ``iou_static``, ``iou_dynamic``,
         ``iou_mean`` (steps − 1,) float64 (NaN where undefined).
     """
-    cms = confusion_by_threshold(counts)
-    steps = len(counts)
-    return {"thresholds": np.arange(1, steps, dtype=np.float64) / steps,
-            "iou_static": np.array([iou_static(cm) for cm in cms]),
-            "iou_dynamic": np.array([iou_dynamic(cm) for cm in cms]),
-            "iou_mean": np.array([iou_mean(cm) for cm in cms])}
+    return {"thresholds": threshold_edges(len(counts))[1:-1],
+            **iou_arrays(confusion_by_threshold(counts))}

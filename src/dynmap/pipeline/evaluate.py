@@ -326,7 +326,8 @@ def _thresholds_png(path: Path, sweep: ThresholdSweep, used: float, title: str) 
     save_threshold_curve(path, np.array(sweep.thresholds),
                          {k: getattr(sweep, k) for k in ("iou_static", "iou_dynamic",
                                                          "iou_mean")},
-                         used, sweep.best_threshold, title)
+                         used, None if sweep.best_threshold is None
+                         else (sweep.best_threshold, sweep.best_iou_dynamic), title)
 
 
 def dataset_name(data: str | Path) -> str:
@@ -528,6 +529,10 @@ def _share(x: float | None) -> float | None:
     return None if x is None else 100 * x
 
 
+#: what the pooled table's interval column is
+_INTERVAL_NOTE = f"Dynamic 95 % (scans): {DEFINITIONS['interval']}."
+
+
 def _interval_text(interval: IoUInterval | None) -> str | None:
     """'low–high' of the dynamic IoU's bootstrap interval; None: none."""
     if interval is None or None in interval.iou_dynamic:
@@ -608,15 +613,13 @@ _REPORTED_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
 def threshold_table(sweep: ThresholdSweep) -> Table:
     """The pooled IoU at a few thresholds and at the best one of these frames."""
-    rows = []
-    for t in _REPORTED_THRESHOLDS:
-        k = int(np.argmin(np.abs(np.asarray(sweep.thresholds) - t)))
-        rows.append([f"{sweep.thresholds[k]:.2f}", sweep.iou_static[k], sweep.iou_dynamic[k],
-                     sweep.iou_mean[k]])
+    marks = [(f"{t:.2f}", t) for t in _REPORTED_THRESHOLDS]
     if sweep.best_threshold is not None:
-        k = sweep.thresholds.index(sweep.best_threshold)
-        rows.append([f"best here: {sweep.best_threshold:.2f}", sweep.iou_static[k],
-                     sweep.iou_dynamic[k], sweep.iou_mean[k]])
+        marks.append((f"best here: {sweep.best_threshold:.2f}", sweep.best_threshold))
+    rows = []
+    for name, t in marks:
+        k = sweep.index(t)
+        rows.append([name, sweep.iou_static[k], sweep.iou_dynamic[k], sweep.iou_mean[k]])
     return Table(["threshold", "IoU static", "IoU dynamic", "IoU mean"], rows,
                  {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
 
@@ -641,8 +644,7 @@ def _dataset_sections(ev: Evaluation) -> list[Section]:
         f"`{ev.model}` ({ev.backend}, channels {', '.join(ev.channels)}) on `{ev.data}` "
         f"({ev.format}, {ev.view} view, labels from {ev.label_source}); "
         f"{ev.points_ignored:,} points ignored, {ev.points_without_pixel:,} labelled points "
-        "without a pixel (counted static).", DEFINITIONS["pooled"],
-        f"Dynamic 95 % (scans): {DEFINITIONS['interval']}."],
+        "without a pixel (counted static).", DEFINITIONS["pooled"], _INTERVAL_NOTE],
         [pooled_table([(ev.name, ev.scans, ev)])]),
         Section("Per frame", [], [scan_table(ev.per_scan)])]
     secs += _breakdown_sections(ev)
@@ -662,8 +664,7 @@ def _set_sections(res: EvaluationSet) -> list[Section]:
     rows = [(n, e.scans, e) for n, e in res.datasets.items()]
     rows.append(("all (pooled)", sum(e.scans for e in res.datasets.values()), res.pooled))
     secs = [Section("Pooled", [f"`{res.model}`; every dataset's own report is in its folder.",
-                               DEFINITIONS["pooled"],
-                               f"Dynamic 95 % (scans): {DEFINITIONS['interval']}."],
+                               DEFINITIONS["pooled"], _INTERVAL_NOTE],
                     [pooled_table(rows)])]
     for name, ev in res.datasets.items():
         secs.append(Section(f"{name}: per class and band", [],

@@ -183,14 +183,14 @@ def save_reliability_diagram(path: str | Path, edges: np.ndarray, count: np.ndar
 
 def save_threshold_curve(path: str | Path, thresholds: np.ndarray,
                          curves: dict[str, list], used: float,
-                         best: float | None, title: str = "") -> None:
+                         best: tuple[float, float] | None, title: str = "") -> None:
     """The pooled IoU against the decision threshold on p(dynamic).
 
     Args:
         thresholds: (T,) thresholds in (0, 1). curves: name → (T,) IoU (None or NaN where
             undefined), e.g. ``iou_static``, ``iou_dynamic``, ``iou_mean``.
-        used: the threshold of the reported IoU (a vertical line). best: the threshold of the
-            highest dynamic IoU (a marker; None: none).
+        used: the threshold of the reported IoU (a vertical line). best: (threshold, IoU)
+            of the highest dynamic IoU (a marker; None: none).
     """
     plt = _plt()
     t = np.asarray(thresholds, dtype=np.float64)
@@ -200,10 +200,9 @@ def save_threshold_curve(path: str | Path, thresholds: np.ndarray,
         v = np.array([np.nan if x is None else x for x in values], dtype=np.float64)
         ax.plot(t, v, lw=1.6, color=colours.get(name), label=name.replace("iou_", "IoU "))
     ax.axvline(used, color="0.5", ls="--", lw=1.0, label=f"threshold used ({used:g})")
-    if best is not None and "iou_dynamic" in curves:
-        k = int(np.argmin(np.abs(t - best)))
-        ax.plot([t[k]], [curves["iou_dynamic"][k]], "o", color="#d1495b", ms=6,
-                label=f"best dynamic here ({best:.2f}, optimistic)")
+    if best is not None:
+        ax.plot([best[0]], [best[1]], "o", color="#d1495b", ms=6,
+                label=f"best dynamic here ({best[0]:.2f}, optimistic)")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_xlabel("threshold on p(dynamic): dynamic where p > threshold", fontsize=FONT)
