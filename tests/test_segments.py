@@ -17,6 +17,8 @@ from dynmap.segments import (
     join_test,
     pixel_segments,
     pixel_segments_reference,
+    segment_extents,
+    segment_extents_reference,
     segment_mean,
     smooth_probabilities,
 )
@@ -114,6 +116,38 @@ def test_segment_mean_against_a_loop():
         segment_mean(p, labels[:, :3])
 
 
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_segment_extents_equal_the_numpy_reference(seed, dtype):
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(1, 9)), int(rng.integers(1, 14))
+    xyz, node = _blocky_image(rng, h, w)
+    xyz = xyz.astype(dtype)
+    labels = pixel_segments(xyz, node, 5.0)
+    got = segment_extents(xyz, labels)
+    want = segment_extents_reference(xyz, labels)
+    assert got.shape == (labels.max() + 1, 2)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_segment_extent_edge_cases():
+    # a single-pixel segment has no size; pixels outside every segment are ignored, NaN too
+    xyz = np.array([[[3.0, 4.0, 1.0], [np.nan, np.nan, np.nan], [0.0, 0.0, -1.0]]])
+    np.testing.assert_array_equal(segment_extents(xyz, np.array([[0, -1, 0]])), [[5.0, 2.0]])
+    np.testing.assert_array_equal(segment_extents(xyz[:, :1], np.array([[0]])), [[0.0, 0.0]])
+    assert segment_extents(xyz, np.full((1, 3), -1)).shape == (0, 2)
+    assert segment_extents(np.zeros((0, 0, 3)), np.zeros((0, 0), int)).shape == (0, 2)
+    with pytest.raises(ValueError, match="non-finite"):
+        segment_extents(xyz, np.array([[0, 0, 0]]))
+    with pytest.raises(ValueError, match=r"\(H, W\) segments"):
+        segment_extents(xyz, np.zeros((2, 3), int))
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="max_length_m"):
+            SegmentSmoothing(max_length_m=bad)
+        with pytest.raises(ValueError, match="max_height_m"):
+            SegmentSmoothing(max_height_m=bad)
+
+
 def _scene():
     """A room, its ground, one car 8 m ahead (HDL-64E): points, classes, image."""
     car = Box(8.0, 0.0, 0.3, 4.2, 1.8, 1.5, CAR)
@@ -174,3 +208,36 @@ def test_ground_kernel_equals_the_numpy_reference(seed):
         assert (got != want).sum() <= max(1, image.valid.sum() // 10_000)
     empty = project_scan(np.zeros((0, 3), np.float32), None, HDL64E)
     assert not ground_pixels(empty, MOUNT, 0.1).any()
+
+
+def test_segments_larger_than_a_vehicle_keep_their_own_p():
+    image, pixel_cls = _scene()
+    rng = np.random.default_rng(1)
+    # the room's walls (20 m across, some metres high) get scattered p, the car two values
+    p = np.where(pixel_cls == CAR, rng.choice([0.2, 0.95], image.shape),
+                 rng.uniform(0.0, 0.9, image.shape)).astype(np.float32)
+    ground = ground_pixels(image, MOUNT, 0.1)
+    labels = pixel_segments(image.xyz, image.valid & ~ground, 5.0)
+    size = segment_extents(image.xyz, labels)
+    car_label = np.bincount(labels[(pixel_cls == CAR) & ~ground]).argmax()
+    wall_label = np.bincount(labels[(pixel_cls == WALL) & ~ground]).argmax()
+    assert size[car_label, 0] < 4.2 + 1.8 + 0.5 and size[car_label, 1] < 1.6
+    assert size[wall_label, 0] > 20.0
+    plain = smooth_probabilities(p, image, MOUNT, SegmentSmoothing())
+    capped = smooth_probabilities(p, image, MOUNT, SegmentSmoothing(max_length_m=10.0))
+    car, wall = labels == car_label, labels == wall_label
+    np.testing.assert_array_equal(capped[car], plain[car])  # the car is averaged as before
+    assert np.ptp(plain[wall]) < 1e-6
+    np.testing.assert_array_equal(capped[wall], p[wall])  # the wall keeps its pixels' p
+    # every segment at most the limits is averaged, every larger one is not
+    for cap in (SegmentSmoothing(max_length_m=8.0), SegmentSmoothing(max_height_m=1.0),
+                SegmentSmoothing(max_length_m=8.0, max_height_m=1.0)):
+        out = smooth_probabilities(p, image, MOUNT, cap)
+        big = np.zeros(len(size), bool)
+        if cap.max_length_m is not None:
+            big |= size[:, 0] > cap.max_length_m
+        if cap.max_height_m is not None:
+            big |= size[:, 1] > cap.max_height_m
+        kept = (labels >= 0) & big[np.maximum(labels, 0)]
+        np.testing.assert_array_equal(out[kept], p[kept])
+        np.testing.assert_array_equal(out[~kept], plain[~kept])

@@ -19,7 +19,9 @@ A flat surface seen at any range gives a large β; a depth jump (a car in front 
 gives a small one. Ground pixels — within ``ground_m`` of the scan's own ground estimate
 (:class:`~dynmap.model.insert_geometry.GroundGrid`, the ray ground filter the object
 insertion uses) — are left out, so objects standing on the road are not joined through it;
-they keep their own p, as do pixels without a return.
+they keep their own p, as do pixels without a return. Optionally a segment larger than any
+road vehicle (``max_length_m``, ``max_height_m``) is not taken for one object either — a wall,
+a row of garage doors, a car joined to a hedge — and its pixels keep their own p too.
 
 Pure: arrays in, arrays out. Coordinates are the range image's (sensor frame, relative to its
 projection origin) [m].
@@ -36,8 +38,8 @@ import numpy as np
 from dynmap.projection import RangeImage, _gather_rows_kernel
 
 __all__ = ["SegmentSmoothing", "ground_pixels", "ground_pixels_reference", "join_test",
-           "pixel_segments", "pixel_segments_reference", "segment_mean",
-           "smooth_probabilities"]
+           "pixel_segments", "pixel_segments_reference", "segment_extents",
+           "segment_extents_reference", "segment_mean", "smooth_probabilities"]
 
 
 @dataclass(frozen=True)
@@ -50,16 +52,27 @@ class SegmentSmoothing:
             training frames and the synthetic world's held-out street, README).
         ground_m: pixels at most this far above the scan's ground estimate are ground and
             keep their own p [m].
+        max_length_m: a segment whose points' axis-aligned bounding box is longer than this
+            across in the horizontal plane (its xy diagonal) is not averaged: its pixels keep
+            their own p [m]; None: no limit. (A box L × W seen at any heading has an xy
+            diagonal of at most L + W.)
+        max_height_m: likewise for the segment's vertical extent [m]; None: no limit.
     """
 
     angle_deg: float = 5.0
     ground_m: float = 0.1
+    max_length_m: float | None = None
+    max_height_m: float | None = None
 
     def __post_init__(self) -> None:
         if not 0.0 < self.angle_deg < 90.0:
             raise ValueError(f"segment angle must be in (0, 90) degrees, got {self.angle_deg}")
         if not self.ground_m >= 0.0:
             raise ValueError(f"segment ground margin must be 0 m or more, got {self.ground_m}")
+        for name in ("max_length_m", "max_height_m"):
+            value = getattr(self, name)
+            if value is not None and not value > 0.0:
+                raise ValueError(f"segment {name} must be above 0 m or None, got {value}")
 
 
 @numba.njit(cache=True, inline="always")
@@ -249,6 +262,65 @@ def ground_pixels_reference(image: RangeImage, mount_height: float,
     return ground
 
 
+@numba.njit(cache=True, nogil=True)
+def _extents_kernel(xyz, labels, n):
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    h, w = labels.shape
+    for r in range(h):
+        for c in range(w):
+            s = labels[r, c]
+            if s < 0:
+                continue
+            for k in range(3):
+                v = np.float64(xyz[r, c, k])
+                lo[s, k] = min(lo[s, k], v)
+                hi[s, k] = max(hi[s, k], v)
+    out = np.empty((n, 2))
+    for s in range(n):
+        dx, dy = hi[s, 0] - lo[s, 0], hi[s, 1] - lo[s, 1]
+        out[s, 0] = math.sqrt(dx * dx + dy * dy)
+        out[s, 1] = hi[s, 2] - lo[s, 2]
+    return out
+
+
+def _check_labels(xyz: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    xyz = np.ascontiguousarray(xyz)
+    if xyz.dtype not in (np.float32, np.float64):
+        xyz = xyz.astype(np.float64)
+    labels = np.ascontiguousarray(labels, dtype=np.int64)
+    if xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.shape[:2] != labels.shape:
+        raise ValueError(f"need (H, W, 3) points and (H, W) segments, got {xyz.shape} and "
+                         f"{labels.shape}")
+    n = int(labels.max()) + 1 if labels.size else 0
+    if n > 0 and not np.isfinite(xyz[labels >= 0]).all():
+        raise ValueError(NON_FINITE)
+    return xyz, labels, n
+
+
+def segment_extents(xyz: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(S, 2) float64 size of each segment 0 … S − 1 (S = ``labels.max() + 1``): the
+    horizontal diagonal and the height of its points' axis-aligned bounding box [m].
+
+    Args:
+        xyz: (H, W, 3) float coordinates of each pixel's point [m, sensor frame].
+        labels: (H, W) int segment index (:func:`pixel_segments`), −1 for none.
+    """
+    xyz, labels, n = _check_labels(xyz, labels)
+    return _extents_kernel(xyz, labels, n)
+
+
+def segment_extents_reference(xyz: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """:func:`segment_extents` with a numpy min/max per segment (for tests)."""
+    xyz, labels, n = _check_labels(xyz, labels)
+    out = np.zeros((n, 2))
+    for s in range(n):
+        pts = xyz[labels == s].astype(np.float64)
+        span = pts.max(0) - pts.min(0)
+        out[s] = np.hypot(span[0], span[1]), span[2]
+    return out
+
+
 def segment_mean(p: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """(H, W) float32: every pixel of a segment (``labels`` ≥ 0) with a finite ``p`` gets the
     mean of the finite p of that segment's pixels; other pixels keep their own (NaN stays
@@ -283,4 +355,13 @@ def smooth_probabilities(p_image: np.ndarray, image: RangeImage, mount_height: f
         raise ValueError(f"p {p_image.shape} does not match the image {image.shape}")
     node = image.valid & ~ground_pixels(image, mount_height, settings.ground_m)
     labels = pixel_segments(image.xyz, node, settings.angle_deg, wrap=True)
+    if (settings.max_length_m is not None or settings.max_height_m is not None) and node.any():
+        size = segment_extents(image.xyz, labels)
+        too_big = np.zeros(len(size), dtype=bool)
+        if settings.max_length_m is not None:
+            too_big |= size[:, 0] > settings.max_length_m
+        if settings.max_height_m is not None:
+            too_big |= size[:, 1] > settings.max_height_m
+        # larger than any road vehicle: not one movable object, so no common p
+        labels = np.where((labels >= 0) & too_big[np.maximum(labels, 0)], -1, labels)
     return segment_mean(p_image, labels)
