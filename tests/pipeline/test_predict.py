@@ -158,7 +158,8 @@ def test_segments_average_the_network_p_and_no_segments_gives_it_raw(torch_predi
     assert json.loads((torch_prediction / "summary.json").read_text())["segments"] is True
     assert json.loads((raw_out / "summary.json").read_text())["segments"] is False
     assert json.loads((torch_prediction / "summary.json").read_text())["post_processing"] == {
-        "segments": {"angle_deg": 5.0, "ground_m": 0.1},
+        "segments": {"angle_deg": 5.0, "ground_m": 0.1, "max_length_m": None,
+                     "max_height_m": None},
         "knn": {"k": 5, "window": 5, "sigma": 1.0, "cutoff_m": 1.0, "everywhere": False}}
     assert json.loads((raw_out / "summary.json").read_text())["post_processing"] == {
         "segments": None, "knn": None}

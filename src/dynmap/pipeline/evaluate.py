@@ -120,9 +120,10 @@ class Evaluation(Strict):
                            "nearest pixels (dynmap.backprojection); False: the network's p "
                            "per pixel.")
     post_processing: dict | None = Field(None, description="The settings of those two "
-                                         "steps: {segments: {angle_deg, ground_m}, knn: {k, "
-                                         "window, sigma, cutoff_m, everywhere}}, null for a "
-                                         "step that is off.")
+                                         "steps: {segments: {angle_deg, ground_m, "
+                                         "max_length_m, max_height_m}, knn: {k, window, "
+                                         "sigma, cutoff_m, everywhere}}, null for a step "
+                                         "that is off.")
     ordered: bool
     ordered_fallback_scans: int = Field(0, description="Scans whose beams could not be "
                                         "recovered from the point order (e.g. cropped to the "

@@ -106,8 +106,8 @@ class InferenceSetup:
     @property
     def post_processing(self) -> dict:
         """The settings of the two steps after the network, as written next to results:
-        ``{"segments": {angle_deg, ground_m} | None, "knn": {k, window, sigma, cutoff_m,
-        everywhere} | None}`` (None: the step is off)."""
+        ``{"segments": {angle_deg, ground_m, max_length_m, max_height_m} | None,
+        "knn": {k, window, sigma, cutoff_m, everywhere} | None}`` (None: the step is off)."""
         return post_processing_record(self.predictor)
 
     @property
