@@ -9,6 +9,7 @@ import pytest
 
 from dynmap.evaluation.breakdown import (
     RANGE_BAND_EDGES,
+    azimuth_sector_index,
     band_names,
     grouped_confusion,
     range_band_index,
@@ -105,3 +106,25 @@ def test_band_names_and_recall():
     assert band_names((0.0, 2.5, 5.0)) == ["0–2.5 m", "2.5–5 m"]
     r = recall(np.array([3, 0, 0]), np.array([1, 0, 4]))
     assert r[0] == pytest.approx(0.75) and math.isnan(r[1]) and r[2] == 0.0
+
+
+def test_azimuth_sectors_match_loop():
+    rng = np.random.default_rng(6)
+    xy = np.concatenate([rng.normal(0, 20, (500, 2)),
+                         # on the sector borders: each belongs to the sector it starts
+                         [[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 0], [-1, 0], [0, 1], [0, -1]],
+                         [[0, 0], [np.nan, 1], [1, np.inf]]])
+    got = azimuth_sector_index(xy)
+    assert got.dtype == np.int64
+
+    def loop(x, y):
+        if not (np.isfinite(x) and np.isfinite(y)) or (x == 0 and y == 0):
+            return -1
+        az = np.degrees(np.arctan2(y, x))
+        return 0 if -45 <= az < 45 else 1 if 45 <= az < 135 else 3 if -135 <= az < -45 else 2
+
+    assert got.tolist() == [loop(x, y) for x, y in xy]
+    assert got[500:511].tolist() == [1, 2, 3, 0, 0, 2, 1, 3, -1, -1, -1]
+    assert azimuth_sector_index(np.zeros((0, 2))).shape == (0,)
+    with pytest.raises(ValueError, match=r"\(N, 2\)"):
+        azimuth_sector_index(np.zeros((3, 3)))

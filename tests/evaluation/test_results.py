@@ -24,8 +24,9 @@ def _scan(rng, n):
     point_type = np.where(labels == 1, rng.integers(-1, T, n), -1)
     point_type[owner >= 0] = object_type[owner[owner >= 0]]
     static = np.where(labels == 0, rng.integers(-1, len(SEMANTICKITTI_STATIC_NAMES), n), -1)
+    xy = rng.uniform(-50, 50, (n, 2))
     return dict(labels=labels, p=p, ranges=ranges, point_type=point_type,
-                object_of_point=owner, object_type=object_type, static_class=static)
+                object_of_point=owner, object_type=object_type, static_class=static, xy=xy)
 
 
 def _scans(seed, count=4):
@@ -76,6 +77,18 @@ def test_summary_matches_point_loops(seed):
     assert b.pooled.iou_dynamic == pytest.approx(tp / (tp + fp + fn))
     assert b.false_positive_rate == pytest.approx(fp / (tn + fp))
     for row, ref in zip(b.per_band, bands, strict=True):
+        assert [[row.tn, row.fp], [row.fn, row.tp]] == ref.tolist()
+        assert row.points == ref.sum()
+    sectors = np.zeros((4, 2, 2), int)
+    for s in scans:
+        for (x, y), lab, q in zip(s["xy"], s["labels"], s["p"], strict=True):
+            if lab == 2:
+                continue
+            az = np.degrees(np.arctan2(y, x))
+            k = 0 if -45 <= az < 45 else 1 if 45 <= az < 135 else 3 if -135 <= az < -45 else 2
+            sectors[k, lab, int(bool(q > 0.4))] += 1
+    assert [r.sector for r in b.per_sector] == ["front", "left", "back", "right"]
+    for row, ref in zip(b.per_sector, sectors, strict=True):
         assert [[row.tn, row.fp], [row.fn, row.tp]] == ref.tolist()
         assert row.points == ref.sum()
     assert [r.name for r in b.per_type] == [t.name for i, t in enumerate(MOVABLE_TYPES)

@@ -174,20 +174,38 @@ def test_train_and_evaluate_on_real_kitti_frames(kitti_object_dir, tiny_config, 
 # ----------------------------------------------------------------------------- breakdowns
 
 
+def _plain_confusion(scans, select):
+    """[[TN, FP], [FN, TP]] of the labelled points where ``select(scan)`` (no pixel: static)."""
+    cm = np.zeros((2, 2), int)
+    for s in scans:
+        sel = select(s) & (s["labels"] != 2)
+        dyn = s["p"] > 0.5
+        for t in (0, 1):
+            for q in (0, 1):
+                cm[t, q] += int((sel & (s["labels"] == t) & (dyn == q)).sum())
+    return cm.tolist()
+
+
 def _plain_bands(scans, edges=(0, 10, 20, 40, np.inf)):
-    """[[TN, FP], [FN, TP]] per distance band with plain masks (no pixel: static)."""
-    out = []
-    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        cm = np.zeros((2, 2), int)
-        for s in scans:
+    """Confusion per distance band with plain masks."""
+    def band(lo, hi):
+        def select(s):
             r = np.linalg.norm(s["points"].astype(np.float64), axis=1)
-            sel = (r >= lo) & (r < hi) & (s["labels"] != 2)
-            dyn = s["p"] > 0.5
-            for t in (0, 1):
-                for q in (0, 1):
-                    cm[t, q] += int((sel & (s["labels"] == t) & (dyn == q)).sum())
-        out.append(cm.tolist())
-    return out
+            return (r >= lo) & (r < hi)
+        return select
+    return [_plain_confusion(scans, band(lo, hi))
+            for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def _plain_sectors(scans):
+    """Confusion per azimuth sector (front, left, back, right) with plain masks."""
+    def sector(lo):
+        def select(s):
+            az = np.degrees(np.arctan2(s["points"][:, 1].astype(np.float64),
+                                       s["points"][:, 0].astype(np.float64)))
+            return ((az >= 135) | (az < -135)) if lo == 135.0 else (az >= lo) & (az < lo + 90)
+        return select
+    return [_plain_confusion(scans, sector(lo)) for lo in (-45.0, 45.0, 135.0, -135.0)]
 
 
 def _plain_ece(scans, bins=15):
@@ -224,6 +242,7 @@ def test_evaluate_breakdowns_match_plain_computation(tiny_model, tiny_seq, tmp_p
 
     ref = _independent_iou(tiny_model, files, labels_of, camera=False)
     assert [[[b.tn, b.fp], [b.fn, b.tp]] for b in ev.per_band] == _plain_bands(ref["scans"])
+    assert [[[r.tn, r.fp], [r.fn, r.tp]] for r in ev.per_sector] == _plain_sectors(ref["scans"])
     ece, tol, n = _plain_ece(ref["scans"])
     assert ev.calibration.points == n
     assert ev.calibration.ece == pytest.approx(ece, abs=tol)
@@ -253,7 +272,8 @@ def test_evaluate_breakdowns_match_plain_computation(tiny_model, tiny_seq, tmp_p
     report = (out / "report.md").read_text()
     assert ev.interval.scans == ev.scans
     assert ev.interval.iou_dynamic[0] <= ev.iou_dynamic <= ev.interval.iou_dynamic[1]
-    for heading in ("Per frame", "Per class", "Per distance band", "Calibration", "ECE",
+    for heading in ("Per frame", "Per class", "Per distance band", "Per azimuth sector",
+                    "Calibration", "ECE",
                     "IoU by decision threshold", "dynamic 95 % (scans)"):
         assert heading in report
 
@@ -336,6 +356,7 @@ def test_evaluate_shipped_model_on_real_frames(kitti_object_dir, semantickitti_s
         assert sum(r.points for r in ev.per_type) == fn + tp
         assert sum(r.points for r in ev.per_class) == fn + tp
         assert sum(b.points for b in ev.per_band) == ev.points_evaluated
+        assert sum(r.points for r in ev.per_sector) == ev.points_evaluated
         assert ev.calibration.points == ev.points_evaluated - ev.points_without_pixel
         assert 0 <= ev.calibration.ece <= 1
         assert len(ev.figures) == 1 and (tmp_path / "ev" / name / ev.figures[0]).exists()

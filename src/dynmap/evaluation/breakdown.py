@@ -9,6 +9,11 @@ for every group of points at once. The IoU of a group follows from its matrix wi
 Distance bands (:func:`range_band_index`) are half-open ``[lo, hi)`` intervals of the range
 from the sensor (‖x‖ of the point in the sensor frame [m]); the default edges are the
 bands 0–10, 10–20, 20–40 and > 40 m.
+
+Azimuth sectors (:func:`azimuth_sector_index`) are the four quarters of the horizontal circle
+around the sensor (x forward, y left): front [−45°, 45°) — the KITTI camera's side, the only
+one box labels cover —, left [45°, 135°), back, right [−135°, −45°). A model trained on box
+labels can do well in front and badly elsewhere; the pooled IoU of a 360° scan hides that.
 """
 
 from __future__ import annotations
@@ -22,6 +27,11 @@ from dynmap.evaluation.iou import check_labels, predicted_dynamic
 
 #: Edges of the default distance bands [m]: 0–10, 10–20, 20–40, > 40.
 RANGE_BAND_EDGES = (0.0, 10.0, 20.0, 40.0, math.inf)
+
+#: The azimuth sectors (name, from, to) [deg, counter-clockwise from the sensor's x axis]:
+#: index k covers [−45 + 90 k, 45 + 90 k), wrapped into (−180, 180].
+SECTORS = (("front", -45.0, 45.0), ("left", 45.0, 135.0), ("back", 135.0, -135.0),
+           ("right", -135.0, -45.0))
 
 
 def grouped_confusion(labels: np.ndarray, prediction: np.ndarray, group: np.ndarray,
@@ -71,6 +81,22 @@ def range_band_index(ranges: np.ndarray, edges: tuple[float, ...] = RANGE_BAND_E
     band = np.searchsorted(e, r, side="right") - 1
     outside = ~((r >= e[0]) & (r < e[-1]))  # also NaN
     return np.where(outside, -1, band).astype(np.int64)
+
+
+def azimuth_sector_index(xy: np.ndarray) -> np.ndarray:
+    """(N,) int64 sector of each point (:data:`SECTORS`: 0 front, 1 left, 2 back, 3 right);
+    −1 for a non-finite point or one on the sensor's vertical axis.
+
+    Args:
+        xy: (N, 2) float x (forward) and y (left) of each point, sensor frame [m].
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise ValueError(f"need (N, 2) x, y, got {xy.shape}")
+    bad = ~np.isfinite(xy).all(1) | ((xy[:, 0] == 0) & (xy[:, 1] == 0))
+    az = np.degrees(np.arctan2(np.where(bad, 0.0, xy[:, 1]), np.where(bad, 1.0, xy[:, 0])))
+    sector = np.floor((az + 45.0) / 90.0).astype(np.int64) % 4
+    return np.where(bad, -1, sector).astype(np.int64)
 
 
 def band_names(edges: tuple[float, ...] = RANGE_BAND_EDGES) -> list[str]:

@@ -25,6 +25,8 @@ from dynmap.config import Strict
 from dynmap.evaluation.bootstrap import DEFAULT_CONFIDENCE, DEFAULT_RESAMPLES, bootstrap_iou
 from dynmap.evaluation.breakdown import (
     RANGE_BAND_EDGES,
+    SECTORS,
+    azimuth_sector_index,
     band_names,
     grouped_confusion,
     range_band_index,
@@ -59,6 +61,10 @@ DEFINITIONS: dict[str, str] = {
                 "the point) or SemanticKITTI class (moving-* apart)",
     "per_band": "the pooled IoU restricted to points whose range from the sensor (|x| in "
                 "the sensor frame) lies in [lo, hi) m",
+    "per_sector": "the pooled IoU restricted to points whose azimuth (counter-clockwise from "
+                  "the sensor's x axis, x forward, y left) lies in the sector: front [-45, "
+                  "45) degrees (the KITTI camera's side), left [45, 135), back, right [-135, "
+                  "-45); box labels cover the front only",
     "calibration": "over labelled points that have a prediction: equal-width bins over "
                    f"p(dynamic) ({DEFAULT_BINS} by default: see bins); ECE = sum over bins "
                    "of (n_b / N) * |mean p_b - observed share of dynamic points_b|, weighted "
@@ -116,6 +122,16 @@ class BandIoU(IoUCounts):
     range_min_m: float = Field(description="Lower edge (inclusive) [m].")
     range_max_m: float | None = Field(description="Upper edge (exclusive) [m]; None = open.")
     points: int = Field(description="Labelled points in the band.")
+
+
+class SectorIoU(IoUCounts):
+    """IoU of the points in one azimuth sector."""
+
+    sector: str = Field(description="front, left, back or right.")
+    azimuth_from_deg: float = Field(description="Sector start (inclusive) [deg].")
+    azimuth_to_deg: float = Field(description="Sector end (exclusive) [deg]; back wraps "
+                                  "through 180.")
+    points: int = Field(description="Labelled points in the sector.")
 
 
 class ClassRecall(Strict):
@@ -240,6 +256,9 @@ class Breakdown(Strict):
     per_class: list[ClassRecall] = Field(description="One row per group, always all.")
     per_type: list[ClassRecall] = Field(description="Types with labelled points.")
     per_band: list[BandIoU]
+    per_sector: list[SectorIoU] | None = Field(None, description="IoU per azimuth sector "
+                                               "(None: no point coordinates were given, or "
+                                               "results written before it existed).")
     calibration: Calibration
     thresholds: ThresholdSweep | None = Field(None, description="IoU by decision threshold "
                                               "(None in results written before it existed).")
@@ -270,6 +289,8 @@ class EvaluationTally:
         self.band_edges = tuple(float(e) for e in band_edges)
         self.confusion = np.zeros((2, 2), np.int64)
         self.bands = np.zeros((len(band_edges) - 1, 2, 2), np.int64)
+        self.sectors = np.zeros((len(SECTORS), 2, 2), np.int64)
+        self.has_sectors = False
         self.types = np.zeros((len(MOVABLE_TYPES), 2, 2), np.int64)
         self.static_classes = np.zeros((len(SEMANTICKITTI_STATIC_NAMES), 2, 2), np.int64)
         self.has_static_classes = False
@@ -283,7 +304,8 @@ class EvaluationTally:
                  point_type: np.ndarray | None = None,
                  object_of_point: np.ndarray | None = None,
                  object_type: np.ndarray | None = None,
-                 static_class: np.ndarray | None = None) -> np.ndarray:
+                 static_class: np.ndarray | None = None,
+                 xy: np.ndarray | None = None) -> np.ndarray:
         """Add one scan; returns its (2, 2) confusion matrix.
 
         Args:
@@ -295,6 +317,8 @@ class EvaluationTally:
             object_of_point: (N,) object index, −1 none; with ``object_type`` (K,) the type
                 index of each object.
             static_class: (N,) SemanticKITTI static class index, −1 none; None = unknown.
+            xy: (N, 2) x, y of each point, sensor frame [m], for the azimuth sectors; None =
+                no sectors.
         """
         labels = np.asarray(labels)
         p = np.asarray(p, dtype=np.float32)
@@ -306,6 +330,10 @@ class EvaluationTally:
         self.without_prediction += int((lost & (labels != IGNORE)).sum())
         self.bands += grouped_confusion(labels, pred, range_band_index(ranges, self.band_edges),
                                         len(self.bands), self.threshold)
+        if xy is not None:
+            self.has_sectors = True
+            self.sectors += grouped_confusion(labels, pred, azimuth_sector_index(xy),
+                                              len(self.sectors), self.threshold)
         self.reliability = self.reliability + reliability_counts(labels[~lost], p[~lost],
                                                                  self.reliability.bins)
         self.by_threshold += threshold_counts(labels, pred, len(self.by_threshold))
@@ -336,6 +364,8 @@ class EvaluationTally:
             raise ValueError("tallies with different bands or thresholds cannot be merged")
         self.confusion += other.confusion
         self.bands += other.bands
+        self.sectors += other.sectors
+        self.has_sectors |= other.has_sectors
         self.types += other.types
         self.static_classes += other.static_classes
         self.has_static_classes |= other.has_static_classes
@@ -392,6 +422,11 @@ class EvaluationTally:
                          range_max_m=None if math.isinf(edges[b + 1]) else edges[b + 1],
                          points=int(self.bands[b].sum()), **IoUCounts.fields_of(self.bands[b]))
                  for b, name in enumerate(band_names(edges))]
+        sectors = None
+        if self.has_sectors:
+            sectors = [SectorIoU(sector=name, azimuth_from_deg=lo, azimuth_to_deg=hi,
+                                 points=int(cm.sum()), **IoUCounts.fields_of(cm))
+                       for (name, lo, hi), cm in zip(SECTORS, self.sectors, strict=True)]
         static = None
         if self.has_static_classes:
             static = [StaticClassFP(name=name, points=int(cm[0].sum()),
@@ -405,7 +440,7 @@ class EvaluationTally:
             points_evaluated=int(self.confusion.sum()),
             points_without_prediction=self.without_prediction,
             false_positive_rate=_num(float(recall(fp, tn))), per_class=per_class,
-            per_type=per_type, per_band=bands,
+            per_type=per_type, per_band=bands, per_sector=sectors,
             calibration=Calibration.from_counts(self.reliability),
             thresholds=ThresholdSweep.from_counts(self.by_threshold),
             interval=IoUInterval.from_scans(np.array([cm for _, cm in self.scans]))

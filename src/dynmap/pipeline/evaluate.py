@@ -69,6 +69,7 @@ from dynmap.evaluation.results import (
     IoUInterval,
     ObjectFound,
     ScanIoU,
+    SectorIoU,
     StaticClassFP,
     ThresholdSweep,
 )
@@ -136,6 +137,9 @@ class Evaluation(Strict):
     per_class: list[ClassRecall]
     per_type: list[ClassRecall]
     per_band: list[BandIoU]
+    per_sector: list[SectorIoU] | None = Field(None, description="IoU per azimuth sector "
+                                               "(None in results written before it "
+                                               "existed).")
     calibration: Calibration
     thresholds: ThresholdSweep | None = Field(None, description="The pooled IoU at every "
                                               "decision threshold (None in results written "
@@ -277,7 +281,7 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
             p = setup.point_values(frame, vi, p_win)
             ignored += int((labels == 2).sum())
             tally.add_scan(frame.frame_id, labels, p, np.linalg.norm(frame.points, axis=1),
-                           **_frame_classes(frame, labels, box_grow))
+                           xy=frame.points[:, :2], **_frame_classes(frame, labels, box_grow))
             if i in drawn:
                 rel = f"figures/{frame.frame_id}.png"
                 (out / "figures").mkdir(exist_ok=True)
@@ -304,7 +308,8 @@ def _evaluate(setup: InferenceSetup, data: Path, out: Path, name: str, view: str
         frames=None if frames is None else str(frames), per_scan=tally.per_scan(),
         false_positive_rate=b.false_positive_rate,
         per_class=b.per_class, per_type=b.per_type, per_band=b.per_band,
-        calibration=b.calibration, thresholds=b.thresholds, interval=b.interval,
+        per_sector=b.per_sector, calibration=b.calibration, thresholds=b.thresholds,
+        interval=b.interval,
         static_classes=b.static_classes,
         objects=b.objects, figures=figure_files, definitions=DEFINITIONS)
     atomic_write_text(out / "metrics.json", ev.model_dump_json(indent=1))
@@ -578,6 +583,15 @@ def band_table(rows: list[BandIoU]) -> Table:
                  {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
 
 
+def sector_table(rows: list[SectorIoU]) -> Table:
+    """IoU per azimuth sector, sectors without labelled points left out."""
+    return Table(["sector", "points", "dynamic points", "IoU static", "IoU dynamic",
+                  "IoU mean", "FP", "FN"],
+                 [[r.sector, r.points, r.fn + r.tp, r.iou_static, r.iou_dynamic, r.iou_mean,
+                   r.fp, r.fn] for r in rows if r.points],
+                 {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
+
+
 def scan_table(rows: list[ScanIoU]) -> Table:
     """IoU per scan."""
     return Table(["frame", "IoU static", "IoU dynamic", "IoU mean", "TN", "FP", "FN", "TP"],
@@ -630,6 +644,9 @@ def _breakdown_sections(r: Breakdown | Evaluation, prefix: str = "") -> list[Sec
                    [class_table(r.per_class), class_table(r.per_type, "Per type.")]),
            Section(f"{prefix}Per distance band", [DEFINITIONS["per_band"]],
                    [band_table(r.per_band)])]
+    if r.per_sector:
+        out.append(Section(f"{prefix}Per azimuth sector", [DEFINITIONS["per_sector"]],
+                           [sector_table(r.per_sector)]))
     if r.thresholds is not None:
         out.append(Section(f"{prefix}IoU by decision threshold", [DEFINITIONS["thresholds"]],
                            [threshold_table(r.thresholds)],
@@ -690,5 +707,7 @@ def summary_tables(result: Evaluation | EvaluationSet) -> list[tuple[str, Table]
     return [("pooled IoU, false-positive rate, calibration (ECE, 15 bins)", pooled_table(rows)),
             (f"per class{scope}: share of points found, objects >= 50 % found",
              class_table([r for r in detail.per_class if r.points])),
-            (f"per distance band{scope}", band_table(detail.per_band))]
+            (f"per distance band{scope}", band_table(detail.per_band))] + (
+        [(f"per azimuth sector{scope}", sector_table(detail.per_sector))]
+        if detail.per_sector else [])
 
