@@ -147,14 +147,17 @@ def join_test(a: np.ndarray, b: np.ndarray, angle_deg: float) -> bool:
 NON_FINITE = "non-finite coordinates in pixels to segment"
 
 
-def _check_image(xyz: np.ndarray, node: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _check_image(xyz: np.ndarray, node: np.ndarray, dtype=np.bool_,
+                 what: str = "an (H, W) mask") -> tuple[np.ndarray, np.ndarray]:
+    """``xyz`` as contiguous float32/float64 (H, W, 3) and ``node`` as contiguous ``dtype``
+    (H, W) (``what`` names it in the error)."""
     xyz = np.asarray(xyz)
     if xyz.dtype not in (np.float32, np.float64):
         xyz = xyz.astype(np.float64)
     xyz = np.ascontiguousarray(xyz)  # float32 as it comes: the kernel computes in float64
-    node = np.ascontiguousarray(node, dtype=np.bool_)
+    node = np.ascontiguousarray(node, dtype=dtype)
     if xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.shape[:2] != node.shape:
-        raise ValueError(f"need (H, W, 3) points and an (H, W) mask, got {xyz.shape} and "
+        raise ValueError(f"need (H, W, 3) points and {what}, got {xyz.shape} and "
                          f"{node.shape}")
     return xyz, node
 
@@ -285,13 +288,7 @@ def _extents_kernel(xyz, labels, n):
 
 
 def _check_labels(xyz: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    xyz = np.ascontiguousarray(xyz)
-    if xyz.dtype not in (np.float32, np.float64):
-        xyz = xyz.astype(np.float64)
-    labels = np.ascontiguousarray(labels, dtype=np.int64)
-    if xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.shape[:2] != labels.shape:
-        raise ValueError(f"need (H, W, 3) points and (H, W) segments, got {xyz.shape} and "
-                         f"{labels.shape}")
+    xyz, labels = _check_image(xyz, labels, np.int64, "(H, W) segments")
     n = int(labels.max()) + 1 if labels.size else 0
     if n > 0 and not np.isfinite(xyz[labels >= 0]).all():
         raise ValueError(NON_FINITE)
@@ -355,13 +352,10 @@ def smooth_probabilities(p_image: np.ndarray, image: RangeImage, mount_height: f
         raise ValueError(f"p {p_image.shape} does not match the image {image.shape}")
     node = image.valid & ~ground_pixels(image, mount_height, settings.ground_m)
     labels = pixel_segments(image.xyz, node, settings.angle_deg, wrap=True)
-    if (settings.max_length_m is not None or settings.max_height_m is not None) and node.any():
-        size = segment_extents(image.xyz, labels)
-        too_big = np.zeros(len(size), dtype=bool)
-        if settings.max_length_m is not None:
-            too_big |= size[:, 0] > settings.max_length_m
-        if settings.max_height_m is not None:
-            too_big |= size[:, 1] > settings.max_height_m
+    limits = np.array([np.inf if v is None else v
+                       for v in (settings.max_length_m, settings.max_height_m)])
+    if np.isfinite(limits).any() and node.any():
+        too_big = (segment_extents(image.xyz, labels) > limits).any(axis=1)
         # larger than any road vehicle: not one movable object, so no common p
         labels = np.where((labels >= 0) & too_big[np.maximum(labels, 0)], -1, labels)
     return segment_mean(p_image, labels)

@@ -29,9 +29,11 @@ from dynmap.evaluation.iou import check_labels, predicted_dynamic
 RANGE_BAND_EDGES = (0.0, 10.0, 20.0, 40.0, math.inf)
 
 #: The azimuth sectors (name, from, to) [deg, counter-clockwise from the sensor's x axis]:
-#: index k covers [−45 + 90 k, 45 + 90 k), wrapped into (−180, 180].
+#: each covers [from, to), the back wrapping through ±180°.
 SECTORS = (("front", -45.0, 45.0), ("left", 45.0, 135.0), ("back", 135.0, -135.0),
            ("right", -135.0, -45.0))
+_SECTOR_EDGES = (-math.inf, -135.0, -45.0, 45.0, 135.0, math.inf)
+_SECTOR_OF_PART = np.array([2, 3, 0, 1, 2], dtype=np.int64)
 
 
 def grouped_confusion(labels: np.ndarray, prediction: np.ndarray, group: np.ndarray,
@@ -94,9 +96,10 @@ def azimuth_sector_index(xy: np.ndarray) -> np.ndarray:
     if xy.ndim != 2 or xy.shape[1] != 2:
         raise ValueError(f"need (N, 2) x, y, got {xy.shape}")
     bad = ~np.isfinite(xy).all(1) | ((xy[:, 0] == 0) & (xy[:, 1] == 0))
-    az = np.degrees(np.arctan2(np.where(bad, 0.0, xy[:, 1]), np.where(bad, 1.0, xy[:, 0])))
-    sector = np.floor((az + 45.0) / 90.0).astype(np.int64) % 4
-    return np.where(bad, -1, sector).astype(np.int64)
+    az = np.degrees(np.arctan2(xy[:, 1], xy[:, 0]))
+    # the half-open bins of the sectors' edges, the back split at ±180° into two bins
+    part = range_band_index(np.where(bad, np.nan, az), _SECTOR_EDGES)
+    return np.where(part < 0, -1, _SECTOR_OF_PART[np.maximum(part, 0)])
 
 
 def band_names(edges: tuple[float, ...] = RANGE_BAND_EDGES) -> list[str]:
