@@ -10,10 +10,12 @@ import pytest
 import tiny_lidar
 from dynmap.io.readers import open_dataset
 from dynmap.model.augment import warp
+from dynmap.model.labels import pixel_labels
 from dynmap.model.samples import (
     SampleConfig,
     channel_sums,
     label_kind,
+    make_crop,
     matched_sensor,
     means_stds,
     parse_channels,
@@ -153,6 +155,32 @@ def test_views_and_crops(scan):
         n_end = 1024 - s.crop.col_start
         assert np.array_equal(s.channels[0][:, n_end:], ri.rangediff[:, : 256 - n_end]) \
             or s.augmented
+
+
+def test_shifted_camera_window(scan):
+    # VLP16 here: 1024 columns, a 256-column camera window starting at 384
+    plain = _samples(scan, view="camera", seed=3)
+    same = _samples(scan, view="camera", seed=3, camera_shift=0)
+    for x, y in zip(plain, same, strict=True):  # 0 draws nothing: the images are unchanged
+        assert x.crop == y.crop and np.array_equal(x.channels, y.channels)
+    shifted = _samples(scan, view="camera", seed=3, camera_shift=100)
+    starts = np.array([s.crop.col_start for s in shifted])
+    assert ((starts >= 384 - 100) & (starts <= 384 + 100)).all()
+    assert len(set(starts.tolist())) > 10  # every image draws its own shift
+    assert all(s.crop.width == 256 for s in shifted)
+    # the window shows the full image's columns from its start: labels follow their points
+    pts, inten, labels, ring = scan
+    s = shifted[0]  # un-augmented, from the sensor origin, the ordered path
+    ri = project_scan(pts, inten, VLP16, ring=ring)
+    lab = pixel_labels(labels, ri.pixel_point)
+    np.testing.assert_array_equal(s.labels[:16, :256], lab[:, s.crop.columns])
+    rnd = _samples(scan, view="random", seed=1)
+    rnd_shift = _samples(scan, view="random", seed=1, camera_shift=100)
+    assert [s.crop for s in rnd] == [s.crop for s in rnd_shift]  # other views: unchanged
+    with pytest.raises(ValueError, match="camera_shift"):
+        SampleConfig(camera_shift=-1)
+    with pytest.raises(ValueError, match="random generator"):
+        make_crop("camera", VLP16, 256, None, camera_shift=5)
 
 
 def test_view_input_back_projects_to_points(scan):

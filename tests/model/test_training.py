@@ -239,6 +239,13 @@ def test_column_mix_swaps_spans_between_scans_and_is_off_by_default(seq):
         _cfg(column_mix_width=(10, 5))
 
 
+def test_camera_shift_reaches_the_samples_and_is_off_by_default():
+    assert _cfg().sample_config(use_rings=True).camera_shift == 0
+    assert _cfg(camera_shift=64).sample_config(use_rings=True).camera_shift == 64
+    with pytest.raises(ValueError, match="camera_shift"):
+        _cfg(camera_shift=-1)
+
+
 def test_masked_cross_entropy_with_pixel_weights_matches_a_plain_sum():
     g = torch.Generator().manual_seed(3)
     logits = torch.randn(2, 2, 4, 8, generator=g, dtype=torch.float64)

@@ -53,7 +53,8 @@ def test_train_on_boxes_mixed_with_a_360_degree_source(tiny_kitti, tiny_seq, tmp
     run = tmp_path / "mixed"
     r = _cli("--data", tiny_kitti, "--format", "kitti-object", "--out", run, "--epochs", 1,
              "--val-split", "0.34", "--mix", f"{tiny_seq}:1.5", "--object-balance", 0.5,
-             "--channel-dropout", "intensity:0.25", "--column-mix", 0.5, *TINY)
+             "--channel-dropout", "intensity:0.25", "--column-mix", 0.5, "--camera-shift", 16,
+             *TINY)
     assert r.exit_code == 0, r.output
     # 2 box-labelled scans per epoch, and 1.5 x 2 = 3 of the 4 simulated-format scans
     assert f"2 + 3 of {tiny_seq} training scans per epoch" in r.output
@@ -63,6 +64,7 @@ def test_train_on_boxes_mixed_with_a_360_degree_source(tiny_kitti, tiny_seq, tmp
     assert cfg["training"]["object_balance"] == 0.5
     assert cfg["training"]["channel_dropout"] == {"intensity": 0.25}
     assert cfg["training"]["column_mix"] == 0.5
+    assert cfg["training"]["camera_shift"] == 16
     hist = json.loads((run / "history.json").read_text())
     per = 2 * 2  # (1 + 1 origin shift) x (1 + 1 augmentation)
     assert hist[0]["images"] == (2 + 3) * per

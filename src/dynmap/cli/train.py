@@ -20,6 +20,7 @@ TRAINING_OPTIONS = {
     "insert_objects": "insert",  # --insert-objects sets insert.enabled
     "init_from": "init_from", "loss": "loss", "object_balance": "object_balance",
     "channel_dropout": "channel_dropout", "column_mix": "column_mix",
+    "camera_shift": "camera_shift",
 }
 #: CLI option name -> field of TrainRunConfig
 RUN_OPTIONS = {name: name for name in (
@@ -147,6 +148,11 @@ def train(
                                      "another scan's image, labels alike (RangeMix), so "
                                      "objects are seen beside other places' surroundings. "
                                      "(default: 0)"),
+    camera_shift: int = typer.Option(None, help="Box-labelled scans: move each training "
+                                     "image's camera window by a random whole number of "
+                                     "columns in [-N, N], so the labelled view sits anywhere "
+                                     "in the window beside the scan's real (ignored) sides. "
+                                     "(default: 0)"),
     object_balance: float = typer.Option(None, help="Share the dynamic pixels' loss weight "
                                          "out among each image's objects as size^-x: 0 per "
                                          "pixel (the paper), 1 every object alike. "
@@ -225,6 +231,7 @@ def train(
                  weight_decay=weight_decay, class_weights=class_weights, seed=seed, loss=loss,
                  object_balance=object_balance,
                  channel_dropout=_channel_dropout(channel_dropout), column_mix=column_mix,
+                 camera_shift=camera_shift,
                  device=device, workers=workers, threads=threads, normalize=normalize,
                  augment=augment,
                  origin_shifts=origin_shifts, augment_per_image=augment_per_image,

@@ -25,7 +25,10 @@ Pixel labels come from the point that gives the pixel its range (``pixel_point``
 **Views** (which columns of the 360° image a sample shows):
 
 * ``camera``: the ``crop_width`` columns facing forward (512 of 2048 = 90°, KITTI's camera
-  field of view) — for box-labelled KITTI object data, whose labels exist only there;
+  field of view) — for box-labelled KITTI object data, whose labels exist only there; with
+  ``camera_shift`` > 0 each image's window is moved by its own random whole number of columns
+  in [−camera_shift, camera_shift], so the labelled view sits anywhere in the window and the
+  rest shows the scan's real sides (ignore, but for objects inserted there);
 * ``random``: a window of ``crop_width`` columns starting at a random column, wrapping around
   the 360° seam — training on 360°-labelled data (SemanticKITTI, the simulator); every one of
   the 20 images draws its own window;
@@ -111,6 +114,8 @@ class SampleConfig:
         match_table: with beam indices, project shifted images with the scan's own estimated
             elevation table (module docstring) instead of the sensor's.
         fov_margin_deg: see :func:`dynmap.projection.project_scan`.
+        camera_shift: the ``camera`` view's window moved by a random whole number of columns
+            in [−camera_shift, camera_shift] per image (0: always the forward window).
     """
 
     channels: tuple[str, ...] = ("rangediff", "intensity", "height")
@@ -122,9 +127,12 @@ class SampleConfig:
     use_rings: bool = True
     match_table: bool = True
     fov_margin_deg: float = 5.0
+    camera_shift: int = 0
 
     def __post_init__(self) -> None:
         check_channels(self.channels)
+        if self.camera_shift < 0:
+            raise ValueError(f"camera_shift must be >= 0, got {self.camera_shift}")
         if self.origin_shifts < 0 or self.augment_per_image < 0:
             raise ValueError(f"origin_shifts and augment_per_image must be >= 0, got "
                              f"{self.origin_shifts}, {self.augment_per_image}")
@@ -300,7 +308,7 @@ def scan_samples(points: np.ndarray, intensity: np.ndarray | None, labels: np.nd
                           fov_margin_deg=config.fov_margin_deg)
         lab_full = pixel_labels(labels, ri.pixel_point)
         for a in range(1 + config.augment_per_image):
-            crop = make_crop(view, sensor, width, rng)
+            crop = make_crop(view, sensor, width, rng, config.camera_shift)
             ch, lab, valid, pp = _crop_sample(ri, config.channels, lab_full, crop)
             if a == 0:
                 out.append(Sample(ch, lab, valid, origin, k, None, crop, pp))

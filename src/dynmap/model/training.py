@@ -118,6 +118,14 @@ class TrainConfig(Strict):
     column_mix_width: tuple[int, int] = Field(
         (64, 256), description="Fewest and most columns of the swapped span (uniform; "
         "clipped to the image): 64–256 of a 512-column window is 11–45°.")
+    camera_shift: int = Field(
+        0, ge=0, description="Box-labelled scans (labels in the camera's view only): each "
+        "training image's window is the camera's columns moved by a random whole number of "
+        "columns in [−camera_shift, camera_shift], so the labelled pixels sit anywhere in "
+        "the window beside real, unlabelled (ignored) surroundings of the scan's sides, as "
+        "the whole 360° image shows them at inference; with insert.labelled_ground_only "
+        "off, objects inserted there are labelled. 0: always the forward window (no random "
+        "draw is made).")
     seed: int = Field(0, description="Seed of the weights, data order and augmentations.")
     device: str = Field("cpu", pattern=r"^(cpu|auto|cuda(:\d+)?)$",
                         description="cpu, cuda, cuda:N or auto.")
@@ -184,7 +192,8 @@ class TrainConfig(Strict):
             origin_shifts=self.origin_shifts if self.augment else 0,
             shift_radius=self.shift_radius,
             augment_per_image=self.augment_per_image if self.augment else 0,
-            augment=AugmentConfig(), crop_width=self.crop_width, use_rings=use_rings)
+            augment=AugmentConfig(), crop_width=self.crop_width, use_rings=use_rings,
+            camera_shift=self.camera_shift)
 
 
 def parse_class_weights(text: str, counts: np.ndarray | None) -> np.ndarray | None:

@@ -120,10 +120,19 @@ class CropPad:
 
 
 def make_crop(view: str, sensor: SensorModel, width: int,
-              rng: np.random.Generator | None = None) -> CropPad:
-    """The column window of ``view`` (random windows need ``rng``)."""
+              rng: np.random.Generator | None = None, camera_shift: int = 0) -> CropPad:
+    """The column window of ``view`` (random windows need ``rng``). ``camera_shift`` > 0
+    (training only): the camera window moved by a whole number of columns drawn uniformly
+    from [−camera_shift, camera_shift] (needs ``rng``; 0 draws nothing)."""
     if view == "camera":
-        return CropPad.forward(sensor, width)
+        if camera_shift < 0:
+            raise ValueError(f"camera_shift must be >= 0, got {camera_shift}")
+        if camera_shift == 0:
+            return CropPad.forward(sensor, width)
+        if rng is None:
+            raise ValueError("a shifted camera view needs a random generator")
+        shift = int(rng.integers(-camera_shift, camera_shift + 1))
+        return CropPad.make(sensor.shape, sensor.cols // 2 - width // 2 + shift, width)
     if view == "random":
         if rng is None:
             raise ValueError("a random view needs a random generator")
