@@ -81,10 +81,11 @@ class CropPad:
         return cls((h, w), col_start % w, width, out)
 
     @classmethod
-    def forward(cls, sensor: SensorModel, width: int = 512) -> CropPad:
+    def forward(cls, sensor: SensorModel, width: int = 512, shift: int = 0) -> CropPad:
         """The ``width`` columns facing forward (+x), centred on column cols/2: KITTI's camera
-        field of view for width 512 of 2048 (90°)."""
-        return cls.make(sensor.shape, sensor.cols // 2 - width // 2, width)
+        field of view for width 512 of 2048 (90°); ``shift`` moves the window by that many
+        columns (wrapping around the 360° seam)."""
+        return cls.make(sensor.shape, sensor.cols // 2 - width // 2 + shift, width)
 
     @property
     def columns(self) -> np.ndarray:
@@ -131,8 +132,8 @@ def make_crop(view: str, sensor: SensorModel, width: int,
             return CropPad.forward(sensor, width)
         if rng is None:
             raise ValueError("a shifted camera view needs a random generator")
-        shift = int(rng.integers(-camera_shift, camera_shift + 1))
-        return CropPad.make(sensor.shape, sensor.cols // 2 - width // 2 + shift, width)
+        return CropPad.forward(sensor, width, int(rng.integers(-camera_shift,
+                                                               camera_shift + 1)))
     if view == "random":
         if rng is None:
             raise ValueError("a random view needs a random generator")

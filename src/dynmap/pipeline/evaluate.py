@@ -574,22 +574,23 @@ def class_table(rows: list[ClassRecall], caption: str = "") -> Table:
                  caption)
 
 
+def _group_table(header: str, rows: list[tuple[str, BandIoU | SectorIoU]]) -> Table:
+    """IoU of named groups of points (distance bands, azimuth sectors), one row each."""
+    return Table([header, "points", "dynamic points", "IoU static", "IoU dynamic", "IoU mean",
+                  "FP", "FN"],
+                 [[name, r.points, r.fn + r.tp, r.iou_static, r.iou_dynamic, r.iou_mean, r.fp,
+                   r.fn] for name, r in rows],
+                 {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
+
+
 def band_table(rows: list[BandIoU]) -> Table:
     """IoU per distance band."""
-    return Table(["range", "points", "dynamic points", "IoU static", "IoU dynamic", "IoU mean",
-                  "FP", "FN"],
-                 [[r.band, r.points, r.fn + r.tp, r.iou_static, r.iou_dynamic, r.iou_mean, r.fp,
-                   r.fn] for r in rows],
-                 {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
+    return _group_table("range", [(r.band, r) for r in rows])
 
 
 def sector_table(rows: list[SectorIoU]) -> Table:
     """IoU per azimuth sector, sectors without labelled points left out."""
-    return Table(["sector", "points", "dynamic points", "IoU static", "IoU dynamic",
-                  "IoU mean", "FP", "FN"],
-                 [[r.sector, r.points, r.fn + r.tp, r.iou_static, r.iou_dynamic, r.iou_mean,
-                   r.fp, r.fn] for r in rows if r.points],
-                 {"IoU static": _IOU, "IoU dynamic": _IOU, "IoU mean": _IOU})
+    return _group_table("sector", [(r.sector, r) for r in rows if r.points])
 
 
 def scan_table(rows: list[ScanIoU]) -> Table:
